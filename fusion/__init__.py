@@ -1,0 +1,1 @@
+"""Registrations become pose factors, fused with odometry in a GTSAM factor graph."""

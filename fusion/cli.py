@@ -1,0 +1,83 @@
+"""The ``g2s`` command: one typer app; each command is a thin wrapper over a function callable from Python."""
+
+from __future__ import annotations
+
+import logging
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Satellite-registered trajectory refinement.")
+
+
+class PoseSource(str, Enum):
+    gt = "gt"
+    prior = "prior"
+
+
+class Preset(str, Enum):
+    cpu = "cpu"
+    kitti = "kitti"
+
+
+@app.callback()
+def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+
+
+def _fail(error: Exception) -> None:
+    typer.secho(f"error: {error}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+@app.command()
+def info(
+    log: Annotated[Path, typer.Argument(help="A KITTI raw drive folder (<date>/<date>_drive_XXXX_sync), or a folder of drives.")],
+    trajectory: Annotated[Path | None, typer.Option(help="Write the log's poses in the local frame to this TUM file.")] = None,
+    source: Annotated[PoseSource, typer.Option(help="Which poses --trajectory writes.")] = PoseSource.gt,
+) -> None:
+    """What a drive log holds: frames, time span, sensors, the local frame's origin."""
+    from sequences.errors import DataError
+    from sequences.info import describe_log, write_log_trajectory
+    from sequences.kitti_raw import KittiRawLog, find_drives
+
+    try:
+        drives = find_drives(log)
+        if not drives:
+            raise DataError(log, "no KITTI raw drive found (expected <date>/<date>_drive_XXXX_sync with oxts/)")
+        if trajectory is not None and len(drives) > 1:
+            raise DataError(log, f"{len(drives)} drives found; give one drive folder with --trajectory")
+        for drive in drives:
+            drive_log = KittiRawLog(drive)
+            typer.echo(describe_log(drive_log))
+            if trajectory is not None:
+                path = write_log_trajectory(drive_log, trajectory, source.value)
+                typer.echo(f"wrote {source.value} trajectory ({len(drive_log)} poses) to {path}")
+    except DataError as e:
+        _fail(e)
+
+
+@app.command()
+def synth(
+    out: Annotated[Path, typer.Option(help="Output folder for the town (created).")] = Path("out/town"),
+    seed: Annotated[int, typer.Option(help="Town seed: layout, palette, drives and noise.")] = 0,
+    frames: Annotated[int, typer.Option(min=1, help="Frames per drive (10 Hz).")] = 100,
+    drives: Annotated[int, typer.Option(min=1, help="Number of drives through the town.")] = 1,
+    preset: Annotated[Preset, typer.Option(help="cpu: small images and scans; kitti: 256x1024 images, full scans.")] = Preset.cpu,
+    tiles: Annotated[bool, typer.Option(help="Also write cross-view KITTI per-frame tiles and split files.")] = False,
+) -> None:
+    """Make a synthetic town: a GeoTIFF orthophoto and drives through it in the KITTI raw layout."""
+    from sequences.errors import DataError
+    from sequences.synthetic.synth import synthesize
+
+    try:
+        summary = synthesize(out, seed=seed, frames=frames, drives=drives, preset=preset.value, cross_view_tiles=tiles)
+    except (DataError, FileExistsError) as e:
+        _fail(e)
+    typer.echo(summary.describe())
+
+
+if __name__ == "__main__":
+    app()

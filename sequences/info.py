@@ -1,0 +1,42 @@
+"""What a drive log holds, as text and as a trajectory file (the ``g2s info`` command's function)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from sequences.errors import DataError
+from sequences.kitti_raw import KittiRawLog
+from sequences.trajectory_io import planar_to_poses, write_tum_trajectory
+
+
+def describe_log(log: KittiRawLog) -> str:
+    """A few lines: frames, time span, sensors, image size, the local frame's origin, path length."""
+    t = log.timestamps_s
+    gt = log.ground_truth_poses()
+    start = _dt.datetime.fromtimestamp(float(t[0]), tz=_dt.timezone.utc).isoformat()
+    lines = [
+        f"log            {log.name}  ({log.drive_dir})",
+        f"frames         {len(log)}",
+        f"time span      {t[-1] - t[0]:.3f} s from {start} ({(len(t) - 1) / max(t[-1] - t[0], 1e-9):.2f} Hz)",
+        f"sensors        {', '.join(log.sensors)}",
+        f"camera         {log.camera}, {log.calibration.image_size_wh[0]}x{log.calibration.image_size_wh[1]} px, "
+        f"fx {log.calibration.K[0, 0]:.2f} px",
+        f"local origin   lat {log.local_frame.origin_lat_deg:.9f} deg, lon {log.local_frame.origin_lon_deg:.9f} deg",
+        f"prior          {log.prior_source}",
+    ]
+    if gt is not None and len(gt) > 1:
+        length = float(np.sum(np.hypot(*np.diff(gt[:, :2], axis=0).T)))
+        lines.append(f"path length    {length:.1f} m (ground truth)")
+    return "\n".join(lines)
+
+
+def write_log_trajectory(log: KittiRawLog, out: Path, source: Literal["gt", "prior"]) -> Path:
+    """Write the log's ground-truth or prior poses in the local frame as a TUM file."""
+    poses = log.ground_truth_poses() if source == "gt" else log.prior_poses()
+    if poses is None:
+        raise DataError(log.drive_dir, f"the log has no {source} poses")
+    return write_tum_trajectory(out, planar_to_poses(poses), log.timestamps_s)

@@ -1,0 +1,122 @@
+import cv2
+import numpy as np
+import pytest
+import tifffile
+from pyproj import Transformer
+
+from sequences.errors import DataError
+from sequences.geotiff import read_georeference, write_geotiff
+from sequences.images import write_png
+from sequences.local_frame import LocalFrame
+from sequences.satellite_map import GeoTiffMap, TileFolderMap, TileGrid
+
+
+def test_tile_grid_pixels_to_metres_by_hand():
+    grid = TileGrid((100.0, 50.0), (4, 6), 0.5)
+    e, n = grid.pixel_to_en(np.array([0, 5, 2.5]), np.array([0, 3, 1.5]))
+    # Top-left pixel centre: 2.75 m west and 1.25 m north... of the centre: (6/2 - 0.5) * 0.5 = 1.25 m west.
+    np.testing.assert_allclose(e, [100 - 1.25, 100 + 1.25, 100.0])
+    np.testing.assert_allclose(n, [50 + 0.75, 50 - 0.75, 50.0])
+    col, row = grid.en_to_pixel(e, n)
+    np.testing.assert_allclose(col, [0, 5, 2.5])
+    np.testing.assert_allclose(row, [0, 3, 1.5])
+    corners = grid.corners_en()
+    np.testing.assert_allclose(corners[0], [98.5, 51.0])
+    np.testing.assert_allclose(corners[2], [101.5, 49.0])
+
+
+def _vienna_frame():
+    to_wgs = Transformer.from_crs("EPSG:31256", "EPSG:4326", always_xy=True)
+    lon, lat = to_wgs.transform(-1750.0 + 250.0, 338800.0 - 250.0)  # the raster's centre
+    return LocalFrame(float(lat), float(lon))
+
+
+def test_vienna_geotiff_extent(vienna_geotiff):
+    ref = read_georeference(vienna_geotiff)
+    assert ref.crs.to_epsg() == 31256
+    m = GeoTiffMap(vienna_geotiff, _vienna_frame())
+    assert m.size_hw == (1667, 1667)
+    w, h = m.extent_m()
+    assert w == pytest.approx(500.0, abs=0.01) and h == pytest.approx(500.0, abs=0.01)
+    corners = m.bounds_en()
+    assert np.all(np.abs(np.abs(corners) - 250.0) < 0.2)  # the frame is centred on the raster
+
+
+def test_vienna_crop_at_lat_lon_lands_where_the_georeference_says(vienna_geotiff):
+    frame = _vienna_frame()
+    m = GeoTiffMap(vienna_geotiff, frame)
+    image = m.image
+    to_crs = Transformer.from_crs("EPSG:4326", "EPSG:31256", always_xy=True)
+    for lat, lon in [(frame.origin_lat_deg + 0.0009, frame.origin_lon_deg - 0.0011),
+                     (frame.origin_lat_deg - 0.0013, frame.origin_lon_deg + 0.0016)]:
+        # Independent: lat/lon -> EPSG:31256 -> raster pixel by the tiepoint and pixel scale.
+        x, y = to_crs.transform(lon, lat)
+        col = (x - (-1750.0)) / 0.29994001199760045
+        row = (338800.0 - y) / 0.29994001199760045
+        east, north = frame.to_local(lat, lon)
+        tile = m.cut_tile((float(east), float(north)), 64, 0.29994001199760045)
+        # Tile pixel (r, j) is raster pixel (row - 32 + r, col - 32 + j) (pixel-centre indices): sample it there.
+        j = np.arange(64, dtype=np.float32)
+        map_x, map_y = np.meshgrid(col - 32 + j, row - 32 + j)
+        expected = cv2.remap(image, map_x.astype(np.float32), map_y.astype(np.float32), cv2.INTER_LINEAR).astype(float)
+        diff = np.abs(tile.image.astype(float) - expected)[4:-4, 4:-4].mean()
+        one_px_off = np.abs(tile.image.astype(float)[4:-4, 5:-3] - expected[4:-4, 4:-4]).mean()
+        assert diff < 1.0 and one_px_off > 5 * diff
+
+
+def test_tile_outside_map_is_refused(vienna_geotiff):
+    m = GeoTiffMap(vienna_geotiff, _vienna_frame())
+    with pytest.raises(DataError, match="extends outside the map"):
+        m.cut_tile((240.0, 0.0), 512, 0.2)
+
+
+def test_written_geotiff_reads_back_exactly(tmp_path):
+    frame = LocalFrame(49.0, 8.5)
+    utm = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True)
+    x0, y0 = utm.transform(8.5, 49.0)
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 255, (400, 500, 3), dtype=np.uint8)
+    path = write_geotiff(tmp_path / "m.tif", rgb, 32632, (x0 - 50.0, y0 + 40.0), 0.2)
+    ref = read_georeference(path)
+    assert ref.crs.to_epsg() == 32632
+    np.testing.assert_allclose(ref.px_to_crs(0.0, 0.0), (x0 - 50.0, y0 + 40.0))
+    m = GeoTiffMap(path, frame)
+    np.testing.assert_array_equal(m.image, rgb)
+    # The origin (lat 49, lon 8.5) is raster point (250, 200) (continuous coordinates).
+    col, row = m.en_to_raster_px(0.0, 0.0)
+    assert col == pytest.approx(250.0, abs=1e-6) and row == pytest.approx(200.0, abs=1e-6)
+
+
+def test_geotiff_without_georeference_or_with_unknown_crs(tmp_path):
+    plain = tmp_path / "plain.tif"
+    tifffile.imwrite(plain, np.zeros((8, 8, 3), np.uint8), photometric="rgb")
+    with pytest.raises(DataError, match=r"plain\.tif: no georeference"):
+        read_georeference(plain)
+    bogus = tmp_path / "bogus.tif"
+    write_geotiff(bogus, np.zeros((8, 8, 3), np.uint8), 9999, (0.0, 0.0), 1.0)
+    with pytest.raises(DataError, match=r"bogus\.tif: unknown CRS EPSG:9999"):
+        read_georeference(bogus)
+
+
+def test_tile_folder_map_serves_from_nearest_tile(tmp_path):
+    frame = LocalFrame(49.0, 8.5)
+    rng = np.random.default_rng(2)
+    tiles = []
+    for k, centre in enumerate([(0.0, 0.0), (60.0, 0.0)]):
+        image = rng.integers(0, 255, (100, 100, 3), dtype=np.uint8)
+        write_png(tmp_path / f"{k}.png", image)
+        tiles.append((tmp_path / f"{k}.png", centre, 0.5))
+    m = TileFolderMap(tiles, frame, "test")
+    # A same-resolution tile at the second centre is that stored tile exactly.
+    stored = cv2.imread(str(tmp_path / "1.png"))[:, :, ::-1]
+    np.testing.assert_array_equal(m.cut_tile((60.0, 0.0), 100, 0.5).image, stored)
+    # Shift by one pixel east: columns move left by one.
+    np.testing.assert_array_equal(m.cut_tile((60.5, 0.0), 40, 0.5).image[:, :-1], stored[30:70, 31:70])
+    with pytest.raises(DataError, match="no stored tile covers"):
+        m.cut_tile((30.0, 0.0), 100, 0.5)
+
+
+def test_geographic_geotiff_is_refused_with_reason(tmp_path):
+    path = write_geotiff(tmp_path / "geo.tif", np.zeros((8, 8, 3), np.uint8), 4326, (8.0, 49.0), 1e-5)
+    with pytest.raises(DataError, match="not a projected CRS"):
+        read_georeference(path)
