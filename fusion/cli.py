@@ -27,6 +27,21 @@ def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log deb
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 
 
+class _ProgressBars:
+    """One terminal progress bar per named step, fed by ``update(step, done, total)`` callbacks."""
+
+    def __init__(self) -> None:
+        self._bars: dict = {}
+
+    def update(self, step: str, done: int, total: int) -> None:
+        bar = self._bars.get(step)
+        if bar is None:
+            bar = self._bars[step] = typer.progressbar(length=total, label=step)
+        bar.update(done - bar.pos)
+        if done >= total:
+            bar.render_finish()
+
+
 def _fail(error: Exception) -> None:
     typer.secho(f"error: {error}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code=2)
@@ -67,13 +82,17 @@ def synth(
     drives: Annotated[int, typer.Option(min=1, help="Number of drives through the town.")] = 1,
     preset: Annotated[Preset, typer.Option(help="cpu: small images and scans; kitti: 256x1024 images, full scans.")] = Preset.cpu,
     tiles: Annotated[bool, typer.Option(help="Also write cross-view KITTI per-frame tiles and split files.")] = False,
+    labels: Annotated[bool, typer.Option(help="Also write the class of every camera pixel (semantic_02/).")] = False,
 ) -> None:
     """Make a synthetic town: a GeoTIFF orthophoto and drives through it in the KITTI raw layout."""
     from sequences.errors import DataError
     from sequences.synthetic.synth import synthesize
 
     try:
-        summary = synthesize(out, seed=seed, frames=frames, drives=drives, preset=preset.value, cross_view_tiles=tiles)
+        summary = synthesize(
+            out, seed=seed, frames=frames, drives=drives, preset=preset.value, cross_view_tiles=tiles,
+            write_labels=labels, progress=_ProgressBars().update,
+        )
     except (DataError, FileExistsError) as e:
         _fail(e)
     typer.echo(summary.describe())
