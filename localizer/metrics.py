@@ -1,0 +1,45 @@
+"""The paper's metrics: errors rotated into the ground-truth heading, recalls within 1/3/5 m and deg.
+
+Longitudinal error is along the ground-truth heading (+ forward), lateral across it (+ left); yaw error
+is wrapped to [-180, 180) degrees. Figure names are those of ``metrics.json`` (see the design notes).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+THRESHOLDS_M = (1, 3, 5)
+THRESHOLDS_DEG = (1, 3, 5)
+
+
+def heading_frame_errors(estimate: np.ndarray, ground_truth: np.ndarray) -> dict[str, np.ndarray]:
+    """(N, 3) [x, y, yaw] estimates and truths -> per-frame lateral_m, longitudinal_m, yaw_deg (signed)."""
+    est = np.asarray(estimate, dtype=np.float64).reshape(-1, 3)
+    gt = np.asarray(ground_truth, dtype=np.float64).reshape(-1, 3)
+    if est.shape != gt.shape:
+        raise ValueError(f"heading_frame_errors: {len(est)} estimates for {len(gt)} ground-truth poses")
+    d = est[:, :2] - gt[:, :2]
+    c, s = np.cos(gt[:, 2]), np.sin(gt[:, 2])
+    longitudinal = c * d[:, 0] + s * d[:, 1]
+    lateral = -s * d[:, 0] + c * d[:, 1]
+    yaw = np.rad2deg((est[:, 2] - gt[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+    return {"lateral_m": lateral, "longitudinal_m": longitudinal, "yaw_deg": yaw}
+
+
+def paper_metrics(estimate: np.ndarray, ground_truth: np.ndarray, with_yaw: bool = True) -> dict[str, float]:
+    """Recalls (fractions, 0 to 1), means and medians of the absolute errors, and the frame count."""
+    errors = heading_frame_errors(estimate, ground_truth)
+    out: dict[str, float] = {"frames": float(len(errors["lateral_m"]))}
+    for name in ("lateral", "longitudinal"):
+        e = np.abs(errors[f"{name}_m"])
+        for t in THRESHOLDS_M:
+            out[f"{name}_within_{t}m"] = float(np.mean(e <= t))
+        out[f"{name}_mean_m"] = float(np.mean(e))
+        out[f"{name}_median_m"] = float(np.median(e))
+    if with_yaw:
+        e = np.abs(errors["yaw_deg"])
+        for t in THRESHOLDS_DEG:
+            out[f"yaw_within_{t}deg"] = float(np.mean(e <= t))
+        out["yaw_mean_deg"] = float(np.mean(e))
+        out["yaw_median_deg"] = float(np.median(e))
+    return out

@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+import torch
+
+from localizer.projection import OverheadGrid, ground_plane_pixels, project_to_overhead
+
+# KITTI-like rig: camera 1.08 m ahead of the body, 0.72 m above it; body 0.93 m above the road.
+R_CAM_BODY = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+def _rig(batch: int = 1):
+    T_body_cam = torch.eye(4)
+    T_body_cam[:3, :3] = R_CAM_BODY.T
+    T_body_cam[:3, 3] = torch.tensor([1.08, 0.0, 0.72])
+    T_cam_body = torch.linalg.inv(T_body_cam)
+    K = torch.tensor([[100.0, 0.0, 63.5], [0.0, 100.0, 15.5], [0.0, 0.0, 1.0]])
+    return K.expand(batch, 3, 3), T_cam_body.expand(batch, 4, 4), torch.full((batch,), 0.93)
+
+
+def test_road_point_ahead_projects_by_hand():
+    K, T, h = _rig()
+    grid = OverheadGrid((64, 64), 0.5)
+    # Heading north: the cell 10.25 m north of the body (row 11) and 0.25 m east (col 32).
+    uv, depth = ground_plane_pixels(grid, K, T, h, torch.tensor([np.pi / 2]))
+    d = 10.25 - 1.08  # ahead of the camera
+    assert float(depth[0, 11, 32]) == pytest.approx(d, abs=1e-4)
+    # 0.25 m to the right of the camera: u = cx + f x / z; 1.65 m below it: v = cy + f h / z.
+    assert float(uv[0, 11, 32, 0]) == pytest.approx(63.5 + 100 * 0.25 / d, abs=1e-3)
+    assert float(uv[0, 11, 32, 1]) == pytest.approx(15.5 + 100 * 1.65 / d, abs=1e-3)
+
+
+def test_projection_matches_opencv_homography():
+    import cv2
+
+    K, T, h = _rig()
+    yaw = torch.tensor([0.3])
+    grid = OverheadGrid((32, 32), 0.7)
+    uv, depth = ground_plane_pixels(grid, K, T, h, yaw)
+    # Independent: the plane-induced homography from body-frame road coordinates (x, y, 1) to the image.
+    Tn = T[0].double().numpy()
+    H = K[0].double().numpy() @ np.column_stack([Tn[:3, 0], Tn[:3, 1], Tn[:3, 2] * -0.93 + Tn[:3, 3]])
+    offsets = grid.cell_offsets_en().double().numpy().reshape(-1, 2)
+    c, s = np.cos(0.3), np.sin(0.3)
+    body = np.stack([c * offsets[:, 0] + s * offsets[:, 1], -s * offsets[:, 0] + c * offsets[:, 1]], axis=1)
+    ahead = body[:, 0] > 2.0
+    expected = cv2.perspectiveTransform(body[None, ahead], H)[0]
+    np.testing.assert_allclose(uv[0].reshape(-1, 2).double().numpy()[ahead], expected, atol=1e-3)
+
+
+def test_features_land_where_the_image_sees_them_and_zero_elsewhere():
+    K, T, h = _rig()
+    feats = torch.zeros(1, 2, 32, 128)
+    feats[0, 0, :, 70:] = 1.0  # right part of the image
+    feats[0, 1] = 1.0
+    grid = OverheadGrid((64, 64), 0.5)
+    out, mask = project_to_overhead(feats, grid, K, T, h, torch.tensor([0.0]))  # heading east
+    # Behind the body (west half) nothing is seen.
+    assert mask[0, 0, :, :30].sum() == 0 and out[0, :, :, :30].abs().sum() == 0
+    seen = mask[0, 0] > 0
+    assert seen.sum() > 100
+    # Right of the camera is south when heading east: channel 0 is lit south of the body's axis only.
+    rows = torch.nonzero(out[0, 0] > 0.5)[:, 0]
+    assert rows.min() >= 32
+    torch.testing.assert_close(out[0, 1][seen], torch.ones(int(seen.sum())))
