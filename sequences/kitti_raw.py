@@ -188,11 +188,11 @@ class KittiRawLog(DriveLog):
 
 
 def find_drives(root: Path) -> list[Path]:
-    """Every ``<date>/<date>_drive_XXXX_sync`` folder under ``root`` (itself a drive, a date or a root)."""
+    """Every ``<date>/<date>_drive_XXXX_sync`` folder with an ``oxts/`` under ``root`` (a drive, a date, a root)."""
     root = Path(root)
     if (root / "oxts").is_dir():
         return [root]
-    drives = sorted(p for p in root.glob("*_drive_*_sync") if p.is_dir())
-    drives += sorted(p for p in root.glob("*/*_drive_*_sync") if p.is_dir())
-    drives += sorted(p for p in root.glob("*/*/*_drive_*_sync") if p.is_dir())
-    return drives
+    found: list[Path] = []
+    for pattern in ("*_drive_*_sync", "*/*_drive_*_sync", "*/*/*_drive_*_sync"):
+        found += sorted(p for p in root.glob(pattern) if (p / "oxts").is_dir())
+    return found

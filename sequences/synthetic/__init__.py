@@ -1,0 +1,1 @@
+"""Procedural towns with a satellite orthophoto and drives through them."""

@@ -1,0 +1,274 @@
+"""``g2s synth``: one synthetic town written as a real dataset would be.
+
+The table of contents of :func:`synthesize`:
+    town layout -> satellite orthophoto (+ label map) as GeoTIFFs in UTM -> for each drive: a route,
+    timestamps, priors, OXTS, calibration, then per frame a camera image and a lidar scan
+    -> optional cross-view tiles and split files -> ``town.json`` -> move the folder into place.
+The output is staged in a temporary folder beside ``out`` and renamed at the end: an interrupted run
+leaves nothing half-written under ``out``, and an existing ``out`` is never overwritten.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pyproj import Transformer
+
+from sequences.cross_view import SplitEntry, tile_path, web_mercator_metres_per_pixel, write_split_file
+from sequences.files import atomic_write_text
+from sequences.geometry import planar_to_matrix
+from sequences.geotiff import write_geotiff
+from sequences.images import write_png
+from sequences.kitti_calib import write_kitti_calibration
+from sequences.kitti_raw import KittiRawLog, KittiRawOptions
+from sequences.lidar_io import write_velodyne_bin
+from sequences.local_frame import LocalFrame
+from sequences.oxts import write_kitti_timestamps
+from sequences.priors import GpsNoiseModel, gps_prior
+from sequences.satellite_map import GeoTiffMap
+from sequences.synthetic.camera_view import render_camera
+from sequences.synthetic.drive import plan_drive
+from sequences.synthetic.lidar import cast_lidar
+from sequences.synthetic.orthophoto import render_orthophoto
+from sequences.synthetic.presets import BODY_HEIGHT_M, SynthPreset, get_preset
+from sequences.synthetic.town import Label, Town, TownConfig, generate_town
+from sequences.synthetic.writer import OdometryNoise, drive_folder_name, frame_stem, oxts_records, write_oxts_folder
+
+log = logging.getLogger(__name__)
+
+GENERATOR_VERSION = 1
+UTM_32N_EPSG = 32632
+SYNTH_DATE = "2030_06_01"
+START_EPOCH_S = _dt.datetime(2030, 6, 1, 10, 0, 0, tzinfo=_dt.timezone.utc).timestamp()
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class SynthSummary:
+    out: Path
+    seed: int
+    preset: str
+    origin_lat_lon_deg: tuple[float, float]
+    drives: list[Path] = field(default_factory=list)
+    frames_per_drive: int = 0
+    orthophoto: Path | None = None
+    seconds: float = 0.0
+    tiles_written: int = 0
+
+    def describe(self) -> str:
+        lines = [
+            f"town           seed {self.seed}, preset {self.preset}, at lat {self.origin_lat_lon_deg[0]:.6f}, "
+            f"lon {self.origin_lat_lon_deg[1]:.6f}",
+            f"orthophoto     {self.orthophoto}",
+        ]
+        lines += [f"drive          {d} ({self.frames_per_drive} frames)" for d in self.drives]
+        if self.tiles_written:
+            lines.append(f"tiles          {self.tiles_written} cross-view tiles under {self.out / 'satmap'}")
+        lines.append(f"time           {self.seconds:.1f} s")
+        return "\n".join(lines)
+
+
+def town_origin(seed: int) -> tuple[float, float]:
+    """Where a town lies (lat, lon in degrees): around Karlsruhe's latitude, so tile resolutions match KITTI's."""
+    rng = np.random.default_rng([seed, 7001])
+    return 48.95 + 0.15 * float(rng.random()), 8.30 + 0.30 * float(rng.random())
+
+
+def _stream(seed: int, *keys: int) -> np.random.Generator:
+    return np.random.default_rng([seed, *keys])
+
+
+# -- steps ----------------------------------------------------------------------------------------------
+def _prepare_staging(out: Path) -> Path:
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FileExistsError(f"{out}: output folder exists and is not empty; choose another --out or remove it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+
+
+def export_geotiff(
+    raster: np.ndarray, raster_mpp: float, town_size_m: float, town_frame: LocalFrame, path: Path, nearest: bool
+) -> Path:
+    """Resample a north-up town-frame raster into a UTM 32N grid and write it as a GeoTIFF.
+
+    The town raster covers [-size/2, size/2]^2 of the town frame (pixel centres at (c + 0.5) * mpp from
+    the west/north edges). UTM differs from the town frame by a scale (~0.9996) and the grid convergence
+    (~0.4 deg here): real orthophotos come in projected CRSs like this one.
+    """
+    to_utm = Transformer.from_crs(town_frame.crs, f"EPSG:{UTM_32N_EPSG}", always_xy=True)
+    half = town_size_m / 2
+    cx, cy = np.meshgrid(np.linspace(-half, half, 5), np.linspace(-half, half, 5))
+    ux, uy = to_utm.transform(cx.ravel(), cy.ravel())
+    x0, y1 = np.floor(ux.min() / raster_mpp) * raster_mpp, np.ceil(uy.max() / raster_mpp) * raster_mpp
+    width = int(np.ceil((ux.max() - x0) / raster_mpp))
+    height = int(np.ceil((y1 - uy.min()) / raster_mpp))
+    # Affine fit: UTM (x, y) -> town (x, y), exact to far below a millimetre over a town.
+    design = np.stack([ux, uy, np.ones_like(ux)], axis=1)
+    coef, *_ = np.linalg.lstsq(design, np.stack([cx.ravel(), cy.ravel()], axis=1), rcond=None)
+    town_from_utm = np.vstack([coef.T, [0, 0, 1]])
+    utm_from_dst_px = np.array([[raster_mpp, 0, x0 + 0.5 * raster_mpp], [0, -raster_mpp, y1 - 0.5 * raster_mpp], [0, 0, 1]])
+    src_px_from_town = np.array([[1 / raster_mpp, 0, half / raster_mpp - 0.5], [0, -1 / raster_mpp, half / raster_mpp - 0.5], [0, 0, 1]])
+    A = (src_px_from_town @ town_from_utm @ utm_from_dst_px)[:2]
+    warped = cv2.warpAffine(
+        raster, A, (width, height), flags=(cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR) | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return write_geotiff(path, warped, UTM_32N_EPSG, (float(x0), float(y1)), raster_mpp)
+
+
+def _exposure_gains(n: int, rng: np.random.Generator) -> np.ndarray:
+    """A camera's auto-exposure: a slow wander in log gain with occasional steps (shade, sun)."""
+    log_gain = np.empty(n)
+    x = rng.normal(0.0, 0.1)
+    for i in range(n):
+        if rng.random() < 0.01:
+            x += rng.normal(0.0, 0.25)
+        x = 0.98 * x + rng.normal(0.0, 0.02)
+        log_gain[i] = x
+    return np.exp(log_gain)
+
+
+def _write_drive(
+    staging: Path, town: Town, town_frame: LocalFrame, preset: SynthPreset, seed: int, index: int, frames: int,
+    write_labels: bool, progress: Progress | None,
+) -> Path:
+    rig = preset.rig
+    drive_dir = staging / "raw" / SYNTH_DATE / drive_folder_name(SYNTH_DATE, index)
+    trajectory = plan_drive(town, frames, preset.frame_rate_hz, seed=seed * 1000 + index, speed_mps=preset.speed_mps)
+    poses = np.asarray(trajectory.poses, dtype=np.float64)
+    jitter = _stream(seed, index, 1).uniform(-0.001, 0.001, len(poses))
+    town_time_s = np.asarray(trajectory.times_s, dtype=np.float64) + 3600.0 * (index - 1)
+    stamps = START_EPOCH_S + town_time_s + jitter
+
+    # Ground truth and prior, both in the town's frame (lat/lon in the files).
+    prior = gps_prior(poses, stamps, GpsNoiseModel(), _stream(seed, index, 2))
+    noise = OdometryNoise()
+    write_oxts_folder(drive_dir / "oxts", oxts_records(poses, stamps, town_frame, noise, _stream(seed, index, 3), True), stamps)
+    write_oxts_folder(
+        drive_dir / "oxts_noisy", oxts_records(prior, stamps, town_frame, noise, _stream(seed, index, 3), False), stamps
+    )
+
+    K = rig.K
+    width, height = rig.image_size_wh
+    T_body_cam, T_body_velo = rig.T_body_cam2, rig.T_body_velo
+    gains = _exposure_gains(len(poses), _stream(seed, index, 4))
+    sensors = ("image_02", "velodyne_points") + (("semantic_02",) if write_labels else ())
+    for sensor in sensors:
+        (drive_dir / sensor / "data").mkdir(parents=True, exist_ok=True)
+        write_kitti_timestamps(drive_dir / sensor / "timestamps.txt", stamps)
+    for i, pose in enumerate(poses):
+        T_world_body = planar_to_matrix(pose, BODY_HEIGHT_M)
+        rng = _stream(seed, index, 100 + i)
+        view = render_camera(town, T_world_body @ T_body_cam, K, width, height, float(town_time_s[i]), float(gains[i]), rng)
+        write_png(drive_dir / "image_02" / "data" / f"{frame_stem(i)}.png", view.rgb, preset.png_compression)
+        if write_labels:
+            write_png(drive_dir / "semantic_02" / "data" / f"{frame_stem(i)}.png", view.labels.astype(np.uint8))
+        scan = cast_lidar(town, T_world_body @ T_body_velo, float(town_time_s[i]), rig.lidar_beams, rig.lidar_azimuth_steps, rng)
+        write_velodyne_bin(drive_dir / "velodyne_points" / "data" / f"{frame_stem(i)}.bin", scan)
+        if progress is not None:
+            progress(f"drive {index}", i + 1, len(poses))
+    return drive_dir
+
+
+def _write_cross_view_tiles(staging: Path, drive_dirs: list[Path], orthophoto: Path, seed: int) -> int:
+    """Per-frame 512-px tiles (zoom-18 resolution at the frame's latitude) and train/test split files."""
+    entries: list[SplitEntry] = []
+    written = 0
+    rng = _stream(seed, 9)
+    for drive_dir in drive_dirs:
+        log_ = KittiRawLog(drive_dir, KittiRawOptions(prior="none"))
+        sat = GeoTiffMap(orthophoto, log_.local_frame)
+        gt = log_.ground_truth_poses()
+        for i in range(len(log_)):
+            mpp = web_mercator_metres_per_pixel(float(log_.oxts_values[i, 0]))
+            try:
+                tile = sat.cut_tile((gt[i, 0], gt[i, 1]), 512, mpp)
+            except ValueError:
+                continue  # too near the town's edge for a full tile
+            write_png(tile_path(staging / "satmap", SYNTH_DATE, log_.name, frame_stem(i)), tile.image)
+            entries.append(SplitEntry(SYNTH_DATE, log_.name, frame_stem(i), tuple(rng.uniform(-1, 1, 3))))
+            written += 1
+    write_split_file(staging / "splits" / "test_files.txt", entries)
+    write_split_file(staging / "splits" / "train_files.txt", [SplitEntry(e.date, e.drive, e.frame) for e in entries])
+    return written
+
+
+def synthesize(
+    out: Path,
+    seed: int = 0,
+    frames: int = 100,
+    drives: int = 1,
+    preset: str = "cpu",
+    cross_view_tiles: bool = False,
+    write_labels: bool = False,
+    town_size_m: float | None = None,
+    progress: Progress | None = None,
+) -> SynthSummary:
+    """Write one town with ``drives`` drives of ``frames`` frames into ``out`` (which must not hold anything).
+
+    ``write_labels`` adds ``semantic_02/`` (the class of every camera pixel, values as in ``town.json``);
+    ``town_size_m`` overrides the preset's town size (small towns for tests).
+    """
+    started = time.perf_counter()
+    spec = get_preset(preset)
+    if town_size_m is not None:
+        spec = replace(spec, town_size_m=float(town_size_m))
+    staging = _prepare_staging(out)
+    try:
+        town_frame = LocalFrame(*town_origin(seed))
+        town = generate_town(seed, TownConfig(size_m=spec.town_size_m, ground_metres_per_pixel=spec.ground_texture_mpp))
+        rgb, labels = render_orthophoto(town, spec.orthophoto_mpp, seed)
+        ortho = export_geotiff(rgb, spec.orthophoto_mpp, spec.town_size_m, town_frame, staging / "map" / "orthophoto.tif", False)
+        export_geotiff(labels, spec.orthophoto_mpp, spec.town_size_m, town_frame, staging / "map" / "labels.tif", True)
+        del rgb, labels
+
+        rig = spec.rig
+        write_kitti_calibration(staging / "raw" / SYNTH_DATE, rig.K, rig.image_size_wh, rig.T_cam0_velo, rig.T_velo_body)
+        drive_dirs = [
+            _write_drive(staging, town, town_frame, spec, seed, k, frames, write_labels, progress)
+            for k in range(1, drives + 1)
+        ]
+        tiles = _write_cross_view_tiles(staging, drive_dirs, ortho, seed) if cross_view_tiles else 0
+        manifest = {
+            "generator_version": GENERATOR_VERSION,
+            "seed": seed,
+            "preset": asdict(spec),
+            "frames_per_drive": frames,
+            "town_origin_lat_lon_deg": [town_frame.origin_lat_deg, town_frame.origin_lon_deg],
+            "orthophoto": "map/orthophoto.tif",
+            "labels": "map/labels.tif",
+            "orthophoto_epsg": UTM_32N_EPSG,
+            "drives": [str(d.relative_to(staging)) for d in drive_dirs],
+            "label_names": {int(v): k for k, v in Label.__members__.items()},
+        }
+        atomic_write_text(staging / "town.json", json.dumps(manifest, indent=2, default=str) + "\n")
+        out = Path(out)
+        if out.exists():
+            out.rmdir()  # empty, checked above
+        os.replace(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return SynthSummary(
+        out=out,
+        seed=seed,
+        preset=preset,
+        origin_lat_lon_deg=(town_frame.origin_lat_deg, town_frame.origin_lon_deg),
+        drives=[out / d.relative_to(staging) for d in drive_dirs],
+        frames_per_drive=frames,
+        orthophoto=out / "map" / "orthophoto.tif",
+        seconds=time.perf_counter() - started,
+        tiles_written=tiles,
+    )
