@@ -27,6 +27,7 @@ def describe_log(log: KittiRawLog) -> str:
         f"fx {log.calibration.K[0, 0]:.2f} px",
         f"local origin   lat {log.local_frame.origin_lat_deg:.9f} deg, lon {log.local_frame.origin_lon_deg:.9f} deg",
         f"prior          {log.prior_source}",
+        f"ground truth   {'oxts/' if gt is not None else 'none'}",
     ]
     if gt is not None and len(gt) > 1:
         length = float(np.sum(np.hypot(*np.diff(gt[:, :2], axis=0).T)))

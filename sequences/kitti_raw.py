@@ -80,10 +80,13 @@ class KittiRawLog(DriveLog):
         if not self._image_paths:
             raise DataError(self.drive_dir / self.camera / "data", "no PNG images found")
         stems = [p.stem for p in self._image_paths]
-        self.oxts_values = _read_oxts_folder(self.drive_dir / "oxts" / "data", stems)
+        # A log may lack ground truth (oxts/) when it has a prior (oxts_noisy/): what a deployed car records.
+        self.has_ground_truth = (self.drive_dir / "oxts").is_dir() or not (self.drive_dir / NOISY_OXTS).is_dir()
+        oxts_dir = self.drive_dir / ("oxts" if self.has_ground_truth else NOISY_OXTS) / "data"
+        self.oxts_values = _read_oxts_folder(oxts_dir, stems)  # the accurate records where the log has them
         self._timestamps = self._read_timestamps(len(stems))
         self.local_frame = local_frame or LocalFrame(float(self.oxts_values[0, 0]), float(self.oxts_values[0, 1]))
-        self._gt = self._oxts_to_poses(self.oxts_values)
+        self._gt = self._oxts_to_poses(self.oxts_values) if self.has_ground_truth else None
         self._prior, self.prior_source = self._make_priors(stems)
         velo_dir = self.drive_dir / "velodyne_points" / "data"
         self._velo_paths = {p.stem: p for p in _sorted_files(velo_dir, ".bin")} if velo_dir.is_dir() else {}
@@ -102,7 +105,7 @@ class KittiRawLog(DriveLog):
         raise DataError(self.drive_dir, "no camera folder found (expected image_02/data or image_00/data)")
 
     def _read_timestamps(self, n: int) -> np.ndarray:
-        for folder in (self.camera, "oxts"):
+        for folder in (self.camera, "oxts", NOISY_OXTS):
             path = self.drive_dir / folder / "timestamps.txt"
             if path.is_file():
                 stamps = read_kitti_timestamps(path)
@@ -121,6 +124,8 @@ class KittiRawLog(DriveLog):
         if source == "auto":
             source = "file" if noisy_dir.is_dir() else "gps"
         rng = np.random.default_rng(self.options.prior_seed)
+        if source in ("gps", "uniform") and self._gt is None:
+            raise DataError(self.drive_dir, f"a '{source}' prior is simulated from ground truth, which this log lacks")
         if source == "file":
             return self._oxts_to_poses(_read_oxts_folder(noisy_dir, stems)), f"file ({NOISY_OXTS}/)"
         if source == "gps":
@@ -145,7 +150,7 @@ class KittiRawLog(DriveLog):
 
     @property
     def sensors(self) -> tuple[str, ...]:
-        found = [self.camera, "oxts"]
+        found = [self.camera] + (["oxts"] if self.has_ground_truth else [])
         if (self.drive_dir / NOISY_OXTS).is_dir():
             found.append(NOISY_OXTS)
         if self._velo_paths:
@@ -181,7 +186,7 @@ class KittiRawLog(DriveLog):
             T_cam_body=self.calibration.T_cam_body,
             camera_height_m=self.options.camera_height_m,
             prior=prior,
-            ground_truth=PlanarPose.from_array(self._gt[i]),
+            ground_truth=PlanarPose.from_array(self._gt[i]) if self._gt is not None else None,
             lidar=self.lidar(i),
             T_lidar_body=self.calibration.T_velo_body,
         )

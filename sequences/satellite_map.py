@@ -59,6 +59,48 @@ class TileGrid:
         row = np.array([-0.5, -0.5, h - 0.5, h - 0.5])
         return np.stack(self.pixel_to_en(col, row), axis=1)
 
+    @classmethod
+    def from_north_west(cls, corner_en: tuple[float, float], size_hw: tuple[int, int],
+                        metres_per_pixel: float) -> TileGrid:
+        """The grid whose outer north-west corner (west edge, north edge) is ``corner_en`` (east_m, north_m)."""
+        h, w = int(size_hw[0]), int(size_hw[1])
+        mpp = float(metres_per_pixel)
+        centre = (corner_en[0] + w * mpp / 2, corner_en[1] - h * mpp / 2)
+        return cls((float(centre[0]), float(centre[1])), (h, w), mpp)
+
+    def coarser(self, factor: int) -> TileGrid:
+        """The same extent and centre with ``factor`` times larger pixels; ``factor`` must divide both sizes."""
+        h, w = self.size_hw
+        if factor < 1 or h % factor or w % factor:
+            raise ValueError(f"factor {factor} does not divide the grid size {self.size_hw}")
+        return TileGrid(self.centre_en, (h // factor, w // factor), self.metres_per_pixel * factor)
+
+    def en_to_index(self, east_m: np.ndarray, north_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(east_m, north_m) -> int64 (col, row) of the pixel containing each point, clipped into the grid.
+
+        A point on the edge between two pixels belongs to the one east / south of it.
+        """
+        col, row = self.en_to_pixel(east_m, north_m)
+        h, w = self.size_hw
+        c = np.clip(np.floor(col + 0.5), 0, w - 1).astype(np.int64)
+        r = np.clip(np.floor(row + 0.5), 0, h - 1).astype(np.int64)
+        return c, r
+
+    def resample_affine_from(self, src: TileGrid, row_offset_px: int = 0) -> np.ndarray:
+        """(2, 3) M with [src col, src row] = M @ [col, row - row_offset_px, 1] for this grid's pixels.
+
+        Both grids are north-up in the same metric frame. Pass M to ``cv2.warpAffine`` with
+        ``cv2.WARP_INVERSE_MAP`` to resample an image on ``src`` onto this grid (or, with
+        ``row_offset_px``, onto the strip of this grid starting at that row).
+        """
+        k = self.metres_per_pixel / src.metres_per_pixel
+        h, w = self.size_hw
+        src_h, src_w = src.size_hw
+        bx = (self.centre_en[0] - src.centre_en[0]) / src.metres_per_pixel + (0.5 - w / 2) * k + src_w / 2 - 0.5
+        by = ((src.centre_en[1] - self.centre_en[1]) / src.metres_per_pixel + (0.5 - h / 2) * k + src_h / 2 - 0.5
+              + k * row_offset_px)
+        return np.array([[k, 0.0, bx], [0.0, k, by]], dtype=np.float64)
+
 
 @dataclass(frozen=True)
 class SatelliteTile:

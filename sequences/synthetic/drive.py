@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .town import Town, path_yaw, polyline_cumlength, polyline_sample
+from .shapes import path_yaw, polyline_cumlength, polyline_sample
+from .town import Town
 
 _STEP_M = 0.25
 _LATERAL_ACCEL_MPS2 = 2.0

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from .raycast import Scene, build_scene, cast_rays
-from .town import Label, Town
+from .labels import Label
+from .town import Town
 
 # base reflectance per label (index = Label value)
 _REFLECTANCE = np.zeros(256, dtype=np.float32)

@@ -15,15 +15,20 @@ import math
 import cv2
 import numpy as np
 
-from .town import (Building, Car, Label, RasterGrid, Town, Tree, fill_polygons, ground_shadow_polygons,
-                   rasterize_shadows, sun_direction)
+from sequences.satellite_map import TileGrid
+
+from .labels import Label
+from .objects import Building, Car, Tree
+from .rasters import SHIFT_BITS, cv_points, fill_polygons, town_grid
+from .shadows import ground_shadow_polygons, rasterize_shadows, sun_direction
+from .town import Town
 
 _AMBIENT, _DIFFUSE = 0.5, 0.6
 
 
-def orthophoto_grid(town: Town, metres_per_pixel: float) -> RasterGrid:
+def orthophoto_grid(town: Town, metres_per_pixel: float) -> TileGrid:
     """The raster grid of :func:`render_orthophoto` for this town and resolution."""
-    return RasterGrid.covering_square(town.config.size_m, metres_per_pixel)
+    return town_grid(town.config.size_m, metres_per_pixel)
 
 
 def _rotate_local(box_centre: tuple[float, float], yaw: float, local: np.ndarray) -> np.ndarray:
@@ -37,7 +42,7 @@ def _shade(normal: np.ndarray, sun: np.ndarray) -> float:
 
 
 class _Painter:
-    def __init__(self, grid: RasterGrid, rgb: np.ndarray, labels: np.ndarray, sun: np.ndarray,
+    def __init__(self, grid: TileGrid, rgb: np.ndarray, labels: np.ndarray, sun: np.ndarray,
                  rng: np.random.Generator):
         self.grid, self.rgb, self.labels, self.sun, self.rng = grid, rgb, labels, sun, rng
 
@@ -88,7 +93,8 @@ class _Painter:
 
     def _line(self, pts: np.ndarray, colour: np.ndarray, width_m: float) -> None:
         th = max(1, int(round(width_m / self.grid.metres_per_pixel)))
-        cv2.polylines(self.rgb, [self.grid.xy_to_cv(pts)], False, tuple(float(c) for c in colour), th, cv2.LINE_AA, 4)
+        cv2.polylines(self.rgb, [cv_points(self.grid, pts)], False, tuple(float(c) for c in colour), th, cv2.LINE_AA,
+                      SHIFT_BITS)
 
     def canopy(self, t: Tree) -> None:
         rng = self.rng
@@ -154,11 +160,11 @@ def render_orthophoto(town: Town, metres_per_pixel: float, seed: int) -> tuple[n
         level += 1
     src_grid = g0 if level == 0 else g0.coarser(1 << level)
     flags = cv2.WARP_INVERSE_MAP
-    W, H = grid.width_px, grid.height_px
-    rgb = cv2.warpAffine(town.ground_albedo_pyramid[level], grid.affine_from(src_grid), (W, H),
+    H, W = grid.size_hw
+    rgb = cv2.warpAffine(town.ground_albedo_pyramid[level], grid.resample_affine_from(src_grid), (W, H),
                          flags=cv2.INTER_LINEAR | flags, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-    labels = cv2.warpAffine(town.ground_labels, grid.affine_from(g0), (W, H), flags=cv2.INTER_NEAREST | flags,
-                            borderMode=cv2.BORDER_REPLICATE)
+    labels = cv2.warpAffine(town.ground_labels, grid.resample_affine_from(g0), (W, H),
+                            flags=cv2.INTER_NEAREST | flags, borderMode=cv2.BORDER_REPLICATE)
     sun = sun_direction(float(rng.uniform(0, 2 * np.pi)), math.radians(float(rng.uniform(35.0, 65.0))))
     cars = town.satellite_cars()
     shadow = rasterize_shadows(ground_shadow_polygons(town.buildings, town.trees, cars, sun), grid, blur_m=0.35)

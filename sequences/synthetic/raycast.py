@@ -21,7 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .town import Label, RasterGrid, Town
+from sequences.satellite_map import TileGrid
+
+from .labels import Label
+from .objects import CarVisibility
+from .town import Town
 
 _LOG = logging.getLogger(__name__)
 
@@ -127,10 +131,10 @@ class EllipsoidSet:
 class GroundTexture:
     """The textured plane z = 0: albedo mip levels (level k has 2^k larger pixels), labels, sun shade."""
 
-    grid: RasterGrid
+    grid: TileGrid
     albedo_levels: tuple[np.ndarray, ...]  # each (H_k, W_k, 3) uint8 RGB
     labels: np.ndarray  # (H, W) uint8 on grid
-    shade_grid: RasterGrid | None = None
+    shade_grid: TileGrid | None = None
     shade: np.ndarray | None = None  # (h, w) uint8, 255 = sun-lit
 
 
@@ -199,7 +203,7 @@ def build_scene(town: Town, time_s: float = 0.0, centre_xy: np.ndarray | None = 
         for cp in tr.canopies:
             ell.append((*cp.centre_xyz, cp.radius_xy_m, cp.radius_xy_m, cp.radius_z_m, int(Label.TREE), rgb,
                         tr.tree_id))
-    cars = [c for c in town.parked_cars if c.visibility != 2]
+    cars = [c for c in town.parked_cars if c.visibility != CarVisibility.SATELLITE_ONLY]
     if include_moving_cars:
         for m in town.moving_cars:
             car = m.car_at(time_s)
@@ -390,9 +394,9 @@ def _hash01(*ints: np.ndarray) -> np.ndarray:
     return (h >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
-def _bilinear(img: np.ndarray, grid: RasterGrid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def _bilinear(img: np.ndarray, grid: TileGrid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bilinear sample of (H, W[, C]) ``img`` on ``grid`` at town points; clamps at the border."""
-    rows, cols = grid.xy_to_pixel(x, y)
+    cols, rows = grid.en_to_pixel(x, y)
     h, w = img.shape[:2]
     rows = np.clip(rows, 0.0, h - 1.0)
     cols = np.clip(cols, 0.0, w - 1.0)
@@ -445,7 +449,7 @@ def sample_ground(ground: GroundTexture, x: np.ndarray, y: np.ndarray, across_m:
         for tx, ty, w in taps:
             acc += _bilinear(ground.albedo_levels[lv], g, tx[m], ty[m]) * np.float32(w / 255.0)
         albedo[m] = acc
-    r, c = ground.grid.xy_to_index(x, y)
+    c, r = ground.grid.en_to_index(x, y)
     return albedo, ground.labels[r, c]
 
 
@@ -583,7 +587,7 @@ def cast_rays(scene: Scene, origins: np.ndarray, directions: np.ndarray, pixel_a
             if scene.ground.shade is not None and scene.ground.shade_grid is not None:
                 lit[g] = _bilinear(scene.ground.shade, scene.ground.shade_grid, point[g, 0], point[g, 1]) / 255.0
         else:
-            r_, c_ = scene.ground.grid.xy_to_index(point[g, 0], point[g, 1])
+            c_, r_ = scene.ground.grid.en_to_index(point[g, 0], point[g, 1])
             label[g] = scene.ground.labels[r_, c_]
     # boxes
     b = np.nonzero(kind == HIT_BOX)[0]

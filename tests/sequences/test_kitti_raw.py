@@ -163,3 +163,15 @@ def test_log_is_lazy(kitti_raw_0001):
     assert not any(isinstance(v, np.ndarray) and v.ndim == 3 for v in vars(log).values())
     with pytest.raises(IndexError, match="out of range"):
         log[108]
+
+
+def test_a_log_without_ground_truth_reads_from_its_prior(kitti_raw_0001, tmp_path):
+    drive = _small_copy(kitti_raw_0001, tmp_path)
+    shutil.copytree(drive / "oxts", drive / "oxts_noisy")
+    shutil.rmtree(drive / "oxts")
+    log = KittiRawLog(drive)
+    assert log.ground_truth_poses() is None and log[0].ground_truth is None
+    assert log.prior_source.startswith("file") and log.prior_poses().shape == (3, 3)
+    assert "oxts" not in log.sensors
+    with pytest.raises(DataError, match="simulated from ground truth"):
+        KittiRawLog(drive, KittiRawOptions(prior="gps"))

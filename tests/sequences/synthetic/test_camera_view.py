@@ -9,7 +9,9 @@ import pytest
 
 from sequences.synthetic.camera_view import render_camera
 from sequences.synthetic.raycast import build_scene
-from sequences.synthetic.town import Label, RasterGrid, TownConfig, flat_town, generate_town
+from sequences.synthetic.labels import Label
+from sequences.synthetic.rasters import town_grid
+from sequences.synthetic.town import TownConfig, flat_town, generate_town
 
 SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),
                    block_width_range_m=(40.0, 60.0), drive_margin_m=10.0, moving_car_count=6)
@@ -36,12 +38,12 @@ def town():
 @pytest.mark.parametrize("distance_m", [6.0, 10.0, 18.0])
 def test_stripe_on_flat_ground_lands_on_the_predicted_row(distance_m):
     mpp, size, h, f = 0.05, 100.0, 1.65, 500.0
-    grid = RasterGrid.covering_square(size, mpp)
-    albedo = np.full(grid.shape + (3,), 30, np.uint8)
+    grid = town_grid(size, mpp)
+    albedo = np.full(grid.size_hw + (3,), 30, np.uint8)
     x0 = -30.0
-    _, cols = grid.xy_to_pixel(np.array([x0 + distance_m - 0.1, x0 + distance_m + 0.1]), np.zeros(2))
+    cols, _ = grid.en_to_pixel(np.array([x0 + distance_m - 0.1, x0 + distance_m + 0.1]), np.zeros(2))
     albedo[:, int(math.ceil(cols[0])):int(math.floor(cols[1])) + 1] = 250
-    town = flat_town(albedo, np.full(grid.shape, int(Label.ROAD), np.uint8), mpp)
+    town = flat_town(albedo, np.full(grid.size_hw, int(Label.ROAD), np.uint8), mpp)
     W, H = 320, 360
     K = K_matrix(f, W, H)
     view = render_camera(town, T_world_cam(x0, 0.0, 0.0, h), K, W, H, 0.0, 1.0, np.random.default_rng(0))

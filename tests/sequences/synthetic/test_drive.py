@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from sequences.synthetic.drive import path_heading_error_rad, plan_drive, plan_drives
-from sequences.synthetic.town import DRIVABLE_LABELS, TownConfig, generate_town
+from sequences.synthetic.labels import DRIVABLE_LABELS
+from sequences.synthetic.town import TownConfig, generate_town
 
 SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),
                    block_width_range_m=(40.0, 60.0), drive_margin_m=10.0, moving_car_count=0)
@@ -22,7 +23,7 @@ def test_drive_stays_on_road_and_yaw_follows_path(town):
         tr = plan_drive(town, 400, 10.0, seed)
         g = town.ground_grid
         for xy in (tr.path_xy, tr.poses[:, :2]):
-            r, c = g.xy_to_index(xy[:, 0], xy[:, 1])
+            c, r = g.en_to_index(xy[:, 0], xy[:, 1])
             assert np.isin(town.ground_labels[r, c], list(DRIVABLE_LABELS)).all()
         assert np.abs(np.degrees(path_heading_error_rad(tr))).max() < 1.0
         # no U-turns: consecutive lanes are on different segments

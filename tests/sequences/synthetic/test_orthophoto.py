@@ -7,7 +7,10 @@ import numpy as np
 import pytest
 
 from sequences.synthetic.orthophoto import orthophoto_grid, render_orthophoto
-from sequences.synthetic.town import CarVisibility, Label, TownConfig, fill_polygons, generate_town
+from sequences.synthetic.labels import Label
+from sequences.synthetic.objects import CarVisibility
+from sequences.synthetic.rasters import fill_polygons
+from sequences.synthetic.town import TownConfig, generate_town
 
 SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),
                    block_width_range_m=(40.0, 60.0), drive_margin_m=10.0, moving_car_count=2)
@@ -27,9 +30,9 @@ def ortho(town):
 def test_shape_and_determinism(town, ortho):
     rgb, labels = ortho
     grid = orthophoto_grid(town, MPP)
-    assert rgb.shape == (grid.height_px, grid.width_px, 3) and rgb.dtype == np.uint8
-    assert labels.shape == grid.shape and labels.dtype == np.uint8
-    assert grid.shape == (800, 800)
+    assert rgb.shape == grid.size_hw + (3,) and rgb.dtype == np.uint8
+    assert labels.shape == grid.size_hw and labels.dtype == np.uint8
+    assert grid.size_hw == (800, 800)
     rgb2, labels2 = render_orthophoto(town, MPP, seed=9)
     np.testing.assert_array_equal(rgb, rgb2)
     np.testing.assert_array_equal(labels, labels2)
@@ -42,7 +45,7 @@ def test_roofs_cover_building_footprints(town, ortho):
     grid = orthophoto_grid(town, MPP)
     fractions = []
     for b in town.buildings:
-        mask = np.zeros(grid.shape, np.uint8)
+        mask = np.zeros(grid.size_hw, np.uint8)
         fill_polygons(mask, grid, [b.footprint_xy], 1)
         mask = cv2.erode(mask, np.ones((3, 3), np.uint8))
         if mask.sum() < 20:
@@ -59,8 +62,8 @@ def test_cars_per_view_and_ground_under_sky(town, ortho):
     grid = orthophoto_grid(town, MPP)
     seen = {v: [] for v in CarVisibility}
     for car in town.parked_cars:
-        r, c = grid.xy_to_index(np.array([car.body.centre_xy[0]]), np.array([car.body.centre_xy[1]]))
-        inside = 0 < r[0] < grid.height_px - 1 and 0 < c[0] < grid.width_px - 1
+        c, r = grid.en_to_index(np.array([car.body.centre_xy[0]]), np.array([car.body.centre_xy[1]]))
+        inside = 0 < r[0] < grid.size_hw[0] - 1 and 0 < c[0] < grid.size_hw[1] - 1
         if inside:
             seen[car.visibility].append(int(labels[r[0], c[0]]))
     assert seen[CarVisibility.BOTH] and seen[CarVisibility.GROUND_ONLY] and seen[CarVisibility.SATELLITE_ONLY]

@@ -9,7 +9,8 @@ import pytest
 
 from sequences.synthetic.raycast import (HIT_BOX, HIT_ELLIPSOID, HIT_GROUND, HIT_SKY, BoxSet, EllipsoidSet,
                                          GroundTexture, Scene, cast_rays, intersect_boxes, intersect_ellipsoids)
-from sequences.synthetic.town import Label, RasterGrid
+from sequences.synthetic.labels import Label
+from sequences.synthetic.rasters import town_grid
 
 
 def _boxes(spec: list[tuple[float, float, float, float, float, float, float]]) -> BoxSet:
@@ -23,9 +24,9 @@ def _ells(spec: list[tuple[float, float, float, float, float, float]]) -> Ellips
 
 
 def _ground(size_m: float = 100.0, mpp: float = 0.5) -> GroundTexture:
-    g = RasterGrid.covering_square(size_m, mpp)
-    albedo = np.full(g.shape + (3,), 128, np.uint8)
-    return GroundTexture(g, (albedo,), np.full(g.shape, int(Label.ROAD), np.uint8))
+    g = town_grid(size_m, mpp)
+    albedo = np.full(g.size_hw + (3,), 128, np.uint8)
+    return GroundTexture(g, (albedo,), np.full(g.size_hw, int(Label.ROAD), np.uint8))
 
 
 def _scene(boxes=None, ells=None, ground=None) -> Scene:

@@ -7,8 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from sequences.synthetic.town import (DRIVABLE_LABELS, CarVisibility, Label, RasterGrid, TownConfig, generate_town,
-                                      polyline_cumlength)
+from sequences.synthetic.labels import DRIVABLE_LABELS, Label
+from sequences.synthetic.objects import CarVisibility
+from sequences.synthetic.rasters import town_grid
+from sequences.synthetic.shapes import polyline_cumlength
+from sequences.synthetic.town import TownConfig, generate_town
 
 SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),
                    block_width_range_m=(40.0, 60.0), drive_margin_m=10.0, moving_car_count=4)
@@ -19,24 +22,19 @@ def town():
     return generate_town(0, SMALL)
 
 
-def test_raster_grid_convention():
-    g = RasterGrid.covering_square(100.0, 0.5)
-    assert g.shape == (200, 200)
-    x, y = g.pixel_to_xy(np.array([0.0]), np.array([0.0]))
+def test_town_grid_convention():
+    g = town_grid(100.0, 0.5)
+    assert g.size_hw == (200, 200)
+    assert g.centre_en == (0.0, 0.0)
+    x, y = g.pixel_to_en(np.array([0.0]), np.array([0.0]))
     assert x[0] == pytest.approx(-49.75) and y[0] == pytest.approx(49.75)
-    rows, cols = g.xy_to_pixel(np.array([10.3, -20.0]), np.array([5.1, 33.0]))
-    xb, yb = g.pixel_to_xy(rows, cols)
-    np.testing.assert_allclose(xb, [10.3, -20.0])
-    np.testing.assert_allclose(yb, [5.1, 33.0])
-    r, c = g.xy_to_index(np.array([-49.9]), np.array([-49.9]))
+    c, r = g.en_to_index(np.array([-49.9]), np.array([-49.9]))
     assert (r[0], c[0]) == (199, 0)
-    # resampling matrix between two grids of the same extent maps pixel centres consistently
-    g2 = g.coarser(4)
-    M = g.affine_from(g2)
-    src = M @ np.array([7.0, 3.0, 1.0])
-    xs, ys = g2.pixel_to_xy(np.array([src[1]]), np.array([src[0]]))
-    xd, yd = g.pixel_to_xy(np.array([3.0]), np.array([7.0]))
-    assert xs[0] == pytest.approx(xd[0]) and ys[0] == pytest.approx(yd[0])
+    # rounding the size up extends the raster east and south; the north-west corner stays put
+    g32 = town_grid(100.0, 0.5, multiple_of=32)
+    assert g32.size_hw == (224, 224)
+    np.testing.assert_allclose(g32.corners_en()[0], [-50.0, 50.0])
+    np.testing.assert_allclose(g32.corners_en()[2], [62.0, -62.0])
 
 
 def test_same_seed_identical_different_seed_different(town):
@@ -79,10 +77,10 @@ def test_lanes_lie_on_drivable_ground(town):
     drivable = list(DRIVABLE_LABELS)
     assert len(town.road_graph.lanes) > 0
     for lane in town.road_graph.lanes:
-        r, c = g.xy_to_index(lane.centreline_xy[:, 0], lane.centreline_xy[:, 1])
+        c, r = g.en_to_index(lane.centreline_xy[:, 0], lane.centreline_xy[:, 1])
         assert np.isin(town.ground_labels[r, c], drivable).all()
     for conn in town.road_graph.connectors:
-        r, c = g.xy_to_index(conn.path_xy[:, 0], conn.path_xy[:, 1])
+        c, r = g.en_to_index(conn.path_xy[:, 0], conn.path_xy[:, 1])
         assert np.isin(town.ground_labels[r, c], drivable).all(), conn.turn
         assert town.road_graph.lanes[conn.from_lane].segment_id != town.road_graph.lanes[conn.to_lane].segment_id
 
@@ -95,8 +93,8 @@ def test_buildings_are_off_the_road(town):
     for b in town.buildings:
         centre = b.footprint_xy.mean(axis=0)
         pts = centre + 0.8 * (b.footprint_xy - centre)
-        r, c = g.xy_to_index(pts[:, 0], pts[:, 1])
-        inside = (r > 0) & (r < g.height_px - 1) & (c > 0) & (c < g.width_px - 1)
+        c, r = g.en_to_index(pts[:, 0], pts[:, 1])
+        inside = (r > 0) & (r < g.size_hw[0] - 1) & (c > 0) & (c < g.size_hw[1] - 1)
         labels = town.ground_labels[r[inside], c[inside]]
         assert not np.isin(labels, [Label.ROAD, Label.LANE_MARKING, Label.CROSSWALK, Label.SIDEWALK]).any()
 
