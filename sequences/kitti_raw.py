@@ -193,11 +193,15 @@ class KittiRawLog(DriveLog):
 
 
 def find_drives(root: Path) -> list[Path]:
-    """Every ``<date>/<date>_drive_XXXX_sync`` folder with an ``oxts/`` under ``root`` (a drive, a date, a root)."""
+    """Every ``<date>/<date>_drive_XXXX_sync`` folder with poses (``oxts/`` or ``oxts_noisy/``) under ``root``."""
     root = Path(root)
-    if (root / "oxts").is_dir():
+
+    def has_poses(p: Path) -> bool:
+        return (p / "oxts").is_dir() or (p / NOISY_OXTS).is_dir()
+
+    if has_poses(root):
         return [root]
     found: list[Path] = []
     for pattern in ("*_drive_*_sync", "*/*_drive_*_sync", "*/*/*_drive_*_sync"):
-        found += sorted(p for p in root.glob(pattern) if (p / "oxts").is_dir())
+        found += sorted(p for p in root.glob(pattern) if has_poses(p))
     return found

@@ -1,0 +1,120 @@
+"""Typed configuration of the localizer, with the paper's full-size preset and a small CPU preset.
+
+Everything the network and its training need is here, with defaults in code; a run writes the
+effective config next to its checkpoints and refuses to resume under a different one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from localizer.feature_extractor import FeatureExtractorConfig
+from localizer.pose_regressor import PoseRegressorConfig
+from localizer.rotation_pairs import PriorRange
+
+
+@dataclass(frozen=True)
+class GeometryConfig:
+    """Image sizes and metric scales."""
+
+    ground_size_wh: tuple[int, int] = (512, 128)  # ground images are resized to this; intrinsics follow
+    satellite_px: int = 256  # satellite tile side, north up, centred on the prior position
+    satellite_mpp: float = 0.4  # metres per satellite pixel (the paper: 512 px at about 0.2 m)
+    kernel_m: float = 40.0  # side of the overhead ground-feature crop correlated over the satellite features
+    min_ground_range_m: float = 6.0  # the wedge of the rotation stage's pseudo queries starts here
+
+    @property
+    def feature_mpp(self) -> float:
+        return self.satellite_mpp * 4  # the U-Net decodes to 1/4
+
+    @property
+    def feature_cells(self) -> int:
+        return self.satellite_px // 4
+
+    @property
+    def kernel_cells(self) -> int:
+        """Odd number of overhead cells of the correlation kernel."""
+        n = int(round(self.kernel_m / self.feature_mpp))
+        return n if n % 2 else n + 1
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    batch_size: int = 8  # B: B x B similarity maps per step
+    learning_rate: float = 1e-4
+    steps: int = 200
+    checkpoint_every: int = 50
+    seed: int = 2022
+    min_negative_distance_m: float = 60.0  # negatives of a batch lie at least this far apart (by their priors)
+    alpha: float = 10.0  # contrastive loss sharpness
+    lambda_weight: float = 0.0  # the paper's lambda: 0 = noisy labels only
+    label_radius_m: float = 5.0  # d of the lambda term
+    num_workers: int = 0
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    geometry: GeometryConfig = field(default_factory=GeometryConfig)
+    rotation_features: FeatureExtractorConfig = field(default_factory=FeatureExtractorConfig)
+    translation_features: FeatureExtractorConfig = field(default_factory=FeatureExtractorConfig)
+    share_ground_satellite_extractor: bool = True  # pinhole cameras: one extractor for both views (the paper)
+    regressor: PoseRegressorConfig = field(default_factory=lambda: PoseRegressorConfig(in_channels=16, window_size=4))
+    prior: PriorRange = field(default_factory=PriorRange)
+    satellite_norm: str = "masked"  # "box" (Eq. 2 as printed) or "masked" (normalise over the camera's view)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "LocalizerConfig":
+        return _from_dict(cls, data)
+
+    def save(self, path: Path) -> None:
+        from sequences.files import atomic_write_text
+
+        atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> "LocalizerConfig":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Build a (nested) frozen dataclass from a dict; unknown keys are an error naming them."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
+    kwargs = {}
+    for name, value in data.items():
+        factory = fields[name].default_factory
+        default = factory() if factory is not dataclasses.MISSING else None
+        if dataclasses.is_dataclass(default) and isinstance(value, dict):
+            kwargs[name] = _from_dict(type(default), value)
+        else:
+            kwargs[name] = tuple(value) if isinstance(value, list) else value
+    return cls(**kwargs)
+
+
+def paper_config() -> LocalizerConfig:
+    """The paper's sizes: 256x1024 ground, 512x512 satellite at 0.2 m, VGG16, 64 channels, Swin at 1/4."""
+    feats = FeatureExtractorConfig(backbone="vgg16", out_channels=64)
+    return LocalizerConfig(
+        geometry=GeometryConfig(ground_size_wh=(1024, 256), satellite_px=512, satellite_mpp=0.2),
+        rotation_features=feats,
+        translation_features=feats,
+        regressor=PoseRegressorConfig(in_channels=64, patch_size=4, embed_dim=48, window_size=8, num_heads=3),
+    )
+
+
+def cpu_config() -> LocalizerConfig:
+    """Small enough to train on two CPU cores: 128x512 ground, 256-px satellite at 0.4 m, the small encoder."""
+    return LocalizerConfig()
+
+
+PRESETS = {"cpu": cpu_config, "paper": paper_config}

@@ -1,0 +1,166 @@
+"""From drive logs and satellite maps to training and evaluation samples.
+
+A sample is one frame: its ground image (resized, intrinsics following), its camera geometry, its
+*prior* pose, and the north-up satellite tile centred on that prior. The ground truth is attached only
+when asked for (evaluation); the training code never asks (see ``tests/localizer/test_training.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from localizer.config import GeometryConfig
+from sequences.drive_log import Frame
+from sequences.images import resize_rgb
+from sequences.kitti_calib import scale_intrinsics
+from sequences.kitti_raw import KittiRawLog, KittiRawOptions, find_drives
+from sequences.satellite_map import GeoTiffMap, SatelliteMap, TileGrid
+
+
+@dataclass
+class Sample:
+    """One frame, as tensors. Shapes for one sample; a batch adds a leading B."""
+
+    ground: torch.Tensor  # (3, H, W) float in [0, 1]
+    K: torch.Tensor  # (3, 3) intrinsics of ``ground``
+    T_cam_body: torch.Tensor  # (4, 4)
+    body_height_m: torch.Tensor  # () body origin above the road
+    prior: torch.Tensor  # (3,) x, y, yaw of the prior in the local frame (the tile's centre and the query heading)
+    satellite: torch.Tensor  # (3, S, S) float in [0, 1], north up, centred on the prior
+    ground_truth: torch.Tensor | None = None  # (3,) only for evaluation
+
+
+def body_height_m(frame: Frame) -> float:
+    """Height of the body origin above the road, from the camera's height and its place on the body."""
+    return float(frame.camera_height_m - np.linalg.inv(frame.T_cam_body)[2, 3])
+
+
+def frame_to_sample(
+    frame: Frame, satellite: SatelliteMap, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False
+) -> Sample:
+    """Tensors for one frame; ``tile_px`` cuts a larger tile (the rotation stage's pseudo pairs need margin)."""
+    if frame.prior is None:
+        raise ValueError(f"frame {frame.index}: no prior pose; the localizer refines a prior")
+    image = frame.image
+    K = frame.K
+    if (image.shape[1], image.shape[0]) != tuple(geometry.ground_size_wh):
+        image = resize_rgb(image, tuple(geometry.ground_size_wh))
+        K = scale_intrinsics(K, frame.image_size_wh, geometry.ground_size_wh)
+    prior = frame.prior.as_array()
+    tile = satellite.cut_tile((prior[0], prior[1]), tile_px or geometry.satellite_px, geometry.satellite_mpp)
+    gt = None
+    if with_ground_truth:
+        if frame.ground_truth is None:
+            raise ValueError(f"frame {frame.index}: evaluation needs a ground-truth pose")
+        gt = torch.from_numpy(frame.ground_truth.as_array()).float()
+    return Sample(
+        ground=torch.from_numpy(image).permute(2, 0, 1).float() / 255.0,
+        K=torch.from_numpy(K).float(),
+        T_cam_body=torch.from_numpy(frame.T_cam_body).float(),
+        body_height_m=torch.tensor(body_height_m(frame)),
+        prior=torch.from_numpy(prior).float(),
+        satellite=torch.from_numpy(tile.image).permute(2, 0, 1).float() / 255.0,
+        ground_truth=gt,
+    )
+
+
+def collate(samples: list[Sample]) -> Sample:
+    """Stack samples into a batch."""
+    gts = [s.ground_truth for s in samples]
+    return Sample(
+        ground=torch.stack([s.ground for s in samples]),
+        K=torch.stack([s.K for s in samples]),
+        T_cam_body=torch.stack([s.T_cam_body for s in samples]),
+        body_height_m=torch.stack([s.body_height_m for s in samples]),
+        prior=torch.stack([s.prior for s in samples]),
+        satellite=torch.stack([s.satellite for s in samples]),
+        ground_truth=torch.stack(gts) if all(g is not None for g in gts) else None,
+    )
+
+
+@dataclass(frozen=True)
+class LogWithMap:
+    log: KittiRawLog
+    satellite: SatelliteMap
+    area: int  # logs of one area (town) share a local frame; positions compare only within an area
+
+
+def open_synthetic_towns(folders: list[Path], geometry: GeometryConfig) -> list[LogWithMap]:
+    """Every drive of every town folder written by ``g2s synth``, each with its GeoTIFF orthophoto."""
+    out = []
+    for area, folder in enumerate(folders):
+        folder = Path(folder)
+        ortho = folder / "map" / "orthophoto.tif"
+        drives = find_drives(folder / "raw" if (folder / "raw").is_dir() else folder)
+        if not drives:
+            raise FileNotFoundError(f"{folder}: no drives found (expected what g2s synth writes)")
+        options = KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh))
+        first = KittiRawLog(drives[0], options)
+        satellite = GeoTiffMap(ortho, first.local_frame)
+        out.append(LogWithMap(first, satellite, area))
+        out += [LogWithMap(KittiRawLog(d, options, first.local_frame), satellite, area) for d in drives[1:]]
+    return out
+
+
+class FrameIndex:
+    """(log, frame) pairs over several logs, with each frame's prior position for batch drawing.
+
+    Frames whose ``tile_px`` tile (at the configured m/px, around the prior) leaves the map are left out.
+    """
+
+    def __init__(self, logs: list[LogWithMap], geometry: GeometryConfig, tile_px: int) -> None:
+        self.logs = logs
+        entries, positions, areas = [], [], []
+        for k, item in enumerate(logs):
+            priors = item.log.prior_poses()
+            if priors is None:
+                raise ValueError(f"{item.log.name}: no prior poses")
+            for i, p in enumerate(priors):
+                if not item.satellite.covers(TileGrid((p[0], p[1]), (tile_px, tile_px), geometry.satellite_mpp)):
+                    continue
+                entries.append((k, i))
+                positions.append(p[:2])
+                areas.append(item.area)
+        self.entries = entries
+        self.positions = np.asarray(positions).reshape(-1, 2)
+        self.areas = np.asarray(areas)
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def sample(self, j: int, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False) -> Sample:
+        k, i = self.entries[j]
+        item = self.logs[k]
+        return frame_to_sample(item.log[i], item.satellite, geometry, tile_px, with_ground_truth)
+
+
+def draw_separated_batches(
+    positions: np.ndarray, batch_size: int, min_distance_m: float, rng: np.random.Generator, groups: np.ndarray | None = None
+) -> list[list[int]]:
+    """An epoch of batches whose members lie at least ``min_distance_m`` apart (by their prior positions).
+
+    Frames are visited in a random order; each joins the first open batch it is far enough from (frames of
+    different ``groups``, e.g. different areas, never conflict). Batches that cannot be filled are dropped.
+    """
+    order = rng.permutation(len(positions))
+    groups = np.zeros(len(positions), dtype=int) if groups is None else np.asarray(groups)
+    open_batches: list[list[int]] = []
+    full: list[list[int]] = []
+    for j in order:
+        for batch in open_batches:
+            same = groups[batch] == groups[j]
+            d = np.hypot(*(positions[batch][same] - positions[j]).T) if same.any() else np.array([np.inf])
+            if np.all(d >= min_distance_m):
+                batch.append(int(j))
+                if len(batch) == batch_size:
+                    full.append(batch)
+                    open_batches.remove(batch)
+                break
+        else:
+            if len(open_batches) < 4 * batch_size:
+                open_batches.append([int(j)])
+    return full

@@ -1,0 +1,112 @@
+"""``Localizer.register(frame, tile, prior) -> Registration``: the method applied to one frame.
+
+A :class:`Registration` is what the fusion stage consumes: the similarity map with its metric grid
+(every cell's east/north position in the local frame), the estimated heading, and the estimates the
+map implies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from localizer.checkpoint import load_checkpoint
+from localizer.config import LocalizerConfig
+from localizer.correlation import CorrelationGrid, subpixel_peak
+from localizer.data import body_height_m
+from localizer.model import RotationEstimator, TranslationEstimator
+from sequences.drive_log import Frame
+from sequences.geometry import PlanarPose, wrap_angle_rad
+from sequences.images import resize_rgb
+from sequences.kitti_calib import scale_intrinsics
+from sequences.satellite_map import SatelliteTile
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One frame registered against one satellite tile."""
+
+    frame_index: int
+    similarity: np.ndarray  # (h, w) float32 NCC of the body being at each cell
+    grid: CorrelationGrid  # cell -> offset from the tile centre
+    tile_centre_en: tuple[float, float]  # local east/north of the tile centre (the prior's position)
+    prior: PlanarPose
+    yaw_rad: float  # estimated heading
+    regressor_pose: PlanarPose  # the rotation stage's own (coarse) translation and heading
+    pose: PlanarPose  # the similarity map's peak (sub-cell) with the estimated heading
+
+    def cell_to_en(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Output cells -> local (east, north) of the body."""
+        de, dn = self.grid.cell_to_offset_m(np.asarray(row, np.float64), np.asarray(col, np.float64))
+        return self.tile_centre_en[0] + de, self.tile_centre_en[1] + dn
+
+    def cell_centres_en(self) -> tuple[np.ndarray, np.ndarray]:
+        """(h, w) east and north of every cell."""
+        h, w = self.similarity.shape
+        rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+        return self.cell_to_en(rows, cols)
+
+
+class Localizer:
+    """The trained two-stage model, for use from Python."""
+
+    def __init__(self, config: LocalizerConfig, rotation: RotationEstimator, translation: TranslationEstimator) -> None:
+        self.config = config
+        self.rotation = rotation.eval()
+        self.translation = translation.eval()
+
+    @classmethod
+    def from_checkpoint(cls, path: Path) -> "Localizer":
+        """A translation-stage run folder (or its checkpoint file), which records its rotation stage."""
+        ckpt = load_checkpoint(Path(path))
+        config = LocalizerConfig.from_dict(ckpt["config"])
+        rotation, translation = RotationEstimator(config), TranslationEstimator(config)
+        rotation.load_state_dict(ckpt["rotation"])
+        translation.load_state_dict(ckpt["translation"])
+        return cls(config, rotation, translation)
+
+    @torch.no_grad()
+    def register(self, frame: Frame, tile: SatelliteTile, prior: PlanarPose | None = None) -> Registration:
+        """Register one frame against a north-up tile centred on its prior (at the configured size and m/px)."""
+        geometry = self.config.geometry
+        prior = prior or frame.prior
+        if prior is None:
+            raise ValueError(f"frame {frame.index}: no prior pose to refine")
+        if tile.grid.size_hw != (geometry.satellite_px,) * 2 or abs(tile.grid.metres_per_pixel - geometry.satellite_mpp) > 1e-9:
+            raise ValueError(
+                f"frame {frame.index}: the tile is {tile.grid.size_hw} px at {tile.grid.metres_per_pixel} m/px; "
+                f"this model expects {geometry.satellite_px} px at {geometry.satellite_mpp} m/px"
+            )
+        image, K = frame.image, frame.K
+        if (image.shape[1], image.shape[0]) != tuple(geometry.ground_size_wh):
+            image = resize_rgb(image, tuple(geometry.ground_size_wh))
+            K = scale_intrinsics(K, frame.image_size_wh, geometry.ground_size_wh)
+        ground = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
+        sat = torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0
+        K_t = torch.from_numpy(K)[None].float()
+        T = torch.from_numpy(frame.T_cam_body)[None].float()
+        h = torch.tensor([body_height_m(frame)])
+        yaw0 = torch.tensor([prior.yaw_rad], dtype=torch.float32)
+
+        units = self.rotation.forward_ground(ground, K_t, T, h, yaw0, sat)
+        shift, dyaw = self.rotation.to_metric(units)
+        yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
+        kernels, mask, _ = self.translation.ground_kernels(ground, K_t, T, h, torch.tensor([yaw], dtype=torch.float32))
+        sim = self.translation.similarity(kernels, mask, self.translation.satellite_features(sat))[0, 0]
+        row, col, _ = subpixel_peak(sim)
+        grid = self.translation.grid
+        de, dn = grid.cell_to_offset_m(float(row), float(col))
+        cx, cy = tile.grid.centre_en
+        return Registration(
+            frame_index=frame.index,
+            similarity=sim.numpy().astype(np.float32),
+            grid=grid,
+            tile_centre_en=(cx, cy),
+            prior=prior,
+            yaw_rad=yaw,
+            regressor_pose=PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), yaw),
+            pose=PlanarPose(cx + de, cy + dn, yaw),
+        )

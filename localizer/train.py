@@ -1,0 +1,205 @@
+"""``g2s train rotation|translation``: the two training stages, resumable, seeded, DDP-ready.
+
+Rotation (self-supervised): pseudo pairs cut from the satellite map around each frame's *prior*, the query
+masked to the camera's wedge at the prior heading; L1 on the pose. Translation (weakly supervised): the
+rotation estimator frozen; batches of frames whose priors lie at least 60 m apart; each ground image's own
+tile (centred on its noisy prior) is its positive, the others' tiles its negatives. Neither stage reads a
+ground-truth pose: samples are built with ``with_ground_truth=False``.
+
+The schedule (which frames form step s's batch, which random poses its pairs get) is a pure function of
+the seed and s, so a run resumed from a checkpoint continues exactly as if it had not stopped. Under
+``torchrun`` each rank takes its own batches of every step and DistributedDataParallel averages the
+gradients; rank 0 alone writes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from localizer.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from localizer.config import LocalizerConfig
+from localizer.data import FrameIndex, collate, draw_separated_batches, open_synthetic_towns
+from localizer.losses import rotation_l1_loss, translation_loss
+from localizer.model import RotationEstimator, TranslationEstimator
+from localizer.rotation_pairs import make_pseudo_pairs
+from localizer.projection import OverheadGrid
+from sequences.files import atomic_write_text
+
+log = logging.getLogger(__name__)
+Stage = Literal["rotation", "translation"]
+Progress = Callable[[str, int, int], None]
+CONFIG_NAME = "config.json"
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    steps: int
+    losses: list[float]
+
+
+def _world() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _maybe_init_distributed() -> None:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+
+
+def _prepare_run_dir(out: Path, stage: Stage, config: LocalizerConfig, extra: dict) -> dict | None:
+    """Write the effective config, or check it against the one there; return the checkpoint to resume, if any."""
+    out = Path(out)
+    wanted = json.loads(json.dumps({"stage": stage, "config": config.to_dict(), **extra}))  # as JSON reads it back
+    path = out / CONFIG_NAME
+    if path.is_file():
+        existing = json.loads(path.read_text())
+        if existing != wanted:
+            raise ValueError(f"{out}: holds a run with a different config; resume it with the same one or pick a new --out")
+    elif _world()[0] == 0:
+        atomic_write_text(path, json.dumps(wanted, indent=2) + "\n")
+    ckpt = out / CHECKPOINT_NAME
+    return load_checkpoint(ckpt) if ckpt.is_file() else None
+
+
+def _rotation_batches(n_frames: int, batch: int, seed: int, epoch: int) -> list[list[int]]:
+    order = np.random.default_rng([seed, epoch]).permutation(n_frames)
+    return [order[i : i + batch].tolist() for i in range(0, n_frames - batch + 1, batch)]
+
+
+def _translation_batches(index: FrameIndex, config: LocalizerConfig, epoch: int) -> list[list[int]]:
+    t = config.training
+    rng = np.random.default_rng([t.seed, epoch])
+    return draw_separated_batches(index.positions, t.batch_size, t.min_negative_distance_m, rng, index.areas)
+
+
+def _batch_for_step(step: int, make_epoch: Callable[[int], list[list[int]]], cache: dict) -> list[int]:
+    rank, world = _world()
+    global_batch = step * world + rank
+    epoch = 0
+    while True:
+        if epoch not in cache:
+            cache[epoch] = make_epoch(epoch)
+            if not cache[epoch]:
+                raise ValueError("no training batch can be formed (too few frames, or frames too close together)")
+        if global_batch < len(cache[epoch]):
+            return cache[epoch][global_batch]
+        global_batch -= len(cache[epoch])
+        epoch += 1
+
+
+def _wrap(model: torch.nn.Module) -> torch.nn.Module:
+    if _world()[1] > 1:
+        return torch.nn.parallel.DistributedDataParallel(model)
+    return model
+
+
+def train(
+    stage: Stage,
+    data: list[Path],
+    out: Path,
+    config: LocalizerConfig,
+    rotation_run: Path | None = None,
+    progress: Progress | None = None,
+) -> TrainResult:
+    """Train one stage into ``out`` (resuming what is there); returns the run folder and the loss history."""
+    _maybe_init_distributed()
+    rank, _ = _world()
+    torch.manual_seed(config.training.seed)
+    extra = {"data": [str(Path(d)) for d in data]}
+    if stage == "translation":
+        if rotation_run is None:
+            raise ValueError("the translation stage needs a trained rotation stage (--rotation RUN)")
+        extra["rotation_run"] = str(Path(rotation_run))
+    resume = _prepare_run_dir(out, stage, config, extra)
+    tile_px = rotation_tile_px(config) if stage == "rotation" else config.geometry.satellite_px
+    index = FrameIndex(open_synthetic_towns([Path(d) for d in data], config.geometry), config.geometry, tile_px)
+    if len(index) == 0:
+        raise ValueError(f"no frame of {[str(d) for d in data]} has a {tile_px}-px tile inside its map")
+
+    rotation = RotationEstimator(config)
+    translation = TranslationEstimator(config) if stage == "translation" else None
+    if stage == "translation":
+        rotation.load_state_dict(load_checkpoint(Path(rotation_run))["rotation"])
+        rotation.eval().requires_grad_(False)
+    trained = rotation if stage == "rotation" else translation
+    model = _wrap(trained)
+    optimizer = torch.optim.Adam(trained.parameters(), lr=config.training.learning_rate)
+    losses: list[float] = []
+    start = 0
+    if resume is not None:
+        trained.load_state_dict(resume[stage])
+        optimizer.load_state_dict(resume["optimizer"])
+        losses = list(resume["losses"])
+        start = int(resume["step"])
+    cache: dict = {}
+    t = config.training
+    for step in range(start, t.steps):
+        generator = torch.Generator().manual_seed(t.seed * 1_000_003 + step)
+        if stage == "rotation":
+            batch = _batch_for_step(step, lambda e: _rotation_batches(len(index), t.batch_size, t.seed, e), cache)
+            loss = _rotation_step(model, index, batch, config, generator)
+        else:
+            batch = _batch_for_step(step, lambda e: _translation_batches(index, config, e), cache)
+            loss = _translation_step(model, rotation, translation.crop, index, batch, config)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        done = step + 1
+        if rank == 0 and (done % t.checkpoint_every == 0 or done == t.steps):
+            payload = {"stage": stage, "config": config.to_dict(), "step": done, "losses": losses,
+                       stage: trained.state_dict(), "optimizer": optimizer.state_dict()}
+            if stage == "translation":
+                payload["rotation"] = rotation.state_dict()
+            save_checkpoint(Path(out) / CHECKPOINT_NAME, payload)
+        if progress is not None and rank == 0:
+            progress(f"train {stage}", done, t.steps)
+    return TrainResult(Path(out), t.steps, losses)
+
+
+def rotation_tile_px(config: LocalizerConfig) -> int:
+    """Side of the tile pseudo queries are cut from: room for the largest shift and rotation of the grid."""
+    g = config.geometry
+    reach_m = math.sqrt(2) * (config.prior.max_shift_m + g.satellite_px * g.satellite_mpp / 2)
+    return int(math.ceil(2 * reach_m / g.satellite_mpp / 4) * 4)
+
+
+def _rotation_step(model: torch.nn.Module, index: FrameIndex, batch: list[int], config: LocalizerConfig,
+                   generator: torch.Generator) -> torch.Tensor:
+    g = config.geometry
+    samples = collate([index.sample(j, g, tile_px=rotation_tile_px(config)) for j in batch])
+    grid = OverheadGrid((g.satellite_px, g.satellite_px), g.satellite_mpp)
+    half_fov = float(torch.atan(samples.K[0, 0, 2].new_tensor(g.ground_size_wh[0] / 2) / samples.K[0, 0, 0]))
+    query, reference, mask, target = make_pseudo_pairs(
+        samples.satellite, g.satellite_mpp, grid, samples.prior[:, 2], config.prior, half_fov, generator
+    )
+    return rotation_l1_loss(model(query, mask, reference), target)
+
+
+def _translation_step(model: torch.nn.Module, rotation: RotationEstimator, grid_crop: int, index: FrameIndex,
+                      batch: list[int], config: LocalizerConfig) -> torch.Tensor:
+    g, t = config.geometry, config.training
+    s = collate([index.sample(j, g) for j in batch])
+    with torch.no_grad():
+        units = rotation.forward_ground(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite)
+        _, dyaw = rotation.to_metric(units)
+    yaw = s.prior[:, 2] + dyaw
+    sim = model(s.ground, s.K, s.T_cam_body, s.body_height_m, yaw, s.satellite)
+    # The noisy label is the prior, the tile's centre: the zero-offset cell.
+    label = torch.full((len(batch), 2), float(grid_crop))
+    loss, _ = translation_loss(sim, label, t.alpha, t.lambda_weight, t.label_radius_m, g.feature_mpp)
+    return loss

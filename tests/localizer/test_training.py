@@ -1,0 +1,84 @@
+"""Training mechanics on tiny synthetic towns: losses fall, runs resume exactly, no ground truth is read."""
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from localizer.checkpoint import load_checkpoint
+from localizer.config import cpu_config
+from localizer.train import train
+from sequences.synthetic.synth import synthesize
+
+
+@pytest.fixture(scope="module")
+def towns(tmp_path_factory):
+    root = tmp_path_factory.mktemp("towns")
+    return [synthesize(root / f"t{s}", seed=s, frames=8, town_size_m=400).out for s in (21, 22, 23)]
+
+
+@pytest.fixture(scope="module")
+def towns_without_ground_truth(towns, tmp_path_factory):
+    """The same towns with every drive's ground truth (oxts/) deleted: only the noisy prior is left."""
+    root = tmp_path_factory.mktemp("no_gt")
+    out = []
+    for town in towns:
+        copy = root / town.name
+        shutil.copytree(town, copy)
+        for oxts in copy.glob("raw/*/*/oxts"):
+            shutil.rmtree(oxts)
+        out.append(copy)
+    return out
+
+
+def _config(steps: int, batch: int = 3, every: int = 2, lr: float = 1e-3):
+    cfg = cpu_config()
+    # A smaller geometry keeps each step well under a second on two cores.
+    geometry = dataclasses.replace(cfg.geometry, ground_size_wh=(256, 64), satellite_px=128, satellite_mpp=0.6)
+    training = dataclasses.replace(cfg.training, steps=steps, batch_size=batch, checkpoint_every=every, learning_rate=lr)
+    prior = dataclasses.replace(cfg.prior, max_shift_m=10.0)
+    return dataclasses.replace(cfg, geometry=geometry, training=training, prior=prior)
+
+
+@pytest.fixture(scope="module")
+def rotation_run(towns_without_ground_truth, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rot") / "run"
+    return train("rotation", towns_without_ground_truth, out, _config(6)).run_dir
+
+
+def test_rotation_stage_trains_without_ground_truth_and_writes_its_config(rotation_run):
+    ckpt = load_checkpoint(rotation_run)
+    assert ckpt["step"] == 6 and len(ckpt["losses"]) == 6 and np.all(np.isfinite(ckpt["losses"]))
+    assert (rotation_run / "config.json").is_file()
+
+
+def test_translation_loss_falls_on_logs_without_ground_truth(towns_without_ground_truth, rotation_run, tmp_path):
+    result = train("translation", towns_without_ground_truth, tmp_path / "tr", _config(24, lr=3e-3), rotation_run)
+    losses = np.array(result.losses)
+    assert losses[-6:].mean() < 0.8 * losses[:6].mean(), losses.round(3)
+
+
+def test_resumed_run_ends_with_the_same_weights(towns, rotation_run, tmp_path):
+    straight = train("translation", towns, tmp_path / "a", _config(4), rotation_run)
+    interrupted = tmp_path / "b"
+
+    def kill_after_step_3(step_name, done, total):
+        if done == 3:  # step 3 done, last checkpoint at step 2
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train("translation", towns, interrupted, _config(4), rotation_run, progress=kill_after_step_3)
+    assert load_checkpoint(interrupted)["step"] == 2
+    resumed = train("translation", towns, interrupted, _config(4), rotation_run)
+    assert resumed.losses == pytest.approx(straight.losses, abs=1e-6)
+    a, b = load_checkpoint(straight.run_dir)["translation"], load_checkpoint(interrupted)["translation"]
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], atol=1e-6, rtol=0)
+
+
+def test_a_run_refuses_to_resume_under_another_config(towns, rotation_run, tmp_path):
+    train("translation", towns, tmp_path / "run", _config(2), rotation_run)
+    with pytest.raises(ValueError, match="different config"):
+        train("translation", towns, tmp_path / "run", _config(2, lr=5e-4), rotation_run)
