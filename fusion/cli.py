@@ -98,5 +98,73 @@ def synth(
     typer.echo(summary.describe())
 
 
+class Stage(str, Enum):
+    rotation = "rotation"
+    translation = "translation"
+
+
+class LocalizerPreset(str, Enum):
+    cpu = "cpu"
+    paper = "paper"
+
+
+@app.command("train")
+def train_command(
+    stage: Annotated[Stage, typer.Argument(help="rotation (self-supervised) or translation (weakly supervised).")],
+    data: Annotated[list[Path], typer.Option("--data", help="A town folder written by g2s synth; repeat for more.")],
+    out: Annotated[Path, typer.Option(help="Run folder: config, checkpoints; resumed if it holds this run.")],
+    config: Annotated[Path | None, typer.Option(help="A JSON localizer config (as a run folder's config.json holds).")] = None,
+    preset: Annotated[LocalizerPreset, typer.Option(help="Config preset when --config is not given.")] = LocalizerPreset.cpu,
+    rotation: Annotated[Path | None, typer.Option(help="The rotation stage's run folder (translation stage only).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Override the number of training steps.")] = None,
+    seed: Annotated[int | None, typer.Option(help="Override the training seed.")] = None,
+) -> None:
+    """Train one stage of the localizer on synthetic towns (noisy priors only; no ground truth is read)."""
+    import dataclasses
+    import json
+
+    from localizer.config import PRESETS, LocalizerConfig
+    from localizer.train import train
+
+    cfg = PRESETS[preset.value]()
+    if config is not None:
+        raw = json.loads(config.read_text())
+        cfg = LocalizerConfig.from_dict(raw.get("config", raw))
+    overrides = {k: v for k, v in (("steps", steps), ("seed", seed)) if v is not None}
+    if overrides:
+        cfg = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, **overrides))
+    typer.echo(json.dumps(cfg.to_dict(), indent=1))
+    try:
+        result = train(stage.value, data, out, cfg, rotation_run=rotation, progress=_ProgressBars().update)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(e)
+    typer.echo(f"{stage.value}: {result.steps} steps, last loss {result.losses[-1]:.4f}; run in {result.run_dir}")
+
+
+@app.command()
+def evaluate(
+    data: Annotated[list[Path], typer.Option("--data", help="A town folder written by g2s synth; repeat for more.")],
+    out: Annotated[Path, typer.Option(help="Where to write metrics.json.")],
+    checkpoint: Annotated[Path | None, typer.Option(help="A translation-stage run folder (default: the shipped weights).")] = None,
+    every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
+    max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
+) -> None:
+    """The paper's table (prior, raw-pixel baseline, regressor, method) on held-out frames."""
+    from localizer.evaluate import evaluate as run_evaluation
+    from localizer.evaluate import format_table, write_metrics
+
+    if checkpoint is None:
+        shipped = Path(__file__).resolve().parents[1] / "weights" / "cpu"
+        if not shipped.is_dir():
+            _fail(FileNotFoundError("no shipped weights in this installation yet; pass --checkpoint RUN"))
+        checkpoint = shipped
+    try:
+        rows = run_evaluation(data, checkpoint, max_frames=max_frames, every=every, progress=_ProgressBars().update)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(e)
+    typer.echo(format_table(rows))
+    typer.echo(f"wrote {write_metrics(out, rows)}")
+
+
 if __name__ == "__main__":
     app()

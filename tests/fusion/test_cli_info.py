@@ -22,3 +22,9 @@ def test_info_on_a_folder_without_drives_fails_clearly(tmp_path):
     result = CliRunner().invoke(app, ["info", str(tmp_path)])
     assert result.exit_code == 2
     assert "no KITTI raw drive found" in result.output
+
+
+def test_evaluate_without_weights_says_what_to_pass(tmp_path):
+    result = CliRunner().invoke(app, ["evaluate", "--data", str(tmp_path), "--out", str(tmp_path / "m.json")])
+    assert result.exit_code == 2 and "--checkpoint" in result.output
+    assert not (tmp_path / "m.json").exists()

@@ -82,3 +82,16 @@ def test_a_run_refuses_to_resume_under_another_config(towns, rotation_run, tmp_p
     train("translation", towns, tmp_path / "run", _config(2), rotation_run)
     with pytest.raises(ValueError, match="different config"):
         train("translation", towns, tmp_path / "run", _config(2, lr=5e-4), rotation_run)
+
+
+def test_evaluate_produces_the_papers_rows(towns, rotation_run, tmp_path):
+    from localizer.evaluate import ROWS, evaluate, format_table
+
+    run = train("translation", towns, tmp_path / "tr", _config(2), rotation_run).run_dir
+    rows = evaluate(towns[:1], run, max_frames=3)
+    assert tuple(rows) == ROWS
+    for m in rows.values():
+        assert m["frames"] == 3 and 0.0 <= m["lateral_within_5m"] <= 1.0
+    # The prior row is the prior's own error: its heading error is what the noisy compass gave.
+    assert rows["prior"]["yaw_mean_deg"] > 0
+    assert "baseline_raw_ncc" in format_table(rows)

@@ -1,0 +1,110 @@
+"""``g2s evaluate``: the paper's table on held-out frames, for the prior, a no-learning baseline, the
+rotation stage's regressor and the full method.
+
+Rows (names as in ``metrics.json``): ``prior`` (the coarse pose itself), ``baseline_raw_ncc`` (raw
+pixels projected by the same homography at the prior heading and correlated the same way, no learning),
+``regressor`` (the rotation stage's own translation and heading), ``method`` (the estimated heading and
+the similarity map's peak).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from localizer.config import GeometryConfig
+from localizer.correlation import subpixel_peak, weighted_ncc
+from localizer.data import body_height_m, open_synthetic_towns
+from localizer.metrics import paper_metrics
+from localizer.model import feature_intrinsics, overhead_grid
+from localizer.projection import project_to_overhead
+from localizer.registration import Localizer
+from sequences.drive_log import Frame
+from sequences.files import atomic_write_text
+from sequences.satellite_map import SatelliteTile, TileGrid
+
+ROWS = ("prior", "baseline_raw_ncc", "regressor", "method")
+Progress = Callable[[str, int, int], None]
+
+
+def raw_pixel_ncc(frame_image: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height: float, yaw_rad: float,
+                  tile: SatelliteTile, geometry: GeometryConfig) -> tuple[float, float]:
+    """The no-learning baseline: (east, north) offset of the best raw-pixel NCC from the tile centre.
+
+    Pixels are average-pooled to the feature resolution (1/4) and centred on each image's mean colour.
+    """
+    ground = torch.from_numpy(frame_image).permute(2, 0, 1)[None].float() / 255.0
+    pooled = F.avg_pool2d(ground, 4)
+    pooled = pooled - pooled.mean(dim=(2, 3), keepdim=True)
+    Kf = feature_intrinsics(torch.from_numpy(K)[None].float(), ground.shape[-2:], pooled.shape[-2:])
+    grid = overhead_grid(geometry)
+    proj, mask = project_to_overhead(
+        pooled, grid, Kf, torch.from_numpy(T_cam_body)[None].float(), torch.tensor([body_height]), torch.tensor([yaw_rad])
+    )
+    sat = F.avg_pool2d(torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0, 4)
+    sat = sat - sat.mean(dim=(2, 3), keepdim=True)
+    n, k = geometry.feature_cells, geometry.kernel_cells
+    c = (n - k) // 2
+    sim = weighted_ncc(sat, proj[..., c : c + k, c : c + k], mask[..., c : c + k, c : c + k])[0, 0]
+    row, col, _ = subpixel_peak(sim)
+    return (float(col) - c) * geometry.feature_mpp, -(float(row) - c) * geometry.feature_mpp
+
+
+def evaluate(
+    data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, progress: Progress | None = None
+) -> dict[str, dict[str, float]]:
+    """Register every ``every``-th frame (with ground truth, inside the map) of the towns in ``data``."""
+    localizer = Localizer.from_checkpoint(checkpoint)
+    g = localizer.config.geometry
+    estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
+    truths: list[np.ndarray] = []
+    items = open_synthetic_towns([Path(d) for d in data], g)
+    jobs = [(item, i) for item in items for i in range(0, len(item.log), every)]
+    if max_frames is not None:
+        jobs = jobs[:max_frames]
+    for done, (item, i) in enumerate(jobs, start=1):
+        frame: Frame = item.log[i]
+        if frame.ground_truth is None or frame.prior is None:
+            continue
+        p = frame.prior
+        grid = TileGrid((p.x_m, p.y_m), (g.satellite_px, g.satellite_px), g.satellite_mpp)
+        if not item.satellite.covers(grid):
+            continue
+        tile = item.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+        reg = localizer.register(frame, tile)
+        de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), p.yaw_rad, tile, g)
+        estimates["prior"].append(p.as_array())
+        estimates["baseline_raw_ncc"].append(np.array([p.x_m + de, p.y_m + dn, p.yaw_rad]))
+        estimates["regressor"].append(reg.regressor_pose.as_array())
+        estimates["method"].append(reg.pose.as_array())
+        truths.append(frame.ground_truth.as_array())
+        if progress is not None:
+            progress("evaluate", done, len(jobs))
+    if not truths:
+        raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")
+    gt = np.stack(truths)
+    return {name: paper_metrics(np.stack(est), gt) for name, est in estimates.items()}
+
+
+def write_metrics(path: Path, rows: dict[str, dict[str, float]]) -> Path:
+    return atomic_write_text(Path(path), json.dumps(rows, indent=2) + "\n")
+
+
+def format_table(rows: dict[str, dict[str, float]]) -> str:
+    """The paper's table: recalls in percent within 1/3/5 m (lateral, longitudinal) and 1/3/5 deg, with medians."""
+    head = (f"{'row':18} {'lat 1m':>7} {'3m':>6} {'5m':>6} {'lon 1m':>7} {'3m':>6} {'5m':>6} "
+            f"{'yaw 1d':>7} {'3d':>6} {'5d':>6} {'lat med':>8} {'lon med':>8} {'yaw med':>8}")
+    lines = [head]
+    for name, m in rows.items():
+        r = [100 * m[f"{a}_within_{t}{u}"] for a, u in (("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg")) for t in (1, 3, 5)]
+        lines.append(
+            f"{name:18} " + " ".join(f"{v:{7 if k % 3 == 0 else 6}.1f}" for k, v in enumerate(r))
+            + f" {m['lateral_median_m']:8.2f} {m['longitudinal_median_m']:8.2f} {m['yaw_median_deg']:8.2f}"
+        )
+    lines.append(f"({int(next(iter(rows.values()))['frames'])} frames; recalls in %, medians in m and deg)")
+    return "\n".join(lines)
