@@ -18,7 +18,8 @@ from sequences.drive_log import Frame
 from sequences.images import resize_rgb
 from sequences.kitti_calib import scale_intrinsics
 from sequences.kitti_raw import KittiRawLog, KittiRawOptions, find_drives
-from sequences.satellite_map import GeoTiffMap, SatelliteMap, TileGrid
+from sequences.cross_view import tile_map_for_log
+from sequences.satellite_map import GeoTiffMap, SatelliteMap, SatelliteTile, TileGrid
 
 
 @dataclass
@@ -40,7 +41,7 @@ def body_height_m(frame: Frame) -> float:
 
 
 def frame_to_sample(
-    frame: Frame, satellite: SatelliteMap, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False
+    frame: Frame, item: "LogWithMap", geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False
 ) -> Sample:
     """Tensors for one frame; ``tile_px`` cuts a larger tile (the rotation stage's pseudo pairs need margin)."""
     if frame.prior is None:
@@ -51,7 +52,7 @@ def frame_to_sample(
         image = resize_rgb(image, tuple(geometry.ground_size_wh))
         K = scale_intrinsics(K, frame.image_size_wh, geometry.ground_size_wh)
     prior = frame.prior.as_array()
-    tile = satellite.cut_tile((prior[0], prior[1]), tile_px or geometry.satellite_px, geometry.satellite_mpp)
+    tile = item.tile((prior[0], prior[1]), tile_px or geometry.satellite_px, geometry.satellite_mpp)
     gt = None
     if with_ground_truth:
         if frame.ground_truth is None:
@@ -87,22 +88,43 @@ class LogWithMap:
     log: KittiRawLog
     satellite: SatelliteMap
     area: int  # logs of one area (town) share a local frame; positions compare only within an area
+    tiles_may_reach_outside: bool = False  # per-frame tiles: a tile around the prior is partly black
+
+    def covers(self, grid: TileGrid) -> bool:
+        return self.tiles_may_reach_outside or self.satellite.covers(grid)
+
+    def tile(self, centre_en: tuple[float, float], size_px: int, metres_per_pixel: float) -> SatelliteTile:
+        return self.satellite.cut_tile(centre_en, size_px, metres_per_pixel, allow_outside=self.tiles_may_reach_outside)
 
 
-def open_synthetic_towns(folders: list[Path], geometry: GeometryConfig) -> list[LogWithMap]:
-    """Every drive of every town folder written by ``g2s synth``, each with its GeoTIFF orthophoto."""
-    out = []
-    for area, folder in enumerate(folders):
-        folder = Path(folder)
+def open_datasets(folders: list[Path], geometry: GeometryConfig, prior_seed: int = 0) -> list[LogWithMap]:
+    """Every drive of every folder, each with its satellite map; one folder is one area.
+
+    A folder is either what ``g2s synth`` writes (``map/orthophoto.tif`` and ``raw/``: priors from
+    ``oxts_noisy/``) or a KITTI raw root with cross-view tiles (``<date>/<drive>/`` and ``satmap/``: priors
+    drawn by the paper's uniform protocol from ``prior_seed``, tiles around them black where the stored
+    tile ends).
+    """
+    out: list[LogWithMap] = []
+    for area, folder in enumerate(Path(f) for f in folders):
         ortho = folder / "map" / "orthophoto.tif"
-        drives = find_drives(folder / "raw" if (folder / "raw").is_dir() else folder)
+        if ortho.is_file():
+            drives = find_drives(folder / "raw" if (folder / "raw").is_dir() else folder)
+            options = KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh))
+        elif (folder / "satmap").is_dir():
+            drives = [d for d in find_drives(folder) if "satmap" not in d.parts]
+            options = KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh), prior="uniform", prior_seed=prior_seed)
+        else:
+            raise FileNotFoundError(f"{folder}: expected a g2s synth town (map/orthophoto.tif) or KITTI raw with satmap/")
         if not drives:
-            raise FileNotFoundError(f"{folder}: no drives found (expected what g2s synth writes)")
-        options = KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh))
+            raise FileNotFoundError(f"{folder}: no drives found")
         first = KittiRawLog(drives[0], options)
-        satellite = GeoTiffMap(ortho, first.local_frame)
-        out.append(LogWithMap(first, satellite, area))
-        out += [LogWithMap(KittiRawLog(d, options, first.local_frame), satellite, area) for d in drives[1:]]
+        logs = [first] + [KittiRawLog(d, options, first.local_frame) for d in drives[1:]]
+        if ortho.is_file():
+            satellite = GeoTiffMap(ortho, first.local_frame)
+            out += [LogWithMap(log, satellite, area) for log in logs]
+        else:
+            out += [LogWithMap(log, tile_map_for_log(folder / "satmap", log), area, True) for log in logs]
     return out
 
 
@@ -120,7 +142,7 @@ class FrameIndex:
             if priors is None:
                 raise ValueError(f"{item.log.name}: no prior poses")
             for i, p in enumerate(priors):
-                if not item.satellite.covers(TileGrid((p[0], p[1]), (tile_px, tile_px), geometry.satellite_mpp)):
+                if not item.covers(TileGrid((p[0], p[1]), (tile_px, tile_px), geometry.satellite_mpp)):
                     continue
                 entries.append((k, i))
                 positions.append(p[:2])
@@ -135,7 +157,7 @@ class FrameIndex:
     def sample(self, j: int, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False) -> Sample:
         k, i = self.entries[j]
         item = self.logs[k]
-        return frame_to_sample(item.log[i], item.satellite, geometry, tile_px, with_ground_truth)
+        return frame_to_sample(item.log[i], item, geometry, tile_px, with_ground_truth)
 
 
 def draw_separated_batches(

@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from localizer.config import GeometryConfig
 from localizer.correlation import subpixel_peak, weighted_ncc
-from localizer.data import body_height_m, open_synthetic_towns
+from localizer.data import body_height_m, open_datasets
 from localizer.metrics import paper_metrics
 from localizer.model import feature_intrinsics, overhead_grid
 from localizer.projection import project_to_overhead
@@ -63,7 +63,7 @@ def evaluate(
     g = localizer.config.geometry
     estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
     truths: list[np.ndarray] = []
-    items = open_synthetic_towns([Path(d) for d in data], g)
+    items = open_datasets([Path(d) for d in data], g)
     jobs = [(item, i) for item in items for i in range(0, len(item.log), every)]
     if max_frames is not None:
         jobs = jobs[:max_frames]
@@ -73,9 +73,9 @@ def evaluate(
             continue
         p = frame.prior
         grid = TileGrid((p.x_m, p.y_m), (g.satellite_px, g.satellite_px), g.satellite_mpp)
-        if not item.satellite.covers(grid):
+        if not item.covers(grid):
             continue
-        tile = item.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+        tile = item.tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
         reg = localizer.register(frame, tile)
         de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), p.yaw_rad, tile, g)
         estimates["prior"].append(p.as_array())

@@ -29,7 +29,7 @@ import torch.distributed as dist
 
 from localizer.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from localizer.config import LocalizerConfig
-from localizer.data import FrameIndex, collate, draw_separated_batches, open_synthetic_towns
+from localizer.data import FrameIndex, collate, draw_separated_batches, open_datasets
 from localizer.losses import rotation_l1_loss, translation_loss
 from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.rotation_pairs import make_pseudo_pairs
@@ -126,7 +126,7 @@ def train(
         extra["rotation_run"] = str(Path(rotation_run))
     resume = _prepare_run_dir(out, stage, config, extra)
     tile_px = rotation_tile_px(config) if stage == "rotation" else config.geometry.satellite_px
-    index = FrameIndex(open_synthetic_towns([Path(d) for d in data], config.geometry), config.geometry, tile_px)
+    index = FrameIndex(open_datasets([Path(d) for d in data], config.geometry), config.geometry, tile_px)
     if len(index) == 0:
         raise ValueError(f"no frame of {[str(d) for d in data]} has a {tile_px}-px tile inside its map")
 

@@ -144,8 +144,15 @@ class SatelliteMap(ABC):
     name: str
 
     @abstractmethod
-    def cut_tile(self, centre_en: tuple[float, float], size_px: int | tuple[int, int], metres_per_pixel: float) -> SatelliteTile:
-        """A north-up tile centred on ``centre_en`` (local east/north metres); ``size_px`` is S or (H, W)."""
+    def cut_tile(
+        self, centre_en: tuple[float, float], size_px: int | tuple[int, int], metres_per_pixel: float,
+        allow_outside: bool = False,
+    ) -> SatelliteTile:
+        """A north-up tile centred on ``centre_en`` (local east/north metres); ``size_px`` is S or (H, W).
+
+        A tile reaching outside the map is an error, unless ``allow_outside``: then the pixels the map does
+        not cover are black (the cross-view KITTI protocol crops shifted tiles this way).
+        """
 
     @abstractmethod
     def covers(self, grid: TileGrid) -> bool:
@@ -220,9 +227,9 @@ class GeoTiffMap(SatelliteMap):
         tol = 1e-6
         return bool(np.all((col >= -tol) & (col <= w + tol) & (row >= -tol) & (row <= h + tol)))
 
-    def cut_tile(self, centre_en, size_px, metres_per_pixel) -> SatelliteTile:
+    def cut_tile(self, centre_en, size_px, metres_per_pixel, allow_outside: bool = False) -> SatelliteTile:
         grid = TileGrid((float(centre_en[0]), float(centre_en[1])), _size_hw(size_px), float(metres_per_pixel))
-        if not self.covers(grid):
+        if not allow_outside and not self.covers(grid):
             raise DataError(
                 self.path,
                 f"a {grid.size_hw[1]}x{grid.size_hw[0]} px tile at {metres_per_pixel} m/px centred on "
@@ -266,9 +273,11 @@ class TileFolderMap(SatelliteMap):
     def covers(self, grid: TileGrid) -> bool:
         return self._nearest_covering(grid) is not None
 
-    def cut_tile(self, centre_en, size_px, metres_per_pixel) -> SatelliteTile:
+    def cut_tile(self, centre_en, size_px, metres_per_pixel, allow_outside: bool = False) -> SatelliteTile:
         grid = TileGrid((float(centre_en[0]), float(centre_en[1])), _size_hw(size_px), float(metres_per_pixel))
         k = self._nearest_covering(grid)
+        if k is None and allow_outside:
+            k = int(np.argmin(np.hypot(*(self._centres - np.asarray(grid.centre_en)).T)))
         if k is None:
             raise DataError(
                 self.name,

@@ -120,3 +120,15 @@ def test_geographic_geotiff_is_refused_with_reason(tmp_path):
     path = write_geotiff(tmp_path / "geo.tif", np.zeros((8, 8, 3), np.uint8), 4326, (8.0, 49.0), 1e-5)
     with pytest.raises(DataError, match="not a projected CRS"):
         read_georeference(path)
+
+
+def test_tiles_may_reach_outside_the_map_when_asked(vienna_geotiff, tmp_path):
+    m = GeoTiffMap(vienna_geotiff, _vienna_frame())
+    tile = m.cut_tile((240.0, 0.0), 100, 0.3, allow_outside=True)
+    # The map ends 10 m east of the tile's centre, at column 83 of 100: east of it the tile is black.
+    assert tile.image[:, 86:].max() == 0 and tile.image[:, :80].min(axis=2).mean() > 20
+    frame = LocalFrame(49.0, 8.5)
+    write_png(tmp_path / "t.png", np.full((100, 100, 3), 200, np.uint8))
+    folder = TileFolderMap([(tmp_path / "t.png", (0.0, 0.0), 0.5)], frame, "one")
+    shifted = folder.cut_tile((20.0, 0.0), 100, 0.5, allow_outside=True).image
+    assert shifted[:, :50].min() == 200 and shifted[:, 70:].max() == 0
