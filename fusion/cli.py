@@ -148,6 +148,8 @@ def evaluate(
     checkpoint: Annotated[Path | None, typer.Option(help="A translation-stage run folder (default: the shipped weights).")] = None,
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
+    prior: Annotated[str, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")] = "uniform",
+    prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
 ) -> None:
     """The paper's table (prior, raw-pixel baseline, regressor, method) on held-out frames."""
     from localizer.evaluate import evaluate as run_evaluation
@@ -159,7 +161,10 @@ def evaluate(
             _fail(FileNotFoundError("no shipped weights in this installation yet; pass --checkpoint RUN"))
         checkpoint = shipped
     try:
-        rows = run_evaluation(data, checkpoint, max_frames=max_frames, every=every, progress=_ProgressBars().update)
+        rows = run_evaluation(
+            data, checkpoint, max_frames=max_frames, every=every, prior=prior, prior_seed=prior_seed,
+            progress=_ProgressBars().update,
+        )
     except (ValueError, FileNotFoundError) as e:
         _fail(e)
     typer.echo(format_table(rows))

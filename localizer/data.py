@@ -17,7 +17,7 @@ from localizer.config import GeometryConfig
 from sequences.drive_log import Frame
 from sequences.images import resize_rgb
 from sequences.kitti_calib import scale_intrinsics
-from sequences.kitti_raw import KittiRawLog, KittiRawOptions, find_drives
+from sequences.kitti_raw import NOISY_OXTS, KittiRawLog, KittiRawOptions, find_drives
 from sequences.cross_view import tile_map_for_log
 from sequences.satellite_map import GeoTiffMap, SatelliteMap, SatelliteTile, TileGrid
 
@@ -97,29 +97,36 @@ class LogWithMap:
         return self.satellite.cut_tile(centre_en, size_px, metres_per_pixel, allow_outside=self.tiles_may_reach_outside)
 
 
-def open_datasets(folders: list[Path], geometry: GeometryConfig, prior_seed: int = 0) -> list[LogWithMap]:
+def open_datasets(
+    folders: list[Path], geometry: GeometryConfig, prior: str = "auto", prior_seed: int = 0
+) -> list[LogWithMap]:
     """Every drive of every folder, each with its satellite map; one folder is one area.
 
-    A folder is either what ``g2s synth`` writes (``map/orthophoto.tif`` and ``raw/``: priors from
-    ``oxts_noisy/``) or a KITTI raw root with cross-view tiles (``<date>/<drive>/`` and ``satmap/``: priors
-    drawn by the paper's uniform protocol from ``prior_seed``, tiles around them black where the stored
-    tile ends).
+    A folder is either what ``g2s synth`` writes (``map/orthophoto.tif`` and ``raw/``) or a KITTI raw root
+    with cross-view tiles (``<date>/<drive>/`` and ``satmap/``; tiles around a prior are black where the
+    stored tile ends). ``prior``: ``auto`` reads ``oxts_noisy/`` where it exists and otherwise draws the
+    paper's uniform protocol; ``uniform`` (+-20 m, +-10 deg, from ``prior_seed``) and ``file`` force one.
     """
     out: list[LogWithMap] = []
     for area, folder in enumerate(Path(f) for f in folders):
         ortho = folder / "map" / "orthophoto.tif"
         if ortho.is_file():
             drives = find_drives(folder / "raw" if (folder / "raw").is_dir() else folder)
-            options = KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh))
         elif (folder / "satmap").is_dir():
             drives = [d for d in find_drives(folder) if "satmap" not in d.parts]
-            options = KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh), prior="uniform", prior_seed=prior_seed)
         else:
             raise FileNotFoundError(f"{folder}: expected a g2s synth town (map/orthophoto.tif) or KITTI raw with satmap/")
         if not drives:
             raise FileNotFoundError(f"{folder}: no drives found")
-        first = KittiRawLog(drives[0], options)
-        logs = [first] + [KittiRawLog(d, options, first.local_frame) for d in drives[1:]]
+        source = prior
+        if source == "auto":
+            source = "file" if (drives[0] / NOISY_OXTS).is_dir() else "uniform"
+        def options(k: int) -> KittiRawOptions:  # a prior stream of its own for every drive
+            seed = prior_seed * 1_000_000 + area * 1000 + k
+            return KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh), prior=source, prior_seed=seed)
+
+        first = KittiRawLog(drives[0], options(0))
+        logs = [first] + [KittiRawLog(d, options(k), first.local_frame) for k, d in enumerate(drives[1:], start=1)]
         if ortho.is_file():
             satellite = GeoTiffMap(ortho, first.local_frame)
             out += [LogWithMap(log, satellite, area) for log in logs]
@@ -165,24 +172,25 @@ def draw_separated_batches(
 ) -> list[list[int]]:
     """An epoch of batches whose members lie at least ``min_distance_m`` apart (by their prior positions).
 
-    Frames are visited in a random order; each joins the first open batch it is far enough from (frames of
-    different ``groups``, e.g. different areas, never conflict). Batches that cannot be filled are dropped.
+    A batch holds frames of one group (area) only: negatives from another town would differ by its palette
+    and architecture, a shortcut that teaches the network nothing about where the camera is. Frames are
+    visited in a random order; each joins the first open batch of its group it is far enough from.
+    Batches that cannot be filled are dropped.
     """
     order = rng.permutation(len(positions))
     groups = np.zeros(len(positions), dtype=int) if groups is None else np.asarray(groups)
-    open_batches: list[list[int]] = []
+    open_batches: dict[int, list[list[int]]] = {}
     full: list[list[int]] = []
     for j in order:
-        for batch in open_batches:
-            same = groups[batch] == groups[j]
-            d = np.hypot(*(positions[batch][same] - positions[j]).T) if same.any() else np.array([np.inf])
-            if np.all(d >= min_distance_m):
+        candidates = open_batches.setdefault(int(groups[j]), [])
+        for batch in candidates:
+            if np.all(np.hypot(*(positions[batch] - positions[j]).T) >= min_distance_m):
                 batch.append(int(j))
                 if len(batch) == batch_size:
                     full.append(batch)
-                    open_batches.remove(batch)
+                    candidates.remove(batch)
                 break
         else:
-            if len(open_batches) < 4 * batch_size:
-                open_batches.append([int(j)])
+            if len(candidates) < 4 * batch_size:
+                candidates.append([int(j)])
     return full

@@ -56,14 +56,19 @@ def raw_pixel_ncc(frame_image: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray
 
 
 def evaluate(
-    data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, progress: Progress | None = None
+    data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, prior: str = "uniform",
+    prior_seed: int = 0, progress: Progress | None = None,
 ) -> dict[str, dict[str, float]]:
-    """Register every ``every``-th frame (with ground truth, inside the map) of the towns in ``data``."""
+    """Register every ``every``-th frame (with ground truth, inside the map) of the towns in ``data``.
+
+    ``prior``: ``uniform`` is the paper's protocol (+-20 m per axis along and across the heading, +-10 deg,
+    drawn from ``prior_seed``); ``file`` uses the log's own noisy GPS (``oxts_noisy/``).
+    """
     localizer = Localizer.from_checkpoint(checkpoint)
     g = localizer.config.geometry
     estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
     truths: list[np.ndarray] = []
-    items = open_datasets([Path(d) for d in data], g)
+    items = open_datasets([Path(d) for d in data], g, prior=prior, prior_seed=prior_seed)
     jobs = [(item, i) for item in items for i in range(0, len(item.log), every)]
     if max_frames is not None:
         jobs = jobs[:max_frames]

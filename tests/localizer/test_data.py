@@ -16,9 +16,10 @@ def test_batches_keep_their_members_apart():
     assert len(batches) > 10
     for b in batches:
         assert len(b) == 6 and len(set(b)) == 6
+        assert len(set(groups[b])) == 1  # negatives come from the same area
         for i in b:
             for j in b:
-                if i != j and groups[i] == groups[j]:
+                if i != j:
                     assert np.hypot(*(positions[i] - positions[j])) >= 60.0
 
 

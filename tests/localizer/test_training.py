@@ -16,7 +16,8 @@ from sequences.synthetic.synth import synthesize
 @pytest.fixture(scope="module")
 def towns(tmp_path_factory):
     root = tmp_path_factory.mktemp("towns")
-    return [synthesize(root / f"t{s}", seed=s, frames=8, town_size_m=400).out for s in (21, 22, 23)]
+    # Two towns (areas) of three short drives each: a batch takes one frame of each drive of one town.
+    return [synthesize(root / f"t{s}", seed=s, frames=8, drives=3, town_size_m=400).out for s in (21, 22)]
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,10 @@ def _config(steps: int, batch: int = 3, every: int = 2, lr: float = 1e-3):
     cfg = cpu_config()
     # A smaller geometry keeps each step well under a second on two cores.
     geometry = dataclasses.replace(cfg.geometry, ground_size_wh=(256, 64), satellite_px=128, satellite_mpp=0.6)
-    training = dataclasses.replace(cfg.training, steps=steps, batch_size=batch, checkpoint_every=every, learning_rate=lr)
+    training = dataclasses.replace(
+        cfg.training, steps=steps, batch_size=batch, checkpoint_every=every, learning_rate=lr,
+        min_negative_distance_m=20.0,  # small towns: 20 m stands in for the paper's 60 m
+    )
     prior = dataclasses.replace(cfg.prior, max_shift_m=10.0)
     return dataclasses.replace(cfg, geometry=geometry, training=training, prior=prior)
 

@@ -1,0 +1,76 @@
+"""Confidence-weighted NCC for the B x B contrastive batch: FFT (ours) vs direct convolution vs OpenCV.
+
+    python benchmarks/correlation.py [--batch 8 --channels 64 --size 128 --kernel 51 --repeats 3]
+
+The paper's sizes by default: 128 x 128 satellite features, a 51 x 51 overhead kernel, 64 channels, B = 8
+(64 maps). OpenCV's matchTemplate is run per channel and summed (what the tests use as the reference).
+Prints seconds per batch and the speed-up of the FFT over each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+import torch
+
+from localizer.correlation import direct_weighted_ncc, weighted_ncc
+
+
+def _best_of(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def opencv_ncc(sat: np.ndarray, kernels: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """(B, C, H, W), (B, C, k, k), (B, 1, k, k) -> (B, B, h, w) by matchTemplate per channel."""
+    b = sat.shape[0]
+    out = None
+    energy = (sat**2).sum(1)
+    for g in range(b):
+        knorm = np.linalg.norm(kernels[g])
+        for s in range(b):
+            num = sum(cv2.matchTemplate(sat[s, c], kernels[g, c], cv2.TM_CCORR) for c in range(sat.shape[1]))
+            den = np.sqrt(np.maximum(cv2.matchTemplate(energy[s], masks[g, 0], cv2.TM_CCORR), 0)) * knorm + 1e-8
+            if out is None:
+                out = np.empty((b, b) + num.shape, np.float32)
+            out[g, s] = num / den
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--channels", type=int, default=64)
+    parser.add_argument("--size", type=int, default=128)
+    parser.add_argument("--kernel", type=int, default=51)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    g = torch.Generator().manual_seed(0)
+    sat = torch.randn(args.batch, args.channels, args.size, args.size, generator=g)
+    mask = (torch.rand(args.batch, 1, args.kernel, args.kernel, generator=g) > 0.4).float()
+    kernels = torch.randn(args.batch, args.channels, args.kernel, args.kernel, generator=g) * mask
+    with torch.no_grad():
+        fft = weighted_ncc(sat, kernels, mask)
+        direct = direct_weighted_ncc(sat, kernels, mask)
+        t_fft = _best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats)
+        t_direct = _best_of(lambda: direct_weighted_ncc(sat, kernels, mask), max(1, args.repeats // 3))
+    s_np, k_np, m_np = sat.numpy(), kernels.numpy(), mask.numpy()
+    ref = opencv_ncc(s_np, k_np, m_np)
+    t_cv = _best_of(lambda: opencv_ncc(s_np, k_np, m_np), max(1, args.repeats // 3))
+    print(f"B={args.batch} ({args.batch ** 2} maps), C={args.channels}, satellite {args.size}x{args.size}, "
+          f"kernel {args.kernel}x{args.kernel}, torch threads {torch.get_num_threads()}")
+    print(f"{'method':28} {'s per batch':>12} {'FFT speed-up':>13} {'max |diff| vs FFT':>18}")
+    print(f"{'FFT (localizer.correlation)':28} {t_fft:12.4f} {1.0:13.1f} {0.0:18.2e}")
+    print(f"{'direct conv2d':28} {t_direct:12.4f} {t_direct / t_fft:13.1f} {float((direct - fft).abs().max()):18.2e}")
+    print(f"{'OpenCV matchTemplate':28} {t_cv:12.4f} {t_cv / t_fft:13.1f} {float(np.abs(ref - fft.numpy()).max()):18.2e}")
+
+
+if __name__ == "__main__":
+    main()
