@@ -18,18 +18,12 @@ from localizer.correlation import CorrelationGrid, weighted_ncc
 from localizer.feature_extractor import UNetFeatureExtractor, build_feature_extractor
 from localizer.pose_regressor import PoseRegressor
 from localizer.projection import OverheadGrid, project_to_overhead
+from sequences.kitti_calib import scale_intrinsics
 
 
 def feature_intrinsics(K: torch.Tensor, image_hw: tuple[int, int], feature_hw: tuple[int, int]) -> torch.Tensor:
     """(B, 3, 3) intrinsics of an image -> of its feature map (pixel centres aligned)."""
-    sy, sx = feature_hw[0] / image_hw[0], feature_hw[1] / image_hw[1]
-    Kf = K.clone()
-    Kf[:, 0, 0] *= sx
-    Kf[:, 0, 1] *= sx
-    Kf[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
-    Kf[:, 1, 1] *= sy
-    Kf[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
-    return Kf
+    return scale_intrinsics(K, (image_hw[1], image_hw[0]), (feature_hw[1], feature_hw[0]))
 
 
 def normalise(features: torch.Tensor) -> torch.Tensor:

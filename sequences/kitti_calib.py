@@ -92,18 +92,19 @@ def load_kitti_calibration(date_dir: Path, camera_index: int) -> KittiCalibratio
     )
 
 
-def scale_intrinsics(K: np.ndarray, from_wh: tuple[int, int], to_wh: tuple[int, int]) -> np.ndarray:
+def scale_intrinsics(K, from_wh: tuple[int, int], to_wh: tuple[int, int]):
     """Intrinsics of an image resized from ``from_wh`` to ``to_wh`` (fx, cx by the width ratio; fy, cy by the height).
 
     Pixel centres at integer coordinates: a pixel's centre ``u`` maps to ``(u + 0.5) * s - 0.5``.
+    ``K`` is a (..., 3, 3) numpy array or torch tensor; the result is a new one of the same kind.
     """
     sx, sy = to_wh[0] / from_wh[0], to_wh[1] / from_wh[1]
-    K2 = np.asarray(K, dtype=np.float64).copy()
-    K2[0, 0] *= sx
-    K2[0, 1] *= sx
-    K2[0, 2] = (K2[0, 2] + 0.5) * sx - 0.5
-    K2[1, 1] *= sy
-    K2[1, 2] = (K2[1, 2] + 0.5) * sy - 0.5
+    K2 = K.clone() if hasattr(K, "clone") else np.array(K, dtype=np.float64)
+    K2[..., 0, 0] = K[..., 0, 0] * sx
+    K2[..., 0, 1] = K[..., 0, 1] * sx
+    K2[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    K2[..., 1, 1] = K[..., 1, 1] * sy
+    K2[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
     return K2
 
 
