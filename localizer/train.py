@@ -133,7 +133,9 @@ def train(
     rotation = RotationEstimator(config)
     translation = TranslationEstimator(config) if stage == "translation" else None
     if stage == "translation":
-        rotation.load_state_dict(load_checkpoint(Path(rotation_run))["rotation"])
+        rotation_ckpt = load_checkpoint(Path(rotation_run))
+        _check_same_rotation_stage(config, LocalizerConfig.from_dict(rotation_ckpt["config"]), Path(rotation_run))
+        rotation.load_state_dict(rotation_ckpt["rotation"])
         rotation.eval().requires_grad_(False)
     trained = rotation if stage == "rotation" else translation
     model = _wrap(trained)
@@ -169,6 +171,13 @@ def train(
         if progress is not None and rank == 0:
             progress(f"train {stage}", done, t.steps)
     return TrainResult(Path(out), t.steps, losses)
+
+
+def _check_same_rotation_stage(config: LocalizerConfig, rotation_config: LocalizerConfig, run: Path) -> None:
+    """The translation stage uses the rotation stage as trained: geometry, prior and its network must agree."""
+    for name in ("geometry", "prior", "rotation_features", "regressor"):
+        if getattr(config, name) != getattr(rotation_config, name):
+            raise ValueError(f"{run}: the rotation stage was trained with another '{name}' than this config's")
 
 
 def rotation_tile_px(config: LocalizerConfig) -> int:

@@ -99,3 +99,10 @@ def test_evaluate_produces_the_papers_rows(towns, rotation_run, tmp_path):
     # The prior row is the prior's own error: its heading error is what the noisy compass gave.
     assert rows["prior"]["yaw_mean_deg"] > 0
     assert "baseline_raw_ncc" in format_table(rows)
+
+
+def test_translation_refuses_a_rotation_stage_of_another_geometry(towns, rotation_run, tmp_path):
+    cfg = _config(2)
+    other = dataclasses.replace(cfg, geometry=dataclasses.replace(cfg.geometry, satellite_mpp=0.5))
+    with pytest.raises(ValueError, match="another 'geometry'"):
+        train("translation", towns, tmp_path / "tr", other, rotation_run)
