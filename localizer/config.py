@@ -15,6 +15,7 @@ from typing import Any
 from localizer.feature_extractor import FeatureExtractorConfig
 from localizer.pose_regressor import PoseRegressorConfig
 from localizer.rotation_pairs import PriorRange
+from sequences.files import atomic_write_text
 
 
 @dataclass(frozen=True)
@@ -75,8 +76,6 @@ class LocalizerConfig:
         return _from_dict(cls, data)
 
     def save(self, path: Path) -> None:
-        from sequences.files import atomic_write_text
-
         atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod

@@ -60,16 +60,30 @@ def _maybe_init_distributed() -> None:
         dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
 
 
+#: Training fields that may change when a run is resumed: they say how long to go on, not what is trained.
+RESUMABLE_FIELDS = ("steps", "checkpoint_every")
+
+
+def _run_identity(run: dict) -> dict:
+    identity = json.loads(json.dumps(run))
+    for name in RESUMABLE_FIELDS:
+        identity["config"]["training"].pop(name, None)
+    return identity
+
+
 def _prepare_run_dir(out: Path, stage: Stage, config: LocalizerConfig, extra: dict) -> dict | None:
-    """Write the effective config, or check it against the one there; return the checkpoint to resume, if any."""
+    """Write the effective config, or check it against the one there; return the checkpoint to resume, if any.
+
+    A run resumes under the same config, except that it may be given more steps (or another checkpoint period).
+    """
     out = Path(out)
     wanted = json.loads(json.dumps({"stage": stage, "config": config.to_dict(), **extra}))  # as JSON reads it back
     path = out / CONFIG_NAME
     if path.is_file():
         existing = json.loads(path.read_text())
-        if existing != wanted:
+        if _run_identity(existing) != _run_identity(wanted):
             raise ValueError(f"{out}: holds a run with a different config; resume it with the same one or pick a new --out")
-    elif _world()[0] == 0:
+    if _world()[0] == 0 and (not path.is_file() or json.loads(path.read_text()) != wanted):
         atomic_write_text(path, json.dumps(wanted, indent=2) + "\n")
     ckpt = out / CHECKPOINT_NAME
     return load_checkpoint(ckpt) if ckpt.is_file() else None

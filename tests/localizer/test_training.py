@@ -106,3 +106,10 @@ def test_translation_refuses_a_rotation_stage_of_another_geometry(towns, rotatio
     other = dataclasses.replace(cfg, geometry=dataclasses.replace(cfg.geometry, satellite_mpp=0.5))
     with pytest.raises(ValueError, match="another 'geometry'"):
         train("translation", towns, tmp_path / "tr", other, rotation_run)
+
+
+def test_a_finished_run_goes_on_when_given_more_steps(towns, rotation_run, tmp_path):
+    first = train("translation", towns, tmp_path / "run", _config(2), rotation_run)
+    longer = train("translation", towns, tmp_path / "run", _config(4), rotation_run)
+    assert len(longer.losses) == 4 and longer.losses[:2] == first.losses
+    assert load_checkpoint(tmp_path / "run")["step"] == 4
