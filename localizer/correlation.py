@@ -57,8 +57,11 @@ def _correlate_fft(maps: torch.Tensor, kernels: torch.Tensor) -> torch.Tensor:
     fft_shape = (h, w)  # circular correlation; the valid part does not wrap
     maps_f = torch.fft.rfft2(maps, s=fft_shape)  # (B_s, C, H, W/2+1)
     kern_f = torch.fft.rfft2(kernels, s=fft_shape)  # (B_g, C, H, W/2+1)
-    # Correlation = convolution with the flipped kernel: multiply by the conjugate spectrum.
-    prod = torch.einsum("schw,gchw->gshw", maps_f, kern_f.conj())
+    # Correlation = convolution with the flipped kernel: multiply by the conjugate spectrum and sum over
+    # channels, one (B_g x C) @ (C x B_s) complex product per frequency (a batched matmul, frequencies leading).
+    a = kern_f.conj().permute(2, 3, 0, 1).contiguous()  # (H, W/2+1, B_g, C)
+    b = maps_f.permute(2, 3, 1, 0).contiguous()  # (H, W/2+1, C, B_s)
+    prod = (a @ b).permute(2, 3, 0, 1)  # (B_g, B_s, H, W/2+1)
     full = torch.fft.irfft2(prod, s=fft_shape)
     return full[..., : h - kh + 1, : w - kw + 1]
 
