@@ -171,5 +171,45 @@ def evaluate(
     typer.echo(f"wrote {write_metrics(out, rows)}")
 
 
+@app.command("fuse")
+def fuse_command(
+    odometry: Annotated[Path, typer.Option(help="Odometry trajectory (KITTI format in the camera convention, or .tum).")],
+    measurements: Annotated[Path, typer.Option(help="Measurements, JSON Lines (frame, t, x, y, yaw, cov).")],
+    out: Annotated[Path, typer.Option(help="Output folder: fused.tum, fused.kitti, covariances.npy, metrics.json.")],
+    gt: Annotated[Path | None, typer.Option(help="Ground truth (same format as --odometry): adds the comparison table.")] = None,
+    robust: Annotated[str, typer.Option(help="Robust kernel on the measurement factors: cauchy, huber or none.")] = "cauchy",
+    seed: Annotated[int, typer.Option(help="Seed of the simulated GPS for the gps_odometry row.")] = 0,
+    times: Annotated[Path | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry).")] = None,
+) -> None:
+    """Fuse odometry with per-frame measurements in a GTSAM factor graph."""
+    from fusion.fuse import fuse_files, format_table
+    from fusion.graph import GraphConfig
+    from sequences.errors import DataError
+
+    try:
+        result = fuse_files(odometry, measurements, out, gt, GraphConfig(robust_kernel=robust), seed, times)
+    except (DataError, ValueError) as e:
+        _fail(e)
+    if result.metrics is not None:
+        typer.echo(format_table(result.metrics))
+    typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy{', metrics.json' if result.metrics else ''} to {result.out}")
+
+
+@app.command("simulate-registrations")
+def simulate_command(
+    gt: Annotated[Path, typer.Option(help="Ground-truth trajectory (KITTI camera convention, or .tum).")],
+    out: Annotated[Path, typer.Option(help="Where to write the measurements (JSON Lines).")],
+    seed: Annotated[int, typer.Option()] = 0,
+    outlier_rate: Annotated[float, typer.Option(help="Share of frames wrong by up to --outlier-max-m.")] = 0.10,
+    outlier_max_m: Annotated[float, typer.Option()] = 20.0,
+    every: Annotated[int, typer.Option(min=1, help="Simulate every k-th frame.")] = 1,
+) -> None:
+    """Registrations simulated from ground truth (lateral 1 m, longitudinal 5 m, yaw 0.5 deg, outliers)."""
+    from fusion.simulate import RegistrationErrorModel, write_simulated_measurements
+
+    model = RegistrationErrorModel(outlier_rate=outlier_rate, outlier_max_m=outlier_max_m)
+    typer.echo(f"wrote {write_simulated_measurements(gt, out, model, seed, every)}")
+
+
 if __name__ == "__main__":
     app()

@@ -1,0 +1,99 @@
+"""``g2s fuse``: odometry + measurements -> refined trajectory, covariances, and the comparison table.
+
+Table of contents of :func:`fuse_files`: read odometry -> read measurements -> fuse in the factor graph
+-> write ``fused.tum``, ``fused.kitti``, ``covariances.npy`` -> with ground truth, the comparison rows
+(``odometry`` anchored at the first measurement, ``gps_odometry`` with priors from the realistic GPS model,
+``per_frame`` measurements alone, ``fused``) into ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fusion.graph import GraphConfig, fuse
+from fusion.measurement_io import read_measurements
+from fusion.metrics import trajectory_metrics
+from fusion.odometry import compose_relative, read_odometry_file, relative_poses
+from sequences.errors import DataError
+from sequences.files import atomic_write_bytes, atomic_write_text
+from sequences.priors import GpsNoiseModel, gps_prior
+from sequences.trajectory_io import planar_to_kitti_camera_poses, planar_to_poses, write_kitti_trajectory, write_tum_trajectory
+
+ROWS = ("odometry", "gps_odometry", "per_frame", "fused")
+GPS_SIGMA_M = 3.0  # the GPS prior factors' claimed standard deviation per axis
+GPS_YAW_SIGMA_DEG = 3.0
+
+
+@dataclass(frozen=True)
+class FuseOutputs:
+    out: Path
+    metrics: dict[str, dict[str, float]] | None
+
+
+def _gps_row(relative: np.ndarray, gt: np.ndarray, times_s: np.ndarray, config: GraphConfig, seed: int) -> np.ndarray:
+    prior = gps_prior(gt, times_s, GpsNoiseModel(), np.random.default_rng(seed))
+    cov = np.diag([GPS_SIGMA_M**2, GPS_SIGMA_M**2, np.deg2rad(GPS_YAW_SIGMA_DEG) ** 2])
+    return fuse(relative, {i: (p, cov) for i, p in enumerate(prior)}, config).poses
+
+
+def format_table(rows: dict[str, dict[str, float]]) -> str:
+    head = f"{'row':14} {'ATE m':>7} {'lat 1m':>7} {'3m':>6} {'5m':>6} {'lon 1m':>7} {'3m':>6} {'5m':>6} {'yaw 1d':>7} {'3d':>6} {'5d':>6} {'NEES':>7}"
+    lines = [head]
+    for name, m in rows.items():
+        rec = [100 * m[f"{a}_within_{t}{u}"] for a, u in (("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg")) for t in (1, 3, 5)]
+        nees = f"{m['nees_mean']:7.2f}" if "nees_mean" in m else f"{'-':>7}"
+        lines.append(f"{name:14} {m['ate_rmse_m']:7.2f} " + " ".join(f"{v:{7 if k % 3 == 0 else 6}.1f}" for k, v in enumerate(rec)) + f" {nees}")
+    return "\n".join(lines)
+
+
+def fuse_files(
+    odometry: Path, measurements: Path, out: Path, ground_truth: Path | None = None, config: GraphConfig = GraphConfig(),
+    seed: int = 0,
+    times: Path | None = None,
+) -> FuseOutputs:
+    """Write the fused trajectory into ``out``; with ``ground_truth``, also the comparison rows.
+
+    ``times``: one timestamp per odometry pose (KITTI odometry keeps them in a separate file); without it
+    the poses are taken as 0.1 s apart (10 Hz) for the GPS model of the ``gps_odometry`` row.
+    """
+    odo = read_odometry_file(odometry, timestamps=times)
+    records, _ = read_measurements(measurements)
+    n = len(odo.poses)
+    bad = [r.frame for r in records if not 0 <= r.frame < n]
+    if bad:
+        raise DataError(measurements, f"frames {bad[:5]} are not in the odometry's {n} poses ({odometry})")
+    relative = relative_poses(odo.poses)
+    accepted = {r.frame: (r.pose, r.cov) for r in records if r.quality.get("inlier", True)}
+    result = fuse(relative, accepted, config)
+    times = odo.timestamps_s if odo.timestamps_s is not None else 0.1 * np.arange(n, dtype=float)
+    out = Path(out)
+    write_tum_trajectory(out / "fused.tum", planar_to_poses(result.poses), times)
+    write_kitti_trajectory(out / "fused.kitti", planar_to_kitti_camera_poses(result.poses))
+    buffer = io.BytesIO()
+    np.save(buffer, result.covariances)
+    atomic_write_bytes(out / "covariances.npy", buffer.getvalue())
+    if ground_truth is None:
+        return FuseOutputs(out, None)
+    gt = read_odometry_file(ground_truth).poses
+    if len(gt) != n:
+        raise DataError(ground_truth, f"{len(gt)} ground-truth poses for {n} odometry poses in {odometry}")
+    first = min(accepted)
+    anchored = compose_relative(accepted[first][0], relative[first:])
+    odometry_only = np.vstack([np.full((first, 3), np.nan), anchored]) if first else anchored
+    per_frame = np.full((n, 3), np.nan)
+    for r in records:
+        per_frame[r.frame] = r.pose
+    estimates = {"odometry": odometry_only, "gps_odometry": _gps_row(relative, gt, times, config, seed),
+                 "per_frame": per_frame, "fused": result.poses}
+    rows = {}
+    for name in ROWS:
+        est = estimates[name]
+        ok = np.all(np.isfinite(est), axis=1)
+        rows[name] = trajectory_metrics(est[ok], gt[ok], result.covariances[ok] if name == "fused" else None)
+    atomic_write_text(out / "metrics.json", json.dumps(rows, indent=2) + "\n")
+    return FuseOutputs(out, rows)

@@ -1,0 +1,107 @@
+"""The factor graph: GTSAM Pose2 poses, odometry between them, a pose factor per accepted measurement.
+
+Read like GTSAM's own examples: noise models, then factors, then the optimizer, then marginals. GTSAM's
+Pose2 error lives in the pose's own (body) frame, so a world-frame covariance is rotated into it,
+Sigma_body = J Sigma_world J^T with J = blockdiag(R(yaw)^T, 1), and marginals are rotated back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from fusion.odometry import OdometryNoise, compose_relative
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    robust_kernel: str = "cauchy"  # cauchy | huber | none
+    robust_k: float = 2.5  # in standard deviations of the whitened error
+    odometry_noise: OdometryNoise = OdometryNoise()
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    poses: np.ndarray  # (N, 3)
+    covariances: np.ndarray  # (N, 3, 3) world frame (x, y, yaw)
+
+
+def _to_body(cov_world: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    J = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # R^T on the position block
+    return J @ cov_world @ J.T
+
+
+def _to_world(cov_body: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return J @ cov_body @ J.T
+
+
+def _robust(base: gtsam.noiseModel.Base, config: GraphConfig) -> gtsam.noiseModel.Base:
+    if config.robust_kernel == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(config.robust_k), base)
+    if config.robust_kernel == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(config.robust_k), base)
+    if config.robust_kernel == "none":
+        return base
+    raise ValueError(f"unknown robust kernel {config.robust_kernel!r}; expected cauchy, huber or none")
+
+
+def align_se2(source_xy: np.ndarray, target_xy: np.ndarray, iterations: int = 3) -> tuple[float, np.ndarray]:
+    """Rigid 2-D fit target ~ R(theta) source + t, trimming the worst 20 % each round -> (theta, t)."""
+    keep = np.ones(len(source_xy), dtype=bool)
+    theta, t = 0.0, np.zeros(2)
+    for _ in range(iterations):
+        a, b = source_xy[keep], target_xy[keep]
+        ca, cb = a.mean(0), b.mean(0)
+        H = (a - ca).T @ (b - cb)
+        theta = float(np.arctan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1]))
+        c, s = np.cos(theta), np.sin(theta)
+        R = np.array([[c, -s], [s, c]])
+        t = cb - R @ ca
+        residual = np.hypot(*(source_xy @ R.T + t - target_xy).T)
+        keep = residual <= np.quantile(residual, 0.8)
+    return theta, t
+
+
+def fuse(
+    relative: np.ndarray,
+    measured: dict[int, tuple[np.ndarray, np.ndarray]],
+    config: GraphConfig,
+    robust: bool = True,
+) -> FusionResult:
+    """Odometry (N - 1, 3) relative poses and {frame: (pose (3,), world covariance (3, 3))} -> fused poses.
+
+    The initial guess is the odometry chain rigidly aligned to the measurements.
+    """
+    n = len(relative) + 1
+    if not measured:
+        raise ValueError("fuse: no measurements to anchor the trajectory")
+    graph = gtsam.NonlinearFactorGraph()
+    # Odometry: one between factor per step, its noise growing with the step.
+    for i, (dx, dy, dyaw) in enumerate(relative):
+        cov = config.odometry_noise.covariance(float(np.hypot(dx, dy)), float(dyaw))
+        graph.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(dx, dy, dyaw), gtsam.noiseModel.Gaussian.Covariance(cov)))
+    # Measurements: a pose factor each, with its full covariance, robust against wrong registrations.
+    for i, (pose, cov_world) in measured.items():
+        base = gtsam.noiseModel.Gaussian.Covariance(_to_body(cov_world, float(pose[2])))
+        model = _robust(base, config) if robust else base
+        graph.add(gtsam.PriorFactorPose2(X(i), gtsam.Pose2(*pose), model))
+    # Initial guess: the odometry chain, aligned to the measurements.
+    chain = compose_relative(np.zeros(3), relative)
+    frames = np.array(sorted(measured))
+    target = np.stack([measured[i][0][:2] for i in frames])
+    theta, t = align_se2(chain[frames, :2], target)
+    c, s = np.cos(theta), np.sin(theta)
+    initial = gtsam.Values()
+    for i, (x, y, yaw) in enumerate(chain):
+        initial.insert(X(i), gtsam.Pose2(c * x - s * y + t[0], s * x + c * y + t[1], yaw + theta))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
+    marginals = gtsam.Marginals(graph, result)
+    poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(n))])
+    covs = np.stack([_to_world(marginals.marginalCovariance(X(i)), poses[i, 2]) for i in range(n)])
+    return FusionResult(poses, covs)

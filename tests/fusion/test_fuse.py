@@ -1,0 +1,75 @@
+"""Fusion on a real trajectory with real odometry: KITTI odometry 00, registrations simulated from its ground truth."""
+
+import gtsam
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fusion.cli import app
+from fusion.fuse import fuse_files
+from fusion.graph import GraphConfig, _to_body, _to_world, fuse
+from fusion.measurement_io import MeasurementRecord, read_measurements, write_measurements
+from fusion.odometry import compose_relative, relative_poses
+from fusion.simulate import RegistrationErrorModel, write_simulated_measurements
+from sequences.errors import DataError
+
+
+def test_relative_poses_chain_back():
+    rng = np.random.default_rng(0)
+    poses = np.cumsum(rng.normal(size=(20, 3)), axis=0)
+    np.testing.assert_allclose(np.unwrap(compose_relative(poses[0], relative_poses(poses))[:, 2]), np.unwrap(poses[:, 2]), atol=1e-9)
+    np.testing.assert_allclose(compose_relative(poses[0], relative_poses(poses))[:, :2], poses[:, :2], atol=1e-9)
+
+
+def test_world_covariance_goes_into_the_body_frame_as_gtsam_expects():
+    # A single pose with a prior of world covariance diag(4, 1) at heading 90 deg: GTSAM's marginal, in the
+    # body frame, is diag(1, 4); rotated back it is the world covariance again.
+    cov_world = np.diag([4.0, 1.0, 0.01])
+    graph = gtsam.NonlinearFactorGraph()
+    key = gtsam.symbol_shorthand.X(0)
+    graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(1, 2, np.pi / 2), gtsam.noiseModel.Gaussian.Covariance(_to_body(cov_world, np.pi / 2))))
+    values = gtsam.Values()
+    values.insert(key, gtsam.Pose2(1, 2, np.pi / 2))
+    body = gtsam.Marginals(graph, values).marginalCovariance(key)
+    np.testing.assert_allclose(np.diag(body), [1.0, 4.0, 0.01], atol=1e-9)
+    np.testing.assert_allclose(_to_world(body, np.pi / 2), cov_world, atol=1e-9)
+
+
+@pytest.mark.parametrize("odometry, seed", [("KITTI_00_ORB.txt", 0), ("KITTI_00_SPTAM.txt", 1), ("KITTI_00_ORB.txt", 7)])
+def test_kitti_00_targets(kitti_odometry_00, tmp_path, odometry, seed):
+    gt = kitti_odometry_00 / "KITTI_00_gt.txt"
+    meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(), seed)
+    out = fuse_files(kitti_odometry_00 / odometry, meas, tmp_path / "out", gt, times=kitti_odometry_00 / "KITTI_00_gt_times.txt")
+    rows = out.metrics
+    fused = rows["fused"]
+    assert fused["ate_rmse_m"] <= 0.7 and fused["lateral_within_1m"] >= 0.97 and fused["longitudinal_within_1m"] >= 0.90
+    for other in ("odometry", "gps_odometry", "per_frame"):
+        assert fused["ate_rmse_m"] < 0.5 * rows[other]["ate_rmse_m"]
+        assert fused["longitudinal_within_1m"] > rows[other]["longitudinal_within_1m"] + 0.3
+    assert (tmp_path / "out" / "fused.tum").is_file() and np.load(tmp_path / "out" / "covariances.npy").shape == (4541, 3, 3)
+
+
+def test_more_outliers_still_hold_with_the_robust_kernel_and_break_without(kitti_odometry_00, tmp_path):
+    gt = kitti_odometry_00 / "KITTI_00_gt.txt"
+    meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(outlier_rate=0.2), 3)
+    robust = fuse_files(kitti_odometry_00 / "KITTI_00_ORB.txt", meas, tmp_path / "a", gt).metrics["fused"]
+    plain = fuse_files(kitti_odometry_00 / "KITTI_00_ORB.txt", meas, tmp_path / "b", gt, GraphConfig(robust_kernel="none")).metrics["fused"]
+    assert robust["ate_rmse_m"] <= 0.7 and robust["ate_rmse_m"] < plain["ate_rmse_m"]
+
+
+def test_bad_measurement_files_name_the_line(tmp_path, kitti_odometry_00):
+    good = MeasurementRecord(0, 0.0, np.zeros(3), np.eye(3))
+    path = write_measurements(tmp_path / "m.jsonl", [good])
+    assert read_measurements(path)[0][0].frame == 0
+    (tmp_path / "bad.jsonl").write_text('{"frame": 0, "t": 0, "x": 0, "y": 0, "yaw": 0, "cov": [[1,0,0],[0,-1,0],[0,0,1]]}\n')
+    with pytest.raises(DataError, match=r"bad\.jsonl, line 1: 'cov' is not symmetric positive definite"):
+        read_measurements(tmp_path / "bad.jsonl")
+    far = write_measurements(tmp_path / "far.jsonl", [MeasurementRecord(99999, 0.0, np.zeros(3), np.eye(3))])
+    result = CliRunner().invoke(app, ["fuse", "--odometry", str(kitti_odometry_00 / "KITTI_00_ORB.txt"), "--measurements", str(far), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2 and "not in the odometry's 4541 poses" in result.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_fuse_needs_a_measurement():
+    with pytest.raises(ValueError, match="no measurements"):
+        fuse(np.zeros((3, 3)), {}, GraphConfig())
