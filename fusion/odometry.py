@@ -1,18 +1,26 @@
 """Odometry as relative planar poses with covariances.
 
 From a trajectory file (another odometry or SLAM system's output, KITTI or TUM format) with a
-configurable noise model for its relative poses. (KISS-ICP on lidar and OXTS dead reckoning: to come.)
+configurable noise model for its relative poses; from KISS-ICP on a log's lidar scans; from OXTS
+velocities (dead reckoning).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sequences.geometry import wrap_angle_rad
+from sequences.errors import DataError
+from sequences.geometry import matrix_to_planar, wrap_angle_rad
+from sequences.oxts import OXTS_INDEX
 from sequences.trajectory_io import kitti_camera_poses_to_planar, poses_to_planar, read_kitti_trajectory, read_tum_trajectory
+
+if TYPE_CHECKING:
+    from sequences.kitti_raw import KittiRawLog
 
 
 @dataclass(frozen=True)
@@ -75,3 +83,50 @@ def read_odometry_file(path: Path, kitti_camera_convention: bool = True, timesta
     traj = read_kitti_trajectory(path, timestamps)
     planar = kitti_camera_poses_to_planar(traj.poses) if kitti_camera_convention else poses_to_planar(traj.poses)
     return Odometry(planar, traj.timestamps_s)
+
+
+def oxts_dead_reckoning(log: "KittiRawLog") -> Odometry:
+    """Integrate the OXTS forward speed ``vf`` and yaw rate ``wu`` (midpoint rule) -> planar odometry from (0, 0, 0)."""
+    o, t = log.oxts_values, log.timestamps_s
+    vf, wu = o[:, OXTS_INDEX["vf"]], o[:, OXTS_INDEX["wu"]]
+    poses = np.zeros((len(t), 3))
+    for i in range(1, len(t)):
+        dt = t[i] - t[i - 1]
+        v, w = 0.5 * (vf[i] + vf[i - 1]), 0.5 * (wu[i] + wu[i - 1])
+        yaw_mid = poses[i - 1, 2] + 0.5 * w * dt
+        poses[i] = poses[i - 1] + [v * dt * np.cos(yaw_mid), v * dt * np.sin(yaw_mid), w * dt]
+    poses[:, 2] = wrap_angle_rad(poses[:, 2])
+    return Odometry(poses, t.copy())
+
+
+def kiss_icp_poses(scans: Iterable[np.ndarray], T_lidar_body: np.ndarray, max_range_m: float | None = None) -> np.ndarray:
+    """KISS-ICP over (N, 4) lidar scans -> (N, 3) planar body poses relative to the first body pose.
+
+    Scans are registered in the lidar frame (no deskewing: timestamps are not passed) and the lidar poses
+    are brought into the body frame through the calibration: T_body0_body = T_body_lidar T_lidar0_lidar T_lidar_body.
+    """
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    config = load_config(None)  # KISS-ICP's defaults (max range 100 m, voxel size max_range / 100)
+    if max_range_m is not None:
+        config.data.max_range = max_range_m
+        config.mapping.voxel_size = max_range_m / 100.0
+    odometry = KissICP(config)
+    T_body_lidar = np.linalg.inv(T_lidar_body)
+    out = []
+    for scan in scans:
+        odometry.register_frame(np.asarray(scan[:, :3], dtype=np.float64), np.array([]))
+        out.append(matrix_to_planar(T_body_lidar @ odometry.last_pose @ T_lidar_body))
+    return np.stack(out)
+
+
+def kiss_icp_odometry(log: "KittiRawLog") -> Odometry:
+    """KISS-ICP over a log's velodyne scans, in the body frame; a log without lidar is an error naming it."""
+    if not log.has_lidar:
+        raise DataError(log.drive_dir, "KISS-ICP odometry needs velodyne_points/, which this log lacks")
+    missing = [i for i in range(len(log)) if log.lidar(i) is None]
+    if missing:
+        raise DataError(log.drive_dir, f"frames {missing[:5]} have no velodyne scan")
+    poses = kiss_icp_poses((log.lidar(i) for i in range(len(log))), log.calibration.T_velo_body)
+    return Odometry(poses, log.timestamps_s.copy())
