@@ -99,11 +99,17 @@ def oxts_dead_reckoning(log: "KittiRawLog") -> Odometry:
     return Odometry(poses, t.copy())
 
 
-def kiss_icp_poses(scans: Iterable[np.ndarray], T_lidar_body: np.ndarray, max_range_m: float | None = None) -> np.ndarray:
+def kiss_icp_poses(
+    scans: Iterable[np.ndarray], T_lidar_body: np.ndarray, max_range_m: float | None = None,
+    ground_band_m: float | None = None, lidar_height_m: float = 1.73,
+) -> np.ndarray:
     """KISS-ICP over (N, 4) lidar scans -> (N, 3) planar body poses relative to the first body pose.
 
     Scans are registered in the lidar frame (no deskewing: timestamps are not passed) and the lidar poses
     are brought into the body frame through the calibration: T_body0_body = T_body_lidar T_lidar0_lidar T_lidar_body.
+    ``ground_band_m`` drops the returns within that distance of the road plane (``lidar_height_m`` below the
+    lidar): on a perfectly flat road the rings of ground returns look the same from every pose and hold
+    ICP at zero motion (seen on the synthetic towns, whose roads are flat and curbs painted).
     """
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
@@ -116,17 +122,23 @@ def kiss_icp_poses(scans: Iterable[np.ndarray], T_lidar_body: np.ndarray, max_ra
     T_body_lidar = np.linalg.inv(T_lidar_body)
     out = []
     for scan in scans:
-        odometry.register_frame(np.asarray(scan[:, :3], dtype=np.float64), np.array([]))
+        points = np.asarray(scan[:, :3], dtype=np.float64)
+        if ground_band_m is not None:
+            points = points[np.abs(points[:, 2] + lidar_height_m) > ground_band_m]
+        odometry.register_frame(points, np.array([]))
         out.append(matrix_to_planar(T_body_lidar @ odometry.last_pose @ T_lidar_body))
     return np.stack(out)
 
 
-def kiss_icp_odometry(log: "KittiRawLog") -> Odometry:
+def kiss_icp_odometry(log: "KittiRawLog", ground_band_m: float | None = None) -> Odometry:
     """KISS-ICP over a log's velodyne scans, in the body frame; a log without lidar is an error naming it."""
     if not log.has_lidar:
         raise DataError(log.drive_dir, "KISS-ICP odometry needs velodyne_points/, which this log lacks")
     missing = [i for i in range(len(log)) if log.lidar(i) is None]
     if missing:
         raise DataError(log.drive_dir, f"frames {missing[:5]} have no velodyne scan")
-    poses = kiss_icp_poses((log.lidar(i) for i in range(len(log))), log.calibration.T_velo_body)
+    body_height = log.options.camera_height_m - np.linalg.inv(log.calibration.T_cam_body)[2, 3]
+    lidar_height = body_height + np.linalg.inv(log.calibration.T_velo_body)[2, 3]
+    poses = kiss_icp_poses((log.lidar(i) for i in range(len(log))), log.calibration.T_velo_body, ground_band_m=ground_band_m,
+                           lidar_height_m=lidar_height)
     return Odometry(poses, log.timestamps_s.copy())

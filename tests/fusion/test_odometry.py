@@ -32,3 +32,19 @@ def test_kiss_icp_on_the_real_scans(kitti_lidar_sample, kitti_raw_0001):
 def test_kiss_icp_on_a_log_without_lidar_says_so(kitti_raw_0001):
     with pytest.raises(DataError, match="needs velodyne_points"):
         kiss_icp_odometry(KittiRawLog(kitti_raw_0001))
+
+
+@pytest.fixture(scope="module")
+def synthetic_drive(tmp_path_factory):
+    from sequences.synthetic.synth import synthesize
+
+    town = synthesize(tmp_path_factory.mktemp("kiss") / "town", seed=8, frames=30, town_size_m=400)
+    return KittiRawLog(town.drives[0])
+
+
+def test_kiss_icp_tracks_a_synthetic_drive_with_the_ground_dropped(synthetic_drive):
+    # On this town's perfectly flat road the raw scans hold KISS-ICP near zero motion (the rings of ground
+    # returns look alike from every pose); without the ground band it tracks the drive.
+    gt = relative_poses(synthetic_drive.ground_truth_poses())[5:, 0].sum()
+    dropped = relative_poses(kiss_icp_odometry(synthetic_drive, ground_band_m=0.2).poses)[5:, 0].sum()
+    assert abs(dropped / gt - 1) < 0.05
