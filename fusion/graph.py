@@ -105,3 +105,53 @@ def fuse(
     poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(n))])
     covs = np.stack([_to_world(marginals.marginalCovariance(X(i)), poses[i, 2]) for i in range(n)])
     return FusionResult(poses, covs)
+
+
+def fuse_incremental(
+    relative: np.ndarray,
+    measured: dict[int, tuple[np.ndarray, np.ndarray]],
+    config: GraphConfig,
+    robust: bool = True,
+    relinearize_threshold: float = 0.01,
+) -> FusionResult:
+    """The same graph solved incrementally with iSAM2, one pose per update (as on a running car).
+
+    The first pose starts at its measurement (or the first measurement, with the odometry before it
+    folded in); each new pose starts at the previous estimate moved by its odometry.
+    """
+    n = len(relative) + 1
+    if not measured:
+        raise ValueError("fuse_incremental: no measurements to anchor the trajectory")
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(relinearize_threshold)
+    isam = gtsam.ISAM2(params)
+    first = min(measured)
+    start = compose_relative(np.zeros(3), relative)
+    # Place pose 0 so that the odometry chain meets the first measurement.
+    m0 = measured[first][0]
+    dx, dy, dyaw = start[first]
+    yaw0 = m0[2] - dyaw
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    estimate = np.array([m0[0] - (c * dx - s * dy), m0[1] - (s * dx + c * dy), yaw0])
+    for i in range(n):
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        if i > 0:
+            rdx, rdy, rdyaw = relative[i - 1]
+            cov = config.odometry_noise.covariance(float(np.hypot(rdx, rdy)), float(rdyaw))
+            graph.add(gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(rdx, rdy, rdyaw), gtsam.noiseModel.Gaussian.Covariance(cov)))
+            prev = isam.calculateEstimatePose2(X(i - 1))
+            estimate = compose_relative(np.array([prev.x(), prev.y(), prev.theta()]), relative[i - 1 : i])[1]
+        if i in measured:
+            pose, cov_world = measured[i]
+            base = gtsam.noiseModel.Gaussian.Covariance(_to_body(cov_world, float(pose[2])))
+            graph.add(gtsam.PriorFactorPose2(X(i), gtsam.Pose2(*pose), _robust(base, config) if robust else base))
+        elif i < first:
+            # Before the first measurement the pose is held only by odometry: a weak prior keeps the system solvable.
+            graph.add(gtsam.PriorFactorPose2(X(i), gtsam.Pose2(*estimate), gtsam.noiseModel.Diagonal.Sigmas(np.array([100.0, 100.0, 1.0]))))
+        values.insert(X(i), gtsam.Pose2(*estimate))
+        isam.update(graph, values)
+    result = isam.calculateEstimate()
+    poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(n))])
+    covs = np.stack([_to_world(isam.marginalCovariance(X(i)), poses[i, 2]) for i in range(n)])
+    return FusionResult(poses, covs)

@@ -73,3 +73,18 @@ def test_bad_measurement_files_name_the_line(tmp_path, kitti_odometry_00):
 def test_fuse_needs_a_measurement():
     with pytest.raises(ValueError, match="no measurements"):
         fuse(np.zeros((3, 3)), {}, GraphConfig())
+
+
+def test_isam2_ends_where_batch_levenberg_marquardt_does(kitti_odometry_00):
+    from fusion.graph import fuse_incremental
+    from fusion.odometry import read_odometry_file
+    from fusion.simulate import simulate_registrations
+
+    gt = read_odometry_file(kitti_odometry_00 / "KITTI_00_gt.txt").poses[:800]
+    odo = read_odometry_file(kitti_odometry_00 / "KITTI_00_ORB.txt").poses[:800]
+    sim = simulate_registrations(gt, RegistrationErrorModel(), np.random.default_rng(4))
+    measured = {i: (sim.poses[i], sim.covariances[i]) for i in range(3, 800, 5)}  # every 5th frame, none at first
+    batch = fuse(relative_poses(odo), measured, GraphConfig())
+    incremental = fuse_incremental(relative_poses(odo), measured, GraphConfig())
+    assert np.abs(batch.poses[:, :2] - incremental.poses[:, :2]).max() < 0.05
+    np.testing.assert_allclose(incremental.covariances[400], batch.covariances[400], rtol=0.05, atol=1e-6)
