@@ -180,6 +180,7 @@ def fuse_command(
     robust: Annotated[str, typer.Option(help="Robust kernel on the measurement factors: cauchy, huber or none.")] = "cauchy",
     seed: Annotated[int, typer.Option(help="Seed of the simulated GPS for the gps_odometry row.")] = 0,
     times: Annotated[Path | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry).")] = None,
+    solver: Annotated[str, typer.Option(help="lm: batch Levenberg-Marquardt; isam2: incremental, one pose per update.")] = "lm",
 ) -> None:
     """Fuse odometry with per-frame measurements in a GTSAM factor graph."""
     from fusion.fuse import fuse_files, format_table
@@ -187,11 +188,15 @@ def fuse_command(
     from sequences.errors import DataError
 
     try:
-        result = fuse_files(odometry, measurements, out, gt, GraphConfig(robust_kernel=robust), seed, times)
+        result = fuse_files(odometry, measurements, out, gt, GraphConfig(robust_kernel=robust), seed, times, solver)
     except (DataError, ValueError) as e:
         _fail(e)
     if result.metrics is not None:
         typer.echo(format_table(result.metrics))
+        fused = result.metrics["fused"]
+        if "outliers" in fused:
+            typer.echo(f"measurements rejected {int(fused['measurements_rejected'])} of {int(fused['measurements'])}: "
+                       f"{int(fused['outliers_rejected'])} of {int(fused['outliers'])} outliers, {int(fused['inliers_lost'])} inliers lost")
     typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy{', metrics.json' if result.metrics else ''} to {result.out}")
 
 

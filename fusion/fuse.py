@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.graph import GraphConfig, fuse
+from fusion.graph import GraphConfig, fuse, fuse_incremental
 from fusion.measurement_io import read_measurements
 from fusion.metrics import trajectory_metrics
 from fusion.odometry import compose_relative, read_odometry_file, relative_poses
@@ -41,6 +41,31 @@ def _gps_row(relative: np.ndarray, gt: np.ndarray, times_s: np.ndarray, config: 
     return fuse(relative, {i: (p, cov) for i, p in enumerate(prior)}, config).poses
 
 
+REJECT_CHI2_3DOF = 11.34  # 99 % quantile of chi-square with 3 degrees of freedom
+
+
+def _rejections(records: list, poses: np.ndarray, covariances: np.ndarray) -> dict[str, float]:
+    """How many measurements the fused trajectory disagrees with (Mahalanobis distance under the measurement's
+    and the fused pose's covariance above the 99 % chi-square bound), and, where the file says which were
+    simulated outliers, how many outliers were rejected and how many inliers were lost."""
+    rejected, outliers, caught, lost = 0, 0, 0, 0
+    for r in records:
+        e = r.pose - poses[r.frame]
+        e[2] = (e[2] + np.pi) % (2 * np.pi) - np.pi
+        d2 = float(e @ np.linalg.solve(r.cov + covariances[r.frame], e))
+        is_rejected = d2 > REJECT_CHI2_3DOF
+        rejected += is_rejected
+        if r.quality.get("simulated_outlier") is True:
+            outliers += 1
+            caught += is_rejected
+        elif is_rejected:
+            lost += 1
+    out = {"measurements": float(len(records)), "measurements_rejected": float(rejected)}
+    if outliers:
+        out.update({"outliers": float(outliers), "outliers_rejected": float(caught), "inliers_lost": float(lost)})
+    return out
+
+
 def format_table(rows: dict[str, dict[str, float]]) -> str:
     head = f"{'row':14} {'ATE m':>7} {'lat 1m':>7} {'3m':>6} {'5m':>6} {'lon 1m':>7} {'3m':>6} {'5m':>6} {'yaw 1d':>7} {'3d':>6} {'5d':>6} {'NEES':>7}"
     lines = [head]
@@ -55,6 +80,7 @@ def fuse_files(
     odometry: Path, measurements: Path, out: Path, ground_truth: Path | None = None, config: GraphConfig = GraphConfig(),
     seed: int = 0,
     times: Path | None = None,
+    solver: str = "lm",
 ) -> FuseOutputs:
     """Write the fused trajectory into ``out``; with ``ground_truth``, also the comparison rows.
 
@@ -69,7 +95,9 @@ def fuse_files(
         raise DataError(measurements, f"frames {bad[:5]} are not in the odometry's {n} poses ({odometry})")
     relative = relative_poses(odo.poses)
     accepted = {r.frame: (r.pose, r.cov) for r in records if r.quality.get("inlier", True)}
-    result = fuse(relative, accepted, config)
+    if solver not in ("lm", "isam2"):
+        raise ValueError(f"unknown solver {solver!r}; expected lm or isam2")
+    result = (fuse if solver == "lm" else fuse_incremental)(relative, accepted, config)
     times = odo.timestamps_s if odo.timestamps_s is not None else 0.1 * np.arange(n, dtype=float)
     out = Path(out)
     write_tum_trajectory(out / "fused.tum", planar_to_poses(result.poses), times)
@@ -95,5 +123,6 @@ def fuse_files(
         est = estimates[name]
         ok = np.all(np.isfinite(est), axis=1)
         rows[name] = trajectory_metrics(est[ok], gt[ok], result.covariances[ok] if name == "fused" else None)
+    rows["fused"].update(_rejections(records, result.poses, result.covariances))
     atomic_write_text(out / "metrics.json", json.dumps(rows, indent=2) + "\n")
     return FuseOutputs(out, rows)

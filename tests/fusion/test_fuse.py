@@ -55,6 +55,9 @@ def test_more_outliers_still_hold_with_the_robust_kernel_and_break_without(kitti
     robust = fuse_files(kitti_odometry_00 / "KITTI_00_ORB.txt", meas, tmp_path / "a", gt).metrics["fused"]
     plain = fuse_files(kitti_odometry_00 / "KITTI_00_ORB.txt", meas, tmp_path / "b", gt, GraphConfig(robust_kernel="none")).metrics["fused"]
     assert robust["ate_rmse_m"] <= 0.7 and robust["ate_rmse_m"] < plain["ate_rmse_m"]
+    # Outliers are uniform within 20 m, so the smallest cannot be told apart; most are rejected, few inliers lost.
+    assert robust["outliers_rejected"] > 0.6 * robust["outliers"]
+    assert robust["inliers_lost"] < 0.03 * (robust["measurements"] - robust["outliers"])
 
 
 def test_bad_measurement_files_name_the_line(tmp_path, kitti_odometry_00):
