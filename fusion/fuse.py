@@ -18,9 +18,11 @@ import numpy as np
 from fusion.graph import GraphConfig, fuse, fuse_incremental
 from fusion.measurement_io import read_measurements
 from fusion.metrics import trajectory_metrics
+from localizer.metrics import RECALL_HEADER, recall_cells
 from fusion.odometry import compose_relative, read_odometry_file, relative_poses
 from sequences.errors import DataError
 from sequences.files import atomic_write_bytes, atomic_write_text
+from sequences.geometry import wrap_angle_rad
 from sequences.priors import GpsNoiseModel, gps_prior
 from sequences.trajectory_io import planar_to_kitti_camera_poses, planar_to_poses, write_kitti_trajectory, write_tum_trajectory
 
@@ -51,7 +53,7 @@ def _rejections(records: list, poses: np.ndarray, covariances: np.ndarray) -> di
     rejected, outliers, caught, lost = 0, 0, 0, 0
     for r in records:
         e = r.pose - poses[r.frame]
-        e[2] = (e[2] + np.pi) % (2 * np.pi) - np.pi
+        e[2] = wrap_angle_rad(e[2])
         d2 = float(e @ np.linalg.solve(r.cov + covariances[r.frame], e))
         is_rejected = d2 > REJECT_CHI2_3DOF
         rejected += is_rejected
@@ -67,12 +69,10 @@ def _rejections(records: list, poses: np.ndarray, covariances: np.ndarray) -> di
 
 
 def format_table(rows: dict[str, dict[str, float]]) -> str:
-    head = f"{'row':14} {'ATE m':>7} {'lat 1m':>7} {'3m':>6} {'5m':>6} {'lon 1m':>7} {'3m':>6} {'5m':>6} {'yaw 1d':>7} {'3d':>6} {'5d':>6} {'NEES':>7}"
-    lines = [head]
+    lines = [f"{'row':14} {'ATE m':>7} {RECALL_HEADER} {'NEES':>7}"]
     for name, m in rows.items():
-        rec = [100 * m[f"{a}_within_{t}{u}"] for a, u in (("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg")) for t in (1, 3, 5)]
         nees = f"{m['nees_mean']:7.2f}" if "nees_mean" in m else f"{'-':>7}"
-        lines.append(f"{name:14} {m['ate_rmse_m']:7.2f} " + " ".join(f"{v:{7 if k % 3 == 0 else 6}.1f}" for k, v in enumerate(rec)) + f" {nees}")
+        lines.append(f"{name:14} {m['ate_rmse_m']:7.2f} {recall_cells(m)} {nees}")
     return "\n".join(lines)
 
 

@@ -51,6 +51,19 @@ def _robust(base: gtsam.noiseModel.Base, config: GraphConfig) -> gtsam.noiseMode
     raise ValueError(f"unknown robust kernel {config.robust_kernel!r}; expected cauchy, huber or none")
 
 
+def odometry_factor(i: int, step: np.ndarray, config: GraphConfig) -> gtsam.BetweenFactorPose2:
+    """Pose i -> i + 1 by a relative pose (3,), its noise growing with the step."""
+    dx, dy, dyaw = (float(v) for v in step)
+    cov = config.odometry_noise.covariance(float(np.hypot(dx, dy)), dyaw)
+    return gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(dx, dy, dyaw), gtsam.noiseModel.Gaussian.Covariance(cov))
+
+
+def measurement_factor(i: int, pose: np.ndarray, cov_world: np.ndarray, config: GraphConfig) -> gtsam.PriorFactorPose2:
+    """A pose factor with the measurement's full covariance (rotated into the body frame), robust by config."""
+    base = gtsam.noiseModel.Gaussian.Covariance(_to_body(cov_world, float(pose[2])))
+    return gtsam.PriorFactorPose2(X(i), gtsam.Pose2(*pose), _robust(base, config))
+
+
 def align_se2(source_xy: np.ndarray, target_xy: np.ndarray, iterations: int = 3) -> tuple[float, np.ndarray]:
     """Rigid 2-D fit target ~ R(theta) source + t, trimming the worst 20 % each round -> (theta, t)."""
     keep = np.ones(len(source_xy), dtype=bool)
@@ -72,7 +85,6 @@ def fuse(
     relative: np.ndarray,
     measured: dict[int, tuple[np.ndarray, np.ndarray]],
     config: GraphConfig,
-    robust: bool = True,
 ) -> FusionResult:
     """Odometry (N - 1, 3) relative poses and {frame: (pose (3,), world covariance (3, 3))} -> fused poses.
 
@@ -82,15 +94,11 @@ def fuse(
     if not measured:
         raise ValueError("fuse: no measurements to anchor the trajectory")
     graph = gtsam.NonlinearFactorGraph()
-    # Odometry: one between factor per step, its noise growing with the step.
-    for i, (dx, dy, dyaw) in enumerate(relative):
-        cov = config.odometry_noise.covariance(float(np.hypot(dx, dy)), float(dyaw))
-        graph.add(gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(dx, dy, dyaw), gtsam.noiseModel.Gaussian.Covariance(cov)))
-    # Measurements: a pose factor each, with its full covariance, robust against wrong registrations.
+    for i, step in enumerate(relative):
+        graph.add(odometry_factor(i, step, config))
+    # Measurements: a pose factor each, robust against wrong registrations.
     for i, (pose, cov_world) in measured.items():
-        base = gtsam.noiseModel.Gaussian.Covariance(_to_body(cov_world, float(pose[2])))
-        model = _robust(base, config) if robust else base
-        graph.add(gtsam.PriorFactorPose2(X(i), gtsam.Pose2(*pose), model))
+        graph.add(measurement_factor(i, pose, cov_world, config))
     # Initial guess: the odometry chain, aligned to the measurements.
     chain = compose_relative(np.zeros(3), relative)
     frames = np.array(sorted(measured))
@@ -111,7 +119,6 @@ def fuse_incremental(
     relative: np.ndarray,
     measured: dict[int, tuple[np.ndarray, np.ndarray]],
     config: GraphConfig,
-    robust: bool = True,
     relinearize_threshold: float = 0.01,
 ) -> FusionResult:
     """The same graph solved incrementally with iSAM2, one pose per update (as on a running car).
@@ -137,15 +144,11 @@ def fuse_incremental(
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if i > 0:
-            rdx, rdy, rdyaw = relative[i - 1]
-            cov = config.odometry_noise.covariance(float(np.hypot(rdx, rdy)), float(rdyaw))
-            graph.add(gtsam.BetweenFactorPose2(X(i - 1), X(i), gtsam.Pose2(rdx, rdy, rdyaw), gtsam.noiseModel.Gaussian.Covariance(cov)))
+            graph.add(odometry_factor(i - 1, relative[i - 1], config))
             prev = isam.calculateEstimatePose2(X(i - 1))
             estimate = compose_relative(np.array([prev.x(), prev.y(), prev.theta()]), relative[i - 1 : i])[1]
         if i in measured:
-            pose, cov_world = measured[i]
-            base = gtsam.noiseModel.Gaussian.Covariance(_to_body(cov_world, float(pose[2])))
-            graph.add(gtsam.PriorFactorPose2(X(i), gtsam.Pose2(*pose), _robust(base, config) if robust else base))
+            graph.add(measurement_factor(i, *measured[i], config))
         elif i < first:
             # Before the first measurement the pose is held only by odometry: a weak prior keeps the system solvable.
             graph.add(gtsam.PriorFactorPose2(X(i), gtsam.Pose2(*estimate), gtsam.noiseModel.Diagonal.Sigmas(np.array([100.0, 100.0, 1.0]))))

@@ -40,17 +40,21 @@ def body_height_m(frame: Frame) -> float:
     return float(frame.camera_height_m - np.linalg.inv(frame.T_cam_body)[2, 3])
 
 
+def ground_at_model_size(frame: Frame, geometry: GeometryConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's image resized to the model's ground size, (H, W, 3) uint8, and its (3, 3) intrinsics."""
+    if frame.image_size_wh == tuple(geometry.ground_size_wh):
+        return frame.image, frame.K
+    size = tuple(geometry.ground_size_wh)
+    return resize_rgb(frame.image, size), scale_intrinsics(frame.K, frame.image_size_wh, size)
+
+
 def frame_to_sample(
     frame: Frame, item: "LogWithMap", geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False
 ) -> Sample:
     """Tensors for one frame; ``tile_px`` cuts a larger tile (the rotation stage's pseudo pairs need margin)."""
     if frame.prior is None:
         raise ValueError(f"frame {frame.index}: no prior pose; the localizer refines a prior")
-    image = frame.image
-    K = frame.K
-    if (image.shape[1], image.shape[0]) != tuple(geometry.ground_size_wh):
-        image = resize_rgb(image, tuple(geometry.ground_size_wh))
-        K = scale_intrinsics(K, frame.image_size_wh, geometry.ground_size_wh)
+    image, K = ground_at_model_size(frame, geometry)
     prior = frame.prior.as_array()
     tile = item.tile((prior[0], prior[1]), tile_px or geometry.satellite_px, geometry.satellite_mpp)
     gt = None

@@ -20,9 +20,8 @@ import torch.nn.functional as F
 from localizer.config import GeometryConfig
 from localizer.correlation import subpixel_peak, weighted_ncc
 from localizer.data import body_height_m, open_datasets
-from localizer.metrics import paper_metrics
-from localizer.model import feature_intrinsics, overhead_grid
-from localizer.projection import project_to_overhead
+from localizer.metrics import RECALL_HEADER, paper_metrics, recall_cells
+from localizer.model import central_crop, correlation_grid, project_ground
 from localizer.registration import Localizer
 from sequences.drive_log import Frame
 from sequences.files import atomic_write_text
@@ -32,27 +31,31 @@ ROWS = ("prior", "baseline_raw_ncc", "regressor", "method")
 Progress = Callable[[str, int, int], None]
 
 
+class PooledPixels(torch.nn.Module):
+    """The baseline's "features": pixels average-pooled to the feature resolution (1/4), centred on their mean colour."""
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, None]:
+        pooled = F.avg_pool2d(image, 4)
+        return pooled - pooled.mean(dim=(2, 3), keepdim=True), None
+
+
 def raw_pixel_ncc(frame_image: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height: float, yaw_rad: float,
                   tile: SatelliteTile, geometry: GeometryConfig) -> tuple[float, float]:
     """The no-learning baseline: (east, north) offset of the best raw-pixel NCC from the tile centre.
 
-    Pixels are average-pooled to the feature resolution (1/4) and centred on each image's mean colour.
+    The same homography projection, kernel crop, weighted NCC and peak as the method, on pooled pixels.
     """
+    pixels = PooledPixels()
     ground = torch.from_numpy(frame_image).permute(2, 0, 1)[None].float() / 255.0
-    pooled = F.avg_pool2d(ground, 4)
-    pooled = pooled - pooled.mean(dim=(2, 3), keepdim=True)
-    Kf = feature_intrinsics(torch.from_numpy(K)[None].float(), ground.shape[-2:], pooled.shape[-2:])
-    grid = overhead_grid(geometry)
-    proj, mask = project_to_overhead(
-        pooled, grid, Kf, torch.from_numpy(T_cam_body)[None].float(), torch.tensor([body_height]), torch.tensor([yaw_rad])
+    proj, _, mask = project_ground(
+        pixels, geometry, ground, torch.from_numpy(K)[None].float(), torch.from_numpy(T_cam_body)[None].float(),
+        torch.tensor([body_height]), torch.tensor([yaw_rad]),
     )
-    sat = F.avg_pool2d(torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0, 4)
-    sat = sat - sat.mean(dim=(2, 3), keepdim=True)
-    n, k = geometry.feature_cells, geometry.kernel_cells
-    c = (n - k) // 2
-    sim = weighted_ncc(sat, proj[..., c : c + k, c : c + k], mask[..., c : c + k, c : c + k])[0, 0]
+    sat, _ = pixels(torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0)
+    sim = weighted_ncc(sat, central_crop(proj, geometry), central_crop(mask, geometry))[0, 0]
     row, col, _ = subpixel_peak(sim)
-    return (float(col) - c) * geometry.feature_mpp, -(float(row) - c) * geometry.feature_mpp
+    east, north = correlation_grid(geometry).cell_to_offset_m(float(row), float(col))
+    return float(east), float(north)
 
 
 def evaluate(
@@ -102,14 +105,11 @@ def write_metrics(path: Path, rows: dict[str, dict[str, float]]) -> Path:
 
 def format_table(rows: dict[str, dict[str, float]]) -> str:
     """The paper's table: recalls in percent within 1/3/5 m (lateral, longitudinal) and 1/3/5 deg, with medians."""
-    head = (f"{'row':18} {'lat 1m':>7} {'3m':>6} {'5m':>6} {'lon 1m':>7} {'3m':>6} {'5m':>6} "
-            f"{'yaw 1d':>7} {'3d':>6} {'5d':>6} {'lat med':>8} {'lon med':>8} {'yaw med':>8}")
-    lines = [head]
+    lines = [f"{'row':18} {RECALL_HEADER} {'lat med':>8} {'lon med':>8} {'yaw med':>8}"]
     for name, m in rows.items():
-        r = [100 * m[f"{a}_within_{t}{u}"] for a, u in (("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg")) for t in (1, 3, 5)]
         lines.append(
-            f"{name:18} " + " ".join(f"{v:{7 if k % 3 == 0 else 6}.1f}" for k, v in enumerate(r))
-            + f" {m['lateral_median_m']:8.2f} {m['longitudinal_median_m']:8.2f} {m['yaw_median_deg']:8.2f}"
+            f"{name:18} {recall_cells(m)}"
+            f" {m['lateral_median_m']:8.2f} {m['longitudinal_median_m']:8.2f} {m['yaw_median_deg']:8.2f}"
         )
     lines.append(f"({int(next(iter(rows.values()))['frames'])} frames; recalls in %, medians in m and deg)")
     return "\n".join(lines)

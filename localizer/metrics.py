@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sequences.geometry import wrap_angle_rad
+
 THRESHOLDS_M = (1, 3, 5)
 THRESHOLDS_DEG = (1, 3, 5)
 
@@ -22,7 +24,7 @@ def heading_frame_errors(estimate: np.ndarray, ground_truth: np.ndarray) -> dict
     c, s = np.cos(gt[:, 2]), np.sin(gt[:, 2])
     longitudinal = c * d[:, 0] + s * d[:, 1]
     lateral = -s * d[:, 0] + c * d[:, 1]
-    yaw = np.rad2deg((est[:, 2] - gt[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+    yaw = np.rad2deg(wrap_angle_rad(est[:, 2] - gt[:, 2]))
     return {"lateral_m": lateral, "longitudinal_m": longitudinal, "yaw_deg": yaw}
 
 
@@ -43,3 +45,17 @@ def paper_metrics(estimate: np.ndarray, ground_truth: np.ndarray, with_yaw: bool
         out["yaw_mean_deg"] = float(np.mean(e))
         out["yaw_median_deg"] = float(np.median(e))
     return out
+
+
+RECALL_HEADER = f"{'lat 1m':>7} {'3m':>6} {'5m':>6} {'lon 1m':>7} {'3m':>6} {'5m':>6} {'yaw 1d':>7} {'3d':>6} {'5d':>6}"
+
+
+def recall_cells(figures: dict[str, float]) -> str:
+    """The nine recalls of a metrics row (lateral, longitudinal at 1/3/5 m; yaw at 1/3/5 deg) in percent,
+    aligned under :data:`RECALL_HEADER`."""
+    recalls = [
+        100 * figures[f"{axis}_within_{t}{unit}"]
+        for axis, unit in (("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg"))
+        for t in (1, 3, 5)
+    ]
+    return " ".join(f"{v:{7 if k % 3 == 0 else 6}.1f}" for k, v in enumerate(recalls))

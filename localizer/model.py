@@ -36,6 +36,19 @@ def overhead_grid(geometry: GeometryConfig) -> OverheadGrid:
     return OverheadGrid((n, n), geometry.feature_mpp)
 
 
+def correlation_grid(geometry: GeometryConfig) -> CorrelationGrid:
+    """The metric grid of the similarity map: the kernel is the central k x k crop of the n x n overhead grid."""
+    n, k = geometry.feature_cells, geometry.kernel_cells
+    c = (n - k) // 2
+    return CorrelationGrid((n - k + 1, n - k + 1), c, c, geometry.feature_mpp)
+
+
+def central_crop(overhead: torch.Tensor, geometry: GeometryConfig) -> torch.Tensor:
+    """(..., n, n) overhead maps -> their (..., k, k) correlation-kernel crop."""
+    c, k = correlation_grid(geometry).crop_row, geometry.kernel_cells
+    return overhead[..., c : c + k, c : c + k]
+
+
 def project_ground(
     extractor: UNetFeatureExtractor, geometry: GeometryConfig, ground: torch.Tensor, K: torch.Tensor,
     T_cam_body: torch.Tensor, body_height_m: torch.Tensor, yaw_rad: torch.Tensor,
@@ -95,18 +108,19 @@ class TranslationEstimator(nn.Module):
             if config.share_ground_satellite_extractor
             else build_feature_extractor(config.translation_features, confidence=False)
         )
-        n, k = self.geometry.feature_cells, self.geometry.kernel_cells
-        self.crop = (n - k) // 2
-        self.grid = CorrelationGrid((n - k + 1, n - k + 1), self.crop, self.crop, self.geometry.feature_mpp)
+        self.grid = correlation_grid(self.geometry)
+
+    @property
+    def crop(self) -> int:
+        """The overhead cell where the kernel crop starts: the similarity map's zero-offset cell."""
+        return self.grid.crop_row
 
     def ground_kernels(
         self, ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor, yaw_rad: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> kernels C_g * F_g (B, C, k, k), their mask (B, 1, k, k), and the projected confidence (B, 1, n, n)."""
         feats, conf, mask = project_ground(self.ground_extractor, self.geometry, ground, K, T_cam_body, body_height_m, yaw_rad)
-        c, k = self.crop, self.geometry.kernel_cells
-        kernels = (conf * feats)[..., c : c + k, c : c + k]
-        return kernels, mask[..., c : c + k, c : c + k], conf
+        return central_crop(conf * feats, self.geometry), central_crop(mask, self.geometry), conf
 
     def satellite_features(self, satellite: torch.Tensor) -> torch.Tensor:
         feats, _ = self.satellite_extractor(satellite)

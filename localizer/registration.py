@@ -16,12 +16,10 @@ import torch
 from localizer.checkpoint import load_checkpoint
 from localizer.config import LocalizerConfig
 from localizer.correlation import CorrelationGrid, subpixel_peak
-from localizer.data import body_height_m
+from localizer.data import body_height_m, ground_at_model_size
 from localizer.model import RotationEstimator, TranslationEstimator
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose, wrap_angle_rad
-from sequences.images import resize_rgb
-from sequences.kitti_calib import scale_intrinsics
 from sequences.satellite_map import SatelliteTile
 
 
@@ -80,10 +78,7 @@ class Localizer:
                 f"frame {frame.index}: the tile is {tile.grid.size_hw} px at {tile.grid.metres_per_pixel} m/px; "
                 f"this model expects {geometry.satellite_px} px at {geometry.satellite_mpp} m/px"
             )
-        image, K = frame.image, frame.K
-        if (image.shape[1], image.shape[0]) != tuple(geometry.ground_size_wh):
-            image = resize_rgb(image, tuple(geometry.ground_size_wh))
-            K = scale_intrinsics(K, frame.image_size_wh, geometry.ground_size_wh)
+        image, K = ground_at_model_size(frame, geometry)
         ground = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
         sat = torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0
         K_t = torch.from_numpy(K)[None].float()

@@ -115,7 +115,7 @@ def _batch_for_step(step: int, make_epoch: Callable[[int], list[list[int]]], cac
         epoch += 1
 
 
-def _wrap(model: torch.nn.Module) -> torch.nn.Module:
+def _wrap_ddp(model: torch.nn.Module) -> torch.nn.Module:
     if _world()[1] > 1:
         return torch.nn.parallel.DistributedDataParallel(model)
     return model
@@ -152,7 +152,7 @@ def train(
         rotation.load_state_dict(rotation_ckpt["rotation"])
         rotation.eval().requires_grad_(False)
     trained = rotation if stage == "rotation" else translation
-    model = _wrap(trained)
+    model = _wrap_ddp(trained)
     optimizer = torch.optim.Adam(trained.parameters(), lr=config.training.learning_rate)
     losses: list[float] = []
     start = 0

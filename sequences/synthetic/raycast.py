@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sequences.geometry import wrap_angle_rad
 from sequences.satellite_map import TileGrid
 
 from .labels import Label
@@ -229,10 +230,6 @@ def build_scene(town: Town, time_s: float = 0.0, centre_xy: np.ndarray | None = 
 # --------------------------------------------------------------------------- candidate pairs
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 @dataclass(frozen=True)
 class _RayIndex:
     """Rays sorted by azimuth about a reference origin."""
@@ -275,7 +272,7 @@ def _candidate_pairs(ri: _RayIndex, centre: np.ndarray, disk_r: np.ndarray, sphe
     pad = 1e-7
     if corners_xy is not None and ri.eps == 0.0:
         ca = np.arctan2(corners_xy[..., 1] - ri.ref[1], corners_xy[..., 0] - ri.ref[0])
-        diff = _wrap(ca - azc[:, None])
+        diff = wrap_angle_rad(ca - azc[:, None])
         lo, hi = azc + diff.min(axis=1) - pad, azc + diff.max(axis=1) + pad
         # origin inside the (convex) footprint -> all azimuths
         e = np.roll(corners_xy, -1, axis=1) - corners_xy

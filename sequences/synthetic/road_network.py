@@ -13,7 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .shapes import polyline_cumlength, rot90, unit, wrap_angle
+from sequences.geometry import wrap_angle_rad
+
+from .shapes import polyline_cumlength, rot90, unit
 from .town_config import TownConfig
 
 # --------------------------------------------------------------------------- network elements
@@ -289,7 +291,7 @@ def fillet_polygons(topo: RoadTopology, node: int, extra_m: float, radius_m: flo
         Q = np.linalg.solve(m, np.array([h1, h2]))
         t1, t2 = F - r * n1, F + r * n2
         a1 = math.atan2(*(t1 - F)[::-1])
-        da = float(wrap_angle(math.atan2(*(t2 - F)[::-1]) - a1))
+        da = float(wrap_angle_rad(math.atan2(*(t2 - F)[::-1]) - a1))
         arc_a = a1 + np.linspace(0.0, da, 12)
         arc = F + r * np.stack([np.cos(arc_a), np.sin(arc_a)], axis=1)
         out.append(np.concatenate([Q[None], arc], axis=0) + c)

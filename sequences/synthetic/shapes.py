@@ -25,11 +25,6 @@ def rot90(v: np.ndarray) -> np.ndarray:
     return np.array([-v[1], v[0]])
 
 
-def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
-    """Angle(s) in radians wrapped into [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
 # --------------------------------------------------------------------------- polylines
 
 

@@ -43,7 +43,7 @@ from sequences.synthetic.lidar import cast_lidar
 from sequences.synthetic.orthophoto import render_orthophoto
 from sequences.synthetic.presets import BODY_HEIGHT_M, SynthPreset, get_preset
 from sequences.synthetic.town import Label, Town, TownConfig, generate_town
-from sequences.synthetic.writer import OdometryNoise, drive_folder_name, frame_stem, oxts_records, write_oxts_folder
+from sequences.synthetic.writer import OxtsRateNoise, drive_folder_name, frame_stem, oxts_records, write_oxts_folder
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +158,7 @@ def _write_drive(
 
     # Ground truth and prior, both in the town's frame (lat/lon in the files).
     prior = gps_prior(poses, stamps, GpsNoiseModel(), _stream(seed, index, 2))
-    noise = OdometryNoise()
+    noise = OxtsRateNoise()
     write_oxts_folder(drive_dir / "oxts", oxts_records(poses, stamps, town_frame, noise, _stream(seed, index, 3), True), stamps)
     write_oxts_folder(
         drive_dir / "oxts_noisy", oxts_records(prior, stamps, town_frame, noise, _stream(seed, index, 3), False), stamps

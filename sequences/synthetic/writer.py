@@ -22,7 +22,7 @@ ALTITUDE_M = 115.0
 
 
 @dataclass(frozen=True)
-class OdometryNoise:
+class OxtsRateNoise:
     """Noise on the OXTS velocity and rate fields: a scale error and white noise on speed, a bias on yaw rate."""
 
     speed_scale_error: float = 0.005
@@ -54,7 +54,7 @@ def oxts_records(
     poses: np.ndarray,
     times_s: np.ndarray,
     local_frame: LocalFrame,
-    noise: OdometryNoise,
+    noise: OxtsRateNoise,
     rng: np.random.Generator,
     accurate: bool,
 ) -> np.ndarray:
