@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from enum import Enum
 from pathlib import Path
 from typing import Annotated
@@ -155,14 +156,11 @@ def evaluate(
     from localizer.evaluate import evaluate as run_evaluation
     from localizer.evaluate import format_table, write_metrics
 
-    if checkpoint is None:
-        shipped = Path(__file__).resolve().parents[1] / "weights" / "cpu"
-        if not shipped.is_dir():
-            _fail(FileNotFoundError("no shipped weights in this installation yet; pass --checkpoint RUN"))
-        checkpoint = shipped
+    from localizer.checkpoint import default_checkpoint
+
     try:
         rows = run_evaluation(
-            data, checkpoint, max_frames=max_frames, every=every, prior=prior, prior_seed=prior_seed,
+            data, default_checkpoint(checkpoint), max_frames=max_frames, every=every, prior=prior, prior_seed=prior_seed,
             progress=_ProgressBars().update,
         )
     except (ValueError, FileNotFoundError) as e:
@@ -171,13 +169,36 @@ def evaluate(
     typer.echo(f"wrote {write_metrics(out, rows)}")
 
 
+@app.command()
+def calibrate(
+    data: Annotated[list[Path], typer.Option("--data", help="A validation town (not trained on); repeat for more.")],
+    checkpoint: Annotated[Path, typer.Option(help="The translation-stage run folder to calibrate; calibration.json is written there.")],
+    every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
+    max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
+    prior: Annotated[str, typer.Option(help="uniform: +-20 m / +-10 deg; file: the log's noisy GPS.")] = "uniform",
+    prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
+) -> None:
+    """Fit the measurement temperature and heading variance so the measurements' NEES averages 3."""
+    from fusion.calibration import calibrate_checkpoint, save_calibration
+
+    try:
+        cal = calibrate_checkpoint(checkpoint, data, every, prior, prior_seed, max_frames, progress=_ProgressBars().update)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(e)
+    typer.echo(f"temperature {cal.temperature:.4g}, heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg "
+               f"({cal.inliers} inliers of {cal.frames} frames)")
+    typer.echo(f"mean NEES of the inliers: before {cal.nees_before:.2f}, after {cal.nees_after:.2f} "
+               f"(median {cal.nees_median_after:.2f}; 3 is calibrated)")
+    typer.echo(f"wrote {save_calibration(checkpoint, cal)}")
+
+
 @app.command("fuse")
 def fuse_command(
     odometry: Annotated[Path, typer.Option(help="Odometry trajectory (KITTI format in the camera convention, or .tum).")],
     measurements: Annotated[Path, typer.Option(help="Measurements, JSON Lines (frame, t, x, y, yaw, cov).")],
     out: Annotated[Path, typer.Option(help="Output folder: fused.tum, fused.kitti, covariances.npy, metrics.json.")],
     gt: Annotated[Path | None, typer.Option(help="Ground truth (same format as --odometry): adds the comparison table.")] = None,
-    robust: Annotated[str, typer.Option(help="Robust kernel on the measurement factors: cauchy, huber or none.")] = "cauchy",
+    robust: Annotated[str, typer.Option(help="Robust kernel on the measurement factors: cauchy, huber, none, or gnc (graduated non-convexity, lm only).")] = "cauchy",
     seed: Annotated[int, typer.Option(help="Seed of the simulated GPS for the gps_odometry row.")] = 0,
     times: Annotated[Path | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry).")] = None,
     solver: Annotated[str, typer.Option(help="lm: batch Levenberg-Marquardt; isam2: incremental, one pose per update.")] = "lm",

@@ -18,7 +18,7 @@ from fusion.odometry import OdometryNoise, compose_relative
 
 @dataclass(frozen=True)
 class GraphConfig:
-    robust_kernel: str = "cauchy"  # cauchy | huber | none
+    robust_kernel: str = "cauchy"  # cauchy | huber | none | gnc (graduated non-convexity, batch only)
     robust_k: float = 2.5  # in standard deviations of the whitened error
     odometry_noise: OdometryNoise = OdometryNoise()
 
@@ -46,9 +46,9 @@ def _robust(base: gtsam.noiseModel.Base, config: GraphConfig) -> gtsam.noiseMode
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(config.robust_k), base)
     if config.robust_kernel == "huber":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(config.robust_k), base)
-    if config.robust_kernel == "none":
+    if config.robust_kernel in ("none", "gnc"):  # GNC weighs plain Gaussian factors itself
         return base
-    raise ValueError(f"unknown robust kernel {config.robust_kernel!r}; expected cauchy, huber or none")
+    raise ValueError(f"unknown robust kernel {config.robust_kernel!r}; expected cauchy, huber, none or gnc")
 
 
 def odometry_factor(i: int, step: np.ndarray, config: GraphConfig) -> gtsam.BetweenFactorPose2:
@@ -108,11 +108,28 @@ def fuse(
     initial = gtsam.Values()
     for i, (x, y, yaw) in enumerate(chain):
         initial.insert(X(i), gtsam.Pose2(c * x - s * y + t[0], s * x + c * y + t[1], yaw + theta))
-    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
+    if config.robust_kernel == "gnc":
+        result = _optimize_gnc(graph, initial, odometry_factors=len(relative))
+    else:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
     marginals = gtsam.Marginals(graph, result)
     poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(n))])
     covs = np.stack([_to_world(marginals.marginalCovariance(X(i)), poses[i, 2]) for i in range(n)])
     return FusionResult(poses, covs)
+
+
+GNC_INLIER_PROBABILITY = 0.99  # a measurement factor counts as inlier below this chi-square quantile (3 DoF)
+
+
+def _optimize_gnc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, odometry_factors: int) -> gtsam.Values:
+    """Graduated non-convexity with the truncated-least-squares loss; the odometry factors (the graph's first
+    ``odometry_factors``) are known inliers. Measurement factors GNC rules out get weight zero."""
+    params = gtsam.GncLMParams()
+    params.setLossType(gtsam.GncLossType.TLS)
+    params.setKnownInliers(list(range(odometry_factors)))
+    optimizer = gtsam.GncLMOptimizer(graph, initial, params)
+    optimizer.setInlierCostThresholdsAtProbability(GNC_INLIER_PROBABILITY)
+    return optimizer.optimize()
 
 
 def fuse_incremental(
@@ -129,6 +146,8 @@ def fuse_incremental(
     n = len(relative) + 1
     if not measured:
         raise ValueError("fuse_incremental: no measurements to anchor the trajectory")
+    if config.robust_kernel == "gnc":
+        raise ValueError("GNC is a batch method; with iSAM2 use the cauchy or huber kernel")
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(relinearize_threshold)
     isam = gtsam.ISAM2(params)

@@ -12,6 +12,17 @@ from sequences.files import atomic_write_bytes
 
 CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
+#: The weights that ship with the project (a translation-stage run folder with its calibration).
+SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cpu"
+
+
+def default_checkpoint(checkpoint: Path | None) -> Path:
+    """``checkpoint``, or the shipped weights when it is None (a clear error where they are missing)."""
+    if checkpoint is not None:
+        return Path(checkpoint)
+    if not (SHIPPED_WEIGHTS / CHECKPOINT_NAME).is_file():
+        raise FileNotFoundError(f"no shipped weights at {SHIPPED_WEIGHTS}; pass --checkpoint RUN")
+    return SHIPPED_WEIGHTS
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> Path:

@@ -10,7 +10,7 @@ the similarity map's peak).
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,7 @@ import torch.nn.functional as F
 
 from localizer.config import GeometryConfig
 from localizer.correlation import subpixel_peak, weighted_ncc
-from localizer.data import body_height_m, open_datasets
+from localizer.data import LogWithMap, body_height_m, open_datasets
 from localizer.metrics import RECALL_HEADER, paper_metrics, recall_cells
 from localizer.model import central_crop, correlation_grid, project_ground
 from localizer.registration import Localizer
@@ -58,32 +58,45 @@ def raw_pixel_ncc(frame_image: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray
     return float(east), float(north)
 
 
-def evaluate(
-    data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, prior: str = "uniform",
-    prior_seed: int = 0, progress: Progress | None = None,
-) -> dict[str, dict[str, float]]:
-    """Register every ``every``-th frame (with ground truth, inside the map) of the towns in ``data``.
+def frames_with_tiles(
+    data: list[Path], geometry: GeometryConfig, every: int = 1, prior: str = "uniform", prior_seed: int = 0,
+    max_frames: int | None = None, progress: Progress | None = None, label: str = "evaluate",
+) -> Iterator[tuple[LogWithMap, Frame, SatelliteTile]]:
+    """Every ``every``-th frame (with ground truth and a prior, its tile inside the map) of the towns in
+    ``data``, with the tile cut around its prior.
 
     ``prior``: ``uniform`` is the paper's protocol (+-20 m per axis along and across the heading, +-10 deg,
     drawn from ``prior_seed``); ``file`` uses the log's own noisy GPS (``oxts_noisy/``).
     """
-    localizer = Localizer.from_checkpoint(checkpoint)
-    g = localizer.config.geometry
-    estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
-    truths: list[np.ndarray] = []
+    g = geometry
     items = open_datasets([Path(d) for d in data], g, prior=prior, prior_seed=prior_seed)
     jobs = [(item, i) for item in items for i in range(0, len(item.log), every)]
     if max_frames is not None:
         jobs = jobs[:max_frames]
     for done, (item, i) in enumerate(jobs, start=1):
         frame: Frame = item.log[i]
+        if progress is not None:
+            progress(label, done, len(jobs))
         if frame.ground_truth is None or frame.prior is None:
             continue
         p = frame.prior
         grid = TileGrid((p.x_m, p.y_m), (g.satellite_px, g.satellite_px), g.satellite_mpp)
         if not item.covers(grid):
             continue
-        tile = item.tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+        yield item, frame, item.tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+
+
+def evaluate(
+    data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, prior: str = "uniform",
+    prior_seed: int = 0, progress: Progress | None = None,
+) -> dict[str, dict[str, float]]:
+    """The paper's table over :func:`frames_with_tiles` of ``data``."""
+    localizer = Localizer.from_checkpoint(checkpoint)
+    g = localizer.config.geometry
+    estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
+    truths: list[np.ndarray] = []
+    for _, frame, tile in frames_with_tiles(data, g, every, prior, prior_seed, max_frames, progress):
+        p = frame.prior
         reg = localizer.register(frame, tile)
         de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), p.yaw_rad, tile, g)
         estimates["prior"].append(p.as_array())
@@ -91,8 +104,6 @@ def evaluate(
         estimates["regressor"].append(reg.regressor_pose.as_array())
         estimates["method"].append(reg.pose.as_array())
         truths.append(frame.ground_truth.as_array())
-        if progress is not None:
-            progress("evaluate", done, len(jobs))
     if not truths:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")
     gt = np.stack(truths)

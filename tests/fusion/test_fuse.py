@@ -91,3 +91,15 @@ def test_isam2_ends_where_batch_levenberg_marquardt_does(kitti_odometry_00):
     incremental = fuse_incremental(relative_poses(odo), measured, GraphConfig())
     assert np.abs(batch.poses[:, :2] - incremental.poses[:, :2]).max() < 0.05
     np.testing.assert_allclose(incremental.covariances[400], batch.covariances[400], rtol=0.05, atol=1e-6)
+
+
+def test_gnc_holds_against_30_percent_confident_outliers(kitti_odometry_00, tmp_path):
+    gt = kitti_odometry_00 / "KITTI_00_gt.txt"
+    meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(outlier_rate=0.3, outlier_max_m=30.0), 5)
+    gnc = fuse_files(kitti_odometry_00 / "KITTI_00_ORB.txt", meas, tmp_path / "g", gt, GraphConfig(robust_kernel="gnc")).metrics["fused"]
+    assert gnc["ate_rmse_m"] <= 1.0 and gnc["outliers_rejected"] > 0.7 * gnc["outliers"]
+    assert gnc["inliers_lost"] < 0.03 * (gnc["measurements"] - gnc["outliers"])
+    from fusion.graph import fuse_incremental
+
+    with pytest.raises(ValueError, match="GNC is a batch method"):
+        fuse_incremental(np.zeros((3, 3)), {0: (np.zeros(3), np.eye(3))}, GraphConfig(robust_kernel="gnc"))

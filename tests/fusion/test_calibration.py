@@ -1,0 +1,58 @@
+import json
+import math
+
+import numpy as np
+import pytest
+
+from fusion.calibration import CALIBRATION_NAME, fit_calibration, load_calibration, mean_nees, save_calibration
+from fusion.measurement import MeasurementRules
+from localizer.correlation import CorrelationGrid
+from localizer.registration import Registration
+from sequences.geometry import PlanarPose
+
+MPP = 0.5
+
+
+def _frames(n: int, sigma_m: float, yaw_sigma_deg: float, seed: int = 0):
+    """Registrations whose peaks sit at the truth plus N(0, sigma_m^2) error, maps of a fixed 3-m blob."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.meshgrid(np.arange(61), np.arange(61), indexing="ij")
+    grid = CorrelationGrid((61, 61), 30, 30, MPP)
+    regs, truths = [], []
+    for k in range(n):
+        truth = np.array([10.0 * k, 5.0, 0.1 * k])
+        err = rng.normal(0, sigma_m, 2)
+        east, north = grid.cell_to_offset_m(cols, rows)
+        sim = 0.4 * np.exp(-0.5 * ((east - err[0]) ** 2 + (north - err[1]) ** 2) / 3.0**2)
+        yaw = truth[2] + math.radians(rng.normal(0, yaw_sigma_deg))
+        prior = PlanarPose(truth[0], truth[1], yaw)
+        regs.append(Registration(k, sim.astype(np.float32), grid, (truth[0], truth[1]), prior, yaw, prior, prior))
+        truths.append(truth)
+    return regs, np.array(truths)
+
+
+def test_fitted_calibration_brings_the_nees_to_the_number_of_dimensions():
+    regs, truths = _frames(80, sigma_m=1.5, yaw_sigma_deg=0.8)
+    base = MeasurementRules()
+    cal = fit_calibration(regs, truths, base)
+    assert cal.nees_before > 6  # the default temperature is far too confident for 1.5-m errors
+    assert cal.nees_after == pytest.approx(3.0, abs=0.5)
+    assert math.degrees(cal.yaw_sigma_rad) == pytest.approx(0.8, rel=0.25)
+    assert cal.temperature > base.temperature and cal.inliers == 80
+    # The fitted rules, applied to fresh frames of the same error model, stay calibrated.
+    fresh_regs, fresh_truths = _frames(80, sigma_m=1.5, yaw_sigma_deg=0.8, seed=1)
+    fresh, _, _ = mean_nees(fresh_regs, fresh_truths, cal.rules(base))
+    assert fresh == pytest.approx(3.0, abs=0.8)
+
+
+def test_calibration_is_stored_beside_the_checkpoint_and_a_missing_one_is_named(tmp_path):
+    regs, truths = _frames(20, sigma_m=1.0, yaw_sigma_deg=0.5)
+    cal = fit_calibration(regs, truths, source="unit test")
+    path = save_calibration(tmp_path, cal)
+    assert path.name == CALIBRATION_NAME and json.loads(path.read_text())["source"] == "unit test"
+    assert load_calibration(tmp_path) == cal
+    with pytest.raises(FileNotFoundError, match="calibration.json"):
+        load_calibration(tmp_path / "elsewhere")
+    (tmp_path / CALIBRATION_NAME).write_text("{not json")
+    with pytest.raises(ValueError, match="not a calibration file"):
+        load_calibration(tmp_path)
