@@ -221,6 +221,89 @@ def fuse_command(
     typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy{', metrics.json' if result.metrics else ''} to {result.out}")
 
 
+def _recorder(rrd: Path | None, spawn: bool, serve: bool):
+    from fusion.viz import NullRecorder, RerunRecorder
+
+    if serve and rrd is not None:
+        _fail(ValueError("--serve streams the recording live; leave out --rrd (or use --spawn with --rrd)"))
+    if rrd is None and not spawn and not serve:
+        return NullRecorder()
+    return RerunRecorder(save=rrd, spawn=spawn, serve=serve)
+
+
+def _print_refine_result(result) -> None:
+    if result.table is not None:
+        typer.echo(result.table)
+    fused = result.metrics["fused"] if result.metrics else None
+    if fused is not None:
+        typer.echo(f"({int(fused['frames'])} frames; {int(fused['measurements_inlier'])} of {int(fused['measurements'])} "
+                   "registrations accepted; recalls in %)")
+    typer.echo(f"registered {result.registered_now} frames now, {len(result.measurements) - result.registered_now} from the cache")
+    typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy, frames.csv, measurements.jsonl, similarity_maps.npz, "
+               f"trajectories.png{', metrics.json, table.txt, errors.png' if fused else ''} to {result.out}")
+    if result.recording is not None:
+        typer.echo(f"rerun recording: {result.recording} (open it with: g2s view {result.recording})")
+
+
+@app.command()
+def refine(
+    log: Annotated[Path, typer.Argument(help="A drive folder in the KITTI raw layout (what g2s synth writes, or a real one).")],
+    map: Annotated[Path, typer.Option("--map", help="A GeoTIFF orthophoto, or a cross-view satmap/ folder.")],
+    out: Annotated[Path, typer.Option(help="Output folder (resumed if it holds this refinement).")],
+    odometry: Annotated[str, typer.Option(help="kiss-icp (the log's lidar), oxts (dead reckoning), or a trajectory file.")] = "kiss-icp",
+    checkpoint: Annotated[Path | None, typer.Option(help="A calibrated translation-stage run (default: the shipped weights).")] = None,
+    every: Annotated[int, typer.Option(min=1, help="Register every k-th frame (keyframes); odometry carries the rest.")] = 1,
+    robust: Annotated[str, typer.Option(help="Robust kernel: cauchy, huber, none or gnc.")] = "cauchy",
+    max_frames: Annotated[int | None, typer.Option(help="Refine only the first N frames.")] = None,
+    prior: Annotated[str, typer.Option(help="auto: oxts_noisy/ where present, else the GPS model; file; gps.")] = "auto",
+    rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
+    spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
+    serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
+) -> None:
+    """Refine a drive log against a satellite map: registrations, calibrated measurements, odometry, factor graph."""
+    from fusion.refine import RefineConfig
+    from fusion.refine import refine as run_refine
+    from sequences.errors import DataError
+
+    config = RefineConfig(odometry=odometry, keyframe_every=every, robust_kernel=robust, prior=prior, max_frames=max_frames)
+    try:
+        result = run_refine(log, map, out, checkpoint, config, progress=_ProgressBars().update, recorder=_recorder(rrd, spawn, serve))
+    except (DataError, ValueError, FileNotFoundError) as e:
+        _fail(e)
+    _print_refine_result(result)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Where the demo writes its town, outputs and recording.")] = Path("g2s-demo"),
+    frames: Annotated[int, typer.Option(min=20, help="Frames of the demo drive.")] = 300,
+    seed: Annotated[int, typer.Option(help="Seed of the demo town (never trained on).")] = 4242,
+    rrd: Annotated[bool, typer.Option(help="Write a rerun recording.")] = True,
+) -> None:
+    """The main job on an embedded default: a held-out synthetic town drive, the shipped weights, KISS-ICP, fusion."""
+    from fusion.demo import run_demo
+
+    try:
+        result = run_demo(out, frames=frames, seed=seed, record=rrd, progress=_ProgressBars().update)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(e)
+    _print_refine_result(result.refined)
+    typer.echo(f"demo took {result.seconds:.0f} s (town {result.town_seconds:.0f} s, refinement {result.seconds - result.town_seconds:.0f} s)")
+
+
+@app.command()
+def view(recording: Annotated[Path, typer.Argument(help="A .rrd recording written by g2s refine or g2s demo.")]) -> None:
+    """Open a rerun recording in the rerun viewer."""
+    import shutil
+    import subprocess
+    import sys
+
+    if not recording.is_file():
+        _fail(FileNotFoundError(f"{recording}: no such recording"))
+    viewer = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    raise typer.Exit(subprocess.call([viewer, str(recording)]))
+
+
 @app.command("simulate-registrations")
 def simulate_command(
     gt: Annotated[Path, typer.Option(help="Ground-truth trajectory (KITTI camera convention, or .tum).")],

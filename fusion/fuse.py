@@ -37,10 +37,25 @@ class FuseOutputs:
     metrics: dict[str, dict[str, float]] | None
 
 
-def _gps_row(relative: np.ndarray, gt: np.ndarray, times_s: np.ndarray, config: GraphConfig, seed: int) -> np.ndarray:
-    prior = gps_prior(gt, times_s, GpsNoiseModel(), np.random.default_rng(seed))
+def gps_odometry_poses(relative: np.ndarray, gps_poses: np.ndarray, config: GraphConfig) -> np.ndarray:
+    """The usual alternative without a satellite: a GPS/compass prior factor on every pose, with odometry."""
     cov = np.diag([GPS_SIGMA_M**2, GPS_SIGMA_M**2, np.deg2rad(GPS_YAW_SIGMA_DEG) ** 2])
-    return fuse(relative, {i: (p, cov) for i, p in enumerate(prior)}, config).poses
+    return fuse(relative, {i: (p, cov) for i, p in enumerate(gps_poses)}, config).poses
+
+
+def _gps_row(relative: np.ndarray, gt: np.ndarray, times_s: np.ndarray, config: GraphConfig, seed: int) -> np.ndarray:
+    """For logs without GPS: priors drawn from the realistic GPS model around the ground truth."""
+    return gps_odometry_poses(relative, gps_prior(gt, times_s, GpsNoiseModel(), np.random.default_rng(seed)), config)
+
+
+def comparison_rows(estimates: dict[str, np.ndarray], gt: np.ndarray, fused_covariances: np.ndarray) -> dict[str, dict[str, float]]:
+    """The comparison table's figures for each row of ``estimates`` ((N, 3), NaN where a row has no estimate);
+    the ``fused`` row also gets the NEES of its covariances."""
+    rows = {}
+    for name, est in estimates.items():
+        ok = np.all(np.isfinite(est), axis=1)
+        rows[name] = trajectory_metrics(est[ok], gt[ok], fused_covariances[ok] if name == "fused" else None)
+    return rows
 
 
 REJECT_CHI2_3DOF = 11.34  # 99 % quantile of chi-square with 3 degrees of freedom
@@ -118,11 +133,7 @@ def fuse_files(
         per_frame[r.frame] = r.pose
     estimates = {"odometry": odometry_only, "gps_odometry": _gps_row(relative, gt, times, config, seed),
                  "per_frame": per_frame, "fused": result.poses}
-    rows = {}
-    for name in ROWS:
-        est = estimates[name]
-        ok = np.all(np.isfinite(est), axis=1)
-        rows[name] = trajectory_metrics(est[ok], gt[ok], result.covariances[ok] if name == "fused" else None)
+    rows = comparison_rows(estimates, gt, result.covariances)
     rows["fused"].update(_rejections(records, result.poses, result.covariances))
     atomic_write_text(out / "metrics.json", json.dumps(rows, indent=2) + "\n")
     return FuseOutputs(out, rows)

@@ -46,3 +46,32 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         found = ckpt.get("version") if isinstance(ckpt, dict) else None
         raise ValueError(f"{path}: checkpoint version {found!r}, this code reads version {CHECKPOINT_VERSION}")
     return ckpt
+
+
+def export_weights(run: Path, out: Path, half: bool = True) -> Path:
+    """A translation-stage run -> a small inference checkpoint in ``out`` (no optimizer state, no loss history;
+    float16 weights when ``half``; loaded back into float32 modules). The run's ``calibration.json`` comes along."""
+    ckpt = load_checkpoint(Path(run))
+    if ckpt.get("stage") != "translation" or "rotation" not in ckpt:
+        raise ValueError(f"{run}: not a translation-stage checkpoint (it holds {ckpt.get('stage')!r}); export the translation run")
+
+    def shrink(state: dict) -> dict:
+        # Tensors shared between modules (one extractor for ground and satellite) stay shared: one copy on disk.
+        done: dict[tuple[int, tuple], torch.Tensor] = {}
+        out = {}
+        for k, v in state.items():
+            key = (v.data_ptr(), tuple(v.shape))
+            if key not in done:
+                done[key] = v.half() if half and v.is_floating_point() else v
+            out[k] = done[key]
+        return out
+
+    payload = {"stage": "translation", "config": ckpt["config"], "step": ckpt["step"],
+               "rotation": shrink(ckpt["rotation"]), "translation": shrink(ckpt["translation"]), "exported_from": str(run)}
+    out = Path(out)
+    path = save_checkpoint(out / CHECKPOINT_NAME, payload)
+    src = Path(run) if Path(run).is_dir() else Path(run).parent
+    for name in ("calibration.json", "config.json"):
+        if (src / name).is_file():
+            atomic_write_bytes(out / name, (src / name).read_bytes())
+    return path

@@ -55,7 +55,16 @@ def project_ground(
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """Ground images -> overhead features (B, C, n, n), projected confidence (B, 1, n, n) or None, mask (B, 1, n, n)."""
     feats, conf = extractor(ground)
-    Kf = feature_intrinsics(K, ground.shape[-2:], feats.shape[-2:])
+    return project_extracted(feats, conf, geometry, ground.shape[-2:], K, T_cam_body, body_height_m, yaw_rad)
+
+
+def project_extracted(
+    feats: torch.Tensor, conf: torch.Tensor | None, geometry: GeometryConfig, image_hw: tuple[int, int], K: torch.Tensor,
+    T_cam_body: torch.Tensor, body_height_m: torch.Tensor, yaw_rad: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Ground features (B, C, Hf, Wf) and confidence (B, 1, Hf, Wf) or None of images of ``image_hw`` ->
+    as :func:`project_ground`."""
+    Kf = feature_intrinsics(K, image_hw, feats.shape[-2:])
     grid = overhead_grid(geometry)
     stacked = feats if conf is None else torch.cat([feats, conf], dim=1)
     projected, mask = project_to_overhead(stacked, grid, Kf, T_cam_body, body_height_m, yaw_rad)
@@ -119,8 +128,17 @@ class TranslationEstimator(nn.Module):
         self, ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor, yaw_rad: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> kernels C_g * F_g (B, C, k, k), their mask (B, 1, k, k), and the projected confidence (B, 1, n, n)."""
-        feats, conf, mask = project_ground(self.ground_extractor, self.geometry, ground, K, T_cam_body, body_height_m, yaw_rad)
-        return central_crop(conf * feats, self.geometry), central_crop(mask, self.geometry), conf
+        feats, conf = self.ground_extractor(ground)
+        kernels, mask, projected_conf, _ = self.kernels_from_features(feats, conf, ground.shape[-2:], K, T_cam_body, body_height_m, yaw_rad)
+        return kernels, mask, projected_conf
+
+    def kernels_from_features(
+        self, feats: torch.Tensor, conf: torch.Tensor, image_hw: tuple[int, int], K: torch.Tensor, T_cam_body: torch.Tensor,
+        body_height_m: torch.Tensor, yaw_rad: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Extracted ground features -> kernels, kernel mask, projected confidence and the projected features (B, C, n, n)."""
+        projected, projected_conf, mask = project_extracted(feats, conf, self.geometry, image_hw, K, T_cam_body, body_height_m, yaw_rad)
+        return central_crop(projected_conf * projected, self.geometry), central_crop(mask, self.geometry), projected_conf, projected
 
     def satellite_features(self, satellite: torch.Tensor) -> torch.Tensor:
         feats, _ = self.satellite_extractor(satellite)

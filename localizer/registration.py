@@ -35,6 +35,7 @@ class Registration:
     yaw_rad: float  # estimated heading
     regressor_pose: PlanarPose  # the rotation stage's own (coarse) translation and heading
     pose: PlanarPose  # the similarity map's peak (sub-cell) with the estimated heading
+    views: "RegistrationViews | None" = None  # what the network saw, for inspection (rerun); kept on request
 
     def cell_to_en(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Output cells -> local (east, north) of the body."""
@@ -46,6 +47,15 @@ class Registration:
         h, w = self.similarity.shape
         rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
         return self.cell_to_en(rows, cols)
+
+
+@dataclass(frozen=True)
+class RegistrationViews:
+    """Intermediate images of one registration, for inspection."""
+
+    confidence: np.ndarray  # (Hf, Wf) float32 in [0, 1]: the ground branch's confidence at feature resolution
+    overhead: np.ndarray  # (n, n) float32: norm of the projected, confidence-weighted ground features (north up)
+    overhead_mask: np.ndarray  # (n, n) bool: cells the camera sees
 
 
 class Localizer:
@@ -67,8 +77,11 @@ class Localizer:
         return cls(config, rotation, translation)
 
     @torch.no_grad()
-    def register(self, frame: Frame, tile: SatelliteTile, prior: PlanarPose | None = None) -> Registration:
-        """Register one frame against a north-up tile centred on its prior (at the configured size and m/px)."""
+    def register(self, frame: Frame, tile: SatelliteTile, prior: PlanarPose | None = None, keep_views: bool = False) -> Registration:
+        """Register one frame against a north-up tile centred on its prior (at the configured size and m/px).
+
+        ``keep_views`` keeps the confidence map and the projected overhead features in ``Registration.views``.
+        """
         geometry = self.config.geometry
         prior = prior or frame.prior
         if prior is None:
@@ -89,7 +102,15 @@ class Localizer:
         units = self.rotation.forward_ground(ground, K_t, T, h, yaw0, sat)
         shift, dyaw = self.rotation.to_metric(units)
         yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
-        kernels, mask, _ = self.translation.ground_kernels(ground, K_t, T, h, torch.tensor([yaw], dtype=torch.float32))
+        feats, conf = self.translation.ground_extractor(ground)
+        kernels, mask, proj_conf, projected = self.translation.kernels_from_features(
+            feats, conf, ground.shape[-2:], K_t, T, h, torch.tensor([yaw], dtype=torch.float32)
+        )
+        views = None
+        if keep_views:
+            weighted = (proj_conf * projected)[0].norm(dim=0)
+            views = RegistrationViews(conf[0, 0].numpy().astype(np.float32), weighted.numpy().astype(np.float32),
+                                      (proj_conf[0, 0] > 0).numpy())
         sim = self.translation.similarity(kernels, mask, self.translation.satellite_features(sat))[0, 0]
         row, col, _ = subpixel_peak(sim)
         grid = self.translation.grid
@@ -104,4 +125,5 @@ class Localizer:
             yaw_rad=yaw,
             regressor_pose=PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), yaw),
             pose=PlanarPose(cx + de, cy + dn, yaw),
+            views=views,
         )

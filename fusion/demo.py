@@ -1,0 +1,48 @@
+"""``g2s demo``: the main job on an embedded default, with no arguments.
+
+1. A synthetic town from a seed no shipped model was trained on, with one drive through its streets
+   (turns at junctions), written in the KITTI raw layout with its GeoTIFF orthophoto (reused when present).
+2. ``g2s refine`` on it: the shipped, calibrated weights; KISS-ICP on its lidar; the factor graph.
+3. The comparison table, and where the recording, plots and trajectory were written.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from fusion.refine import RefineConfig, RefineResult, refine
+from fusion.viz import NullRecorder, RerunRecorder
+from sequences.synthetic.synth import synthesize
+
+DEMO_SEED = 4242  # no shipped model was trained or calibrated on this town
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    town: Path
+    refined: RefineResult
+    seconds: float
+    town_seconds: float
+
+
+def demo_town(out: Path, frames: int, seed: int, progress=None) -> tuple[Path, float]:
+    """The demo town (generated once) -> (its drive folder, seconds spent generating it)."""
+    town = Path(out) / f"town_{seed}_{frames}"
+    started = time.perf_counter()
+    if not (town / "town.json").is_file():
+        synthesize(town, seed=seed, frames=frames, drives=1, preset="cpu", progress=progress)
+    drive = next((town / "raw").glob("*/*_drive_*_sync"))
+    return drive, time.perf_counter() - started
+
+
+def run_demo(out: Path = Path("g2s-demo"), frames: int = 300, seed: int = DEMO_SEED, record: bool = True,
+             checkpoint: Path | None = None, progress=None) -> DemoResult:
+    started = time.perf_counter()
+    drive, town_seconds = demo_town(out, frames, seed, progress)
+    town = drive.parents[2]
+    recorder = RerunRecorder(save=Path(out) / "demo.rrd") if record else NullRecorder()
+    result = refine(drive, town / "map" / "orthophoto.tif", Path(out) / "refined", checkpoint,
+                    RefineConfig(odometry="kiss-icp"), progress=progress, recorder=recorder)
+    return DemoResult(town, result, time.perf_counter() - started, town_seconds)

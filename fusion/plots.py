@@ -1,0 +1,98 @@
+"""PNG plots of a refinement, drawn with OpenCV: the trajectories over the satellite map, and cumulative
+error curves (share of frames within an error) of lateral, longitudinal and yaw error for each row."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from localizer.metrics import heading_frame_errors
+from sequences.files import atomic_write_bytes
+from sequences.satellite_map import SatelliteMap
+
+#: BGR colour of each trajectory or comparison row.
+COLOURS = {
+    "ground truth": (40, 200, 40), "gps prior": (0, 165, 255), "per frame": (255, 120, 0), "fused": (40, 40, 230),
+    "odometry": (180, 180, 180), "gps_odometry": (0, 165, 255), "per_frame": (255, 120, 0),
+}
+MAX_PLOT_PX = 1600
+
+
+def _write_png(path, image: np.ndarray):
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError(f"{path}: could not encode the plot")
+    return atomic_write_bytes(path, data.tobytes())
+
+
+def write_trajectory_plot(path, satellite: SatelliteMap, trajectories: dict[str, np.ndarray | None], margin_m: float = 25.0):
+    """Trajectories ((N, 3) local poses; NaN rows skipped; None skipped) over a north-up cut of the map."""
+    finite = [t[np.all(np.isfinite(t[:, :2]), axis=1), :2] for t in trajectories.values() if t is not None]
+    xy = np.vstack([f for f in finite if len(f)])
+    lo, hi = xy.min(0) - margin_m, xy.max(0) + margin_m
+    extent = hi - lo
+    mpp = max(float(extent.max()) / MAX_PLOT_PX, 0.25)
+    w, h = (int(np.ceil(e / mpp)) for e in extent)
+    tile = satellite.cut_tile(tuple((lo + hi) / 2), (h, w), mpp, allow_outside=True)
+    canvas = cv2.cvtColor(np.ascontiguousarray(tile.image), cv2.COLOR_RGB2BGR)
+    canvas = (0.6 * canvas).astype(np.uint8)  # darken so the lines stand out
+    for name, t in trajectories.items():
+        if t is None:
+            continue
+        colour = COLOURS.get(name, (255, 255, 255))
+        ok = np.all(np.isfinite(t[:, :2]), axis=1)
+        col, row = tile.grid.en_to_pixel(t[ok, 0], t[ok, 1])
+        pts = np.stack([col, row], axis=1).round().astype(np.int32)
+        if name == "per frame":
+            for c, r in pts:
+                cv2.circle(canvas, (int(c), int(r)), 2, colour, -1, cv2.LINE_AA)
+        else:
+            cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, colour, 2, cv2.LINE_AA)
+    for k, name in enumerate(n for n, t in trajectories.items() if t is not None):
+        y = 24 + 22 * k
+        cv2.rectangle(canvas, (10, y - 12), (26, y + 2), COLOURS.get(name, (255, 255, 255)), -1)
+        cv2.putText(canvas, name, (32, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(canvas, f"{mpp:.2f} m/px, north up", (10, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (255, 255, 255), 1, cv2.LINE_AA)
+    return _write_png(path, canvas)
+
+
+def cumulative_share(errors: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Share of ``errors`` (absolute values) at or below each threshold."""
+    e = np.sort(np.abs(np.asarray(errors, float)))
+    return np.searchsorted(e, thresholds, side="right") / max(len(e), 1)
+
+
+def write_error_curves(path, estimates: dict[str, np.ndarray], ground_truth: np.ndarray, max_error: float = 10.0):
+    """Three panels (lateral m, longitudinal m, yaw deg): share of frames within an error, one curve per row."""
+    panel_w, panel_h, pad = 420, 320, 50
+    canvas = np.full((panel_h + 2 * pad, 3 * (panel_w + pad) + pad, 3), 255, np.uint8)
+    thresholds = np.linspace(0, max_error, 201)
+    errors = {}
+    for name, est in estimates.items():
+        ok = np.all(np.isfinite(est), axis=1)
+        if ok.any():
+            e = heading_frame_errors(est[ok], ground_truth[ok])
+            errors[name] = (e["lateral_m"], e["longitudinal_m"], e["yaw_deg"])
+    for k, (title, unit) in enumerate((("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg"))):
+        x0, y0 = pad + k * (panel_w + pad), pad
+        cv2.rectangle(canvas, (x0, y0), (x0 + panel_w, y0 + panel_h), (0, 0, 0), 1)
+        cv2.putText(canvas, f"{title} error ({unit})", (x0, y0 - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        for tick in range(0, int(max_error) + 1, 2):
+            x = x0 + int(tick / max_error * panel_w)
+            cv2.line(canvas, (x, y0 + panel_h), (x, y0 + panel_h + 5), (0, 0, 0), 1)
+            cv2.putText(canvas, str(tick), (x - 5, y0 + panel_h + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        for share in (0.5, 1.0):
+            y = y0 + panel_h - int(share * panel_h)
+            cv2.line(canvas, (x0, y), (x0 + panel_w, y), (220, 220, 220), 1)
+            cv2.putText(canvas, f"{share:.1f}", (x0 - 30, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        for name, (lat, lon, yaw) in errors.items():
+            values = (lat, lon, yaw)[k]
+            share = cumulative_share(values, thresholds)
+            pts = np.stack([x0 + thresholds / max_error * panel_w, y0 + panel_h - share * panel_h], axis=1)
+            cv2.polylines(canvas, [pts.round().astype(np.int32).reshape(-1, 1, 2)], False, COLOURS.get(name, (0, 0, 0)), 2, cv2.LINE_AA)
+    for j, name in enumerate(errors):
+        x = pad + j * 160
+        cv2.rectangle(canvas, (x, canvas.shape[0] - 22), (x + 14, canvas.shape[0] - 10), COLOURS.get(name, (0, 0, 0)), -1)
+        cv2.putText(canvas, name, (x + 20, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return _write_png(path, canvas)

@@ -1,0 +1,397 @@
+"""``g2s refine``: a drive log and a satellite map in, a refined trajectory out.
+
+Table of contents of :func:`refine` (each step a function below):
+1. ``open_inputs``: the log (priors from its noisy GPS/compass, ``oxts_noisy/``, or the GPS model), the map
+   (a GeoTIFF or a cross-view tile folder), the checkpoint and its calibration; the output folder's config.
+2. ``register_frames``: a satellite tile around each keyframe's prior -> ``Localizer.register``; every
+   registration is cached in ``DIR/registrations/`` as it is made, so a second run (or one after an
+   interruption) registers nothing twice.
+3. ``measurements_from``: similarity maps -> calibrated pose measurements (``measurements.jsonl``).
+4. ``odometry_for``: KISS-ICP on the lidar, OXTS dead reckoning, or a trajectory file.
+5. ``fuse``: the GTSAM factor graph (``fusion.graph``).
+6. ``write_outputs``: ``fused.tum``, ``fused.kitti``, ``covariances.npy``, ``frames.csv``, ``similarity_maps.npz``,
+   and with ground truth ``metrics.json`` and the comparison table; plots (``trajectories.png``, ``errors.png``).
+7. Optionally a rerun recording (``fusion.viz``).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from fusion.calibration import Calibration, load_calibration
+from fusion.fuse import comparison_rows, format_table, gps_odometry_poses
+from fusion.graph import FusionResult, GraphConfig, fuse
+from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
+from fusion.measurement_io import MeasurementRecord, write_measurements
+from fusion.odometry import Odometry, OdometryNoise, kiss_icp_odometry, oxts_dead_reckoning, read_odometry_file, relative_poses
+from fusion.plots import write_error_curves, write_trajectory_plot
+from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
+from localizer.correlation import CorrelationGrid
+from localizer.registration import Localizer, Registration, RegistrationViews
+from sequences.errors import DataError
+from sequences.files import atomic_write_bytes, atomic_write_text
+from sequences.geometry import PlanarPose
+from sequences.kitti_raw import NOISY_OXTS, KittiRawLog, KittiRawOptions
+from sequences.satellite_map import GeoTiffMap, SatelliteMap, TileGrid
+from sequences.trajectory_io import planar_to_kitti_camera_poses, planar_to_poses, write_kitti_trajectory, write_tum_trajectory
+
+log = logging.getLogger(__name__)
+Progress = Callable[[str, int, int], None]
+REGISTRATIONS_DIR = "registrations"
+CONFIG_NAME = "config.json"
+#: Default ground band KISS-ICP drops on logs whose roads are flat (see ``fusion.odometry.kiss_icp_poses``).
+KISS_ICP_GROUND_BAND_M = 0.2
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Everything that decides a refinement's result; written to ``DIR/config.json`` and checked on a rerun."""
+
+    odometry: str = "kiss-icp"  # kiss-icp | oxts | a trajectory file (KITTI camera convention or .tum)
+    keyframe_every: int = 1  # register every k-th frame; odometry carries the rest
+    robust_kernel: str = "cauchy"
+    kiss_icp_ground_band_m: float | None = KISS_ICP_GROUND_BAND_M
+    odometry_noise: OdometryNoise = field(default_factory=OdometryNoise)
+    prior: str = "auto"  # auto: oxts_noisy/ where the log has it, else the GPS model; file; gps
+    prior_seed: int = 0
+    max_frames: int | None = None  # refine only the first N frames (quick looks)
+
+    def graph(self) -> GraphConfig:
+        return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise)
+
+
+@dataclass(frozen=True)
+class RefineInputs:
+    log: KittiRawLog
+    satellite: SatelliteMap
+    localizer: Localizer
+    calibration: Calibration
+    checkpoint: Path
+    frames: int  # how many frames of the log are refined
+    keyframes: list[int]  # the frames to register: every k-th whose tile lies inside the map
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    out: Path
+    poses: np.ndarray  # (N, 3) fused
+    covariances: np.ndarray  # (N, 3, 3)
+    measurements: list[PoseMeasurement]
+    metrics: dict[str, dict[str, float]] | None
+    registered_now: int  # registrations computed in this run (the rest came from the cache)
+    recording: Path | None = None
+
+    @property
+    def table(self) -> str | None:
+        return format_table(self.metrics) if self.metrics else None
+
+
+# 1. Inputs ---------------------------------------------------------------------------------------------
+
+def open_map(path: Path, log_: KittiRawLog) -> SatelliteMap:
+    """A GeoTIFF orthophoto, or a cross-view tile folder (``satmap/`` root) for this log."""
+    path = Path(path)
+    if path.is_file():
+        return GeoTiffMap(path, log_.local_frame)
+    if path.is_dir():
+        from sequences.cross_view import tile_map_for_log
+
+        return tile_map_for_log(path, log_)
+    raise DataError(path, "map not found: expected a GeoTIFF file or a cross-view satmap/ folder")
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def _identity(log_dir: Path, map_path: Path, checkpoint: Path, config: RefineConfig) -> dict:
+    ckpt_file = checkpoint / CHECKPOINT_NAME if checkpoint.is_dir() else checkpoint
+    return {"log": str(Path(log_dir).resolve()), "map": str(Path(map_path).resolve()),
+            "checkpoint": str(checkpoint.resolve()), "checkpoint_sha256": _file_digest(ckpt_file), "config": asdict(config)}
+
+
+def prepare_output(out: Path, identity: dict) -> None:
+    """Create ``out`` with its config, or check that the config already there is this one (nothing is overwritten)."""
+    out = Path(out)
+    path = out / CONFIG_NAME
+    if path.is_file():
+        stored = json.loads(path.read_text())
+        different = sorted(k for k in set(stored) | set(identity) if stored.get(k) != identity.get(k))
+        if different:
+            raise ValueError(f"{out}: holds results of a different refinement ({', '.join(different)} differ); "
+                             "pick another --out or remove it")
+        return
+    if out.exists() and any(p.name != REGISTRATIONS_DIR for p in out.iterdir()):
+        raise ValueError(f"{out}: exists and is not a g2s refine output folder; pick another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(identity, indent=2) + "\n")
+
+
+def open_inputs(log_dir: Path, map_path: Path, checkpoint: Path | None, config: RefineConfig) -> RefineInputs:
+    checkpoint = default_checkpoint(checkpoint)
+    localizer = Localizer.from_checkpoint(checkpoint)
+    calibration = load_calibration(checkpoint)
+    g = localizer.config.geometry
+    prior = config.prior
+    if prior == "auto":
+        prior = "file" if (Path(log_dir) / NOISY_OXTS).is_dir() else "gps"
+    log_ = KittiRawLog(Path(log_dir), KittiRawOptions(image_size_wh=tuple(g.ground_size_wh), prior=prior, prior_seed=config.prior_seed))
+    if config.odometry == "kiss-icp" and not log_.has_lidar:
+        raise DataError(log_.drive_dir, "--odometry kiss-icp needs velodyne_points/, which this log lacks; "
+                                        "use --odometry oxts or a trajectory file")
+    satellite = open_map(map_path, log_)
+    n = len(log_) if config.max_frames is None else min(len(log_), config.max_frames)
+    priors = log_.prior_poses()
+    if priors is None:
+        raise DataError(log_.drive_dir, "no prior poses (GPS/compass) to refine")
+    keyframes = list(range(0, n, config.keyframe_every))
+    inside = [i for i in keyframes if satellite.covers(TileGrid(tuple(priors[i, :2]), (g.satellite_px,) * 2, g.satellite_mpp))]
+    if not inside:
+        raise DataError(Path(map_path), f"does not cover the drive: no keyframe's {g.satellite_px}-px tile at "
+                                        f"{g.satellite_mpp} m/px lies inside it ({log_.drive_dir.name}, {len(keyframes)} keyframes)")
+    if len(inside) < len(keyframes):
+        log.warning("%d of %d keyframes have tiles reaching outside %s: they get no registration (odometry carries them)",
+                    len(keyframes) - len(inside), len(keyframes), Path(map_path).name)
+    return RefineInputs(log_, satellite, localizer, calibration, checkpoint, n, inside)
+
+
+# 2. Registrations, cached --------------------------------------------------------------------------------
+
+def _cache_path(out: Path, frame: int) -> Path:
+    return Path(out) / REGISTRATIONS_DIR / f"frame_{frame:06d}.npz"
+
+
+def save_registration(path: Path, reg: Registration) -> None:
+    g = reg.grid
+    arrays = {
+        "frame": np.array(reg.frame_index), "similarity": reg.similarity,
+        "grid": np.array([g.size_hw[0], g.size_hw[1], g.crop_row, g.crop_col, g.metres_per_cell], dtype=np.float64),
+        "tile_centre_en": np.array(reg.tile_centre_en), "prior": reg.prior.as_array(), "yaw": np.array(reg.yaw_rad),
+        "regressor_pose": reg.regressor_pose.as_array(), "pose": reg.pose.as_array(),
+    }
+    if reg.views is not None:
+        arrays.update(confidence=reg.views.confidence.astype(np.float16), overhead=reg.views.overhead.astype(np.float16),
+                      overhead_mask=reg.views.overhead_mask)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_registration(path: Path) -> Registration:
+    with np.load(path) as z:
+        h, w, r, c, mpc = z["grid"]
+        views = None
+        if "confidence" in z:
+            views = RegistrationViews(z["confidence"].astype(np.float32), z["overhead"].astype(np.float32), z["overhead_mask"])
+        return Registration(
+            frame_index=int(z["frame"]), similarity=z["similarity"], grid=CorrelationGrid((int(h), int(w)), int(r), int(c), float(mpc)),
+            tile_centre_en=(float(z["tile_centre_en"][0]), float(z["tile_centre_en"][1])),
+            prior=PlanarPose.from_array(z["prior"]), yaw_rad=float(z["yaw"]),
+            regressor_pose=PlanarPose.from_array(z["regressor_pose"]), pose=PlanarPose.from_array(z["pose"]), views=views,
+        )
+
+
+def register_frames(inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None) -> tuple[list[Registration], int]:
+    """Registrations of ``keyframes``, from the cache where they are there; -> (registrations, how many were computed)."""
+    g = inputs.localizer.config.geometry
+    regs, computed = [], 0
+    for done, i in enumerate(keyframes, start=1):
+        path = _cache_path(out, i)
+        reg = None
+        if path.is_file():
+            try:
+                reg = load_registration(path)
+            except (OSError, ValueError, KeyError) as e:  # a damaged cache entry is registered again
+                log.warning("%s: unreadable cached registration (%s); registering again", path, e)
+        if reg is None:
+            frame = inputs.log[i]
+            p = frame.prior
+            tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+            reg = inputs.localizer.register(frame, tile, keep_views=True)
+            save_registration(path, reg)
+            computed += 1
+        regs.append(reg)
+        if progress is not None:
+            progress("register", done, len(keyframes))
+    return regs, computed
+
+
+# 3. Measurements ----------------------------------------------------------------------------------------
+
+def measurements_from(regs: list[Registration], times_s: np.ndarray, rules: MeasurementRules) -> list[PoseMeasurement]:
+    return [measurement_from_registration(r, float(times_s[r.frame_index]), rules) for r in regs]
+
+
+def measurement_records(measurements: list[PoseMeasurement]) -> list[MeasurementRecord]:
+    return [MeasurementRecord(m.frame, m.t_s, np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov,
+                              {"peak_ratio": m.peak_ratio, "entropy": m.entropy, "mode_mass": m.mode_mass, "inlier": m.inlier})
+            for m in measurements]
+
+
+# 4. Odometry --------------------------------------------------------------------------------------------
+
+def odometry_for(inputs: RefineInputs, config: RefineConfig) -> Odometry:
+    """The configured odometry over the refined frames (N poses)."""
+    log_, n = inputs.log, inputs.frames
+    if config.odometry == "kiss-icp":
+        source = log_ if n == len(log_) else _FirstFrames(log_, n)
+        odo = kiss_icp_odometry(source, ground_band_m=config.kiss_icp_ground_band_m)
+    elif config.odometry == "oxts":
+        odo = oxts_dead_reckoning(log_)
+    else:
+        odo = read_odometry_file(Path(config.odometry))
+    if len(odo.poses) < n:
+        raise DataError(Path(config.odometry) if config.odometry not in ("kiss-icp", "oxts") else log_.drive_dir,
+                        f"odometry has {len(odo.poses)} poses for the log's {n} frames")
+    return Odometry(odo.poses[:n], None if odo.timestamps_s is None else odo.timestamps_s[:n])
+
+
+class _FirstFrames:
+    """The first ``n`` frames of a log, as KISS-ICP odometry reads it."""
+
+    def __init__(self, log_: KittiRawLog, n: int) -> None:
+        self._log, self._n = log_, n
+        self.drive_dir, self.options, self.calibration, self.has_lidar = log_.drive_dir, log_.options, log_.calibration, log_.has_lidar
+        self.timestamps_s = log_.timestamps_s[:n]
+
+    def __len__(self) -> int:
+        return self._n
+
+    def lidar(self, i: int) -> np.ndarray | None:
+        return self._log.lidar(i)
+
+
+# 6. Outputs ---------------------------------------------------------------------------------------------
+
+FRAME_COLUMNS = (
+    "frame", "t", "prior_x", "prior_y", "prior_yaw", "per_frame_x", "per_frame_y", "per_frame_yaw",
+    "fused_x", "fused_y", "fused_yaw", "fused_cov_xx", "fused_cov_xy", "fused_cov_yy", "fused_cov_yawyaw",
+    "meas_cov_xx", "meas_cov_xy", "meas_cov_yy", "meas_cov_yawyaw", "peak_ratio", "entropy", "mode_mass", "inlier",
+    "gt_x", "gt_y", "gt_yaw",
+)
+
+
+def write_frames_csv(path: Path, times_s: np.ndarray, priors: np.ndarray, fused: FusionResult,
+                     measurements: dict[int, PoseMeasurement], gt: np.ndarray | None) -> Path:
+    """One row per frame: prior, per-frame estimate (keyframes), fused pose, covariances, quality, inlier flag."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(FRAME_COLUMNS)
+    nan4 = ["", "", "", ""]
+    for i in range(len(fused.poses)):
+        m = measurements.get(i)
+        c = fused.covariances[i]
+        row = [i, f"{times_s[i]:.6f}", *(f"{v:.4f}" for v in priors[i]),
+               *((f"{m.x_m:.4f}", f"{m.y_m:.4f}", f"{m.yaw_rad:.6f}") if m else ("", "", "")),
+               *(f"{v:.4f}" for v in fused.poses[i]), *(f"{v:.6g}" for v in (c[0, 0], c[0, 1], c[1, 1], c[2, 2])),
+               *((f"{v:.6g}" for v in (m.cov[0, 0], m.cov[0, 1], m.cov[1, 1], m.cov[2, 2])) if m else nan4),
+               *((f"{m.peak_ratio:.4g}", f"{m.entropy:.4f}", f"{m.mode_mass:.4f}", int(m.inlier)) if m else nan4),
+               *((f"{v:.4f}" for v in gt[i]) if gt is not None else ("", "", ""))]
+        writer.writerow(row)
+    return atomic_write_text(path, buffer.getvalue())
+
+
+def write_similarity_maps(path: Path, regs: list[Registration]) -> Path:
+    """All similarity maps of the log in one ``.npz``: ``maps`` (K, h, w), ``frames``, and each map's metric grid
+    (``tile_centre_en`` (K, 2), ``crop_rc`` (2,), ``metres_per_cell``): cell (r, c) is the body at
+    tile centre + ((c - crop_c) * m, -(r - crop_r) * m)."""
+    buffer = io.BytesIO()
+    g = regs[0].grid
+    np.savez_compressed(buffer, maps=np.stack([r.similarity for r in regs]), frames=np.array([r.frame_index for r in regs]),
+                        tile_centre_en=np.array([r.tile_centre_en for r in regs]), crop_rc=np.array([g.crop_row, g.crop_col]),
+                        metres_per_cell=np.array(g.metres_per_cell))
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def write_trajectories(out: Path, poses: np.ndarray, times_s: np.ndarray) -> None:
+    write_tum_trajectory(out / "fused.tum", planar_to_poses(poses), times_s)
+    write_kitti_trajectory(out / "fused.kitti", planar_to_kitti_camera_poses(poses))
+
+
+def write_covariances(path: Path, covariances: np.ndarray) -> Path:
+    buffer = io.BytesIO()
+    np.save(buffer, covariances)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+# The pipeline -------------------------------------------------------------------------------------------
+
+def refine(
+    log_dir: Path, map_path: Path, out: Path, checkpoint: Path | None = None, config: RefineConfig = RefineConfig(),
+    progress: Progress | None = None, recorder=None,
+) -> RefineResult:
+    """Refine one drive log against a satellite map; see the module's table of contents.
+
+    ``recorder``: a ``fusion.viz`` recorder (rerun) or None.
+    """
+    if config.keyframe_every < 1:
+        raise ValueError(f"keyframe_every must be >= 1, got {config.keyframe_every}")
+    out = Path(out)
+    inputs = open_inputs(log_dir, map_path, checkpoint, config)
+    prepare_output(out, _identity(log_dir, map_path, inputs.checkpoint, config))
+    n, log_ = inputs.frames, inputs.log
+    regs, computed = register_frames(inputs, out, inputs.keyframes, progress)
+    times = log_.timestamps_s[:n]
+    rules = inputs.calibration.rules(MeasurementRules())
+    measurements = measurements_from(regs, times, rules)
+    write_measurements(out / "measurements.jsonl", measurement_records(measurements),
+                       (log_.local_frame.origin_lat_deg, log_.local_frame.origin_lon_deg))
+    write_similarity_maps(out / "similarity_maps.npz", regs)
+    if progress is not None:
+        progress("odometry", 0, 1)
+    odo = odometry_for(inputs, config)
+    if progress is not None:
+        progress("odometry", 1, 1)
+    relative = relative_poses(odo.poses)
+    accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov) for m in measurements if m.inlier}
+    if not accepted:
+        log.warning("no registration passed the inlier rule; the trajectory is anchored by all of them (robust kernel)")
+        accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov) for m in measurements}
+    fused = fuse(relative, accepted, config.graph())
+    priors = log_.prior_poses()[:n]
+    gt = None if log_.ground_truth_poses() is None else log_.ground_truth_poses()[:n]
+    write_trajectories(out, fused.poses, times)
+    write_covariances(out / "covariances.npy", fused.covariances)
+    by_frame = {m.frame: m for m in measurements}
+    write_frames_csv(out / "frames.csv", times, priors, fused, by_frame, gt)
+    metrics = None
+    per_frame = np.full((n, 3), np.nan)
+    for m in measurements:
+        per_frame[m.frame] = (m.x_m, m.y_m, m.yaw_rad)
+    gps = gps_odometry_poses(relative, priors, config.graph())
+    estimates = {"odometry": _anchored(priors[0], relative), "gps_odometry": gps, "per_frame": per_frame, "fused": fused.poses}
+    if gt is not None:
+        metrics = comparison_rows(estimates, gt, fused.covariances)
+        metrics["fused"].update({"measurements": float(len(measurements)), "measurements_inlier": float(len(accepted)),
+                                 "keyframes_outside_map": float(len(range(0, n, config.keyframe_every)) - len(inputs.keyframes))})
+        atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+        atomic_write_text(out / "table.txt", format_table(metrics) + "\n")
+        write_error_curves(out / "errors.png", {k: v for k, v in estimates.items()}, gt)
+    write_trajectory_plot(out / "trajectories.png", inputs.satellite, {"ground truth": gt, "gps prior": priors,
+                          "per frame": per_frame, "fused": fused.poses})
+    recording = None
+    if recorder is not None:
+        recording = recorder.log_refinement(log_, inputs.satellite, inputs.localizer.config.geometry, regs, measurements,
+                                            estimates, fused.covariances, gt, progress)
+    return RefineResult(out, fused.poses, fused.covariances, measurements, metrics, computed, recording)
+
+
+def _anchored(start: np.ndarray, relative: np.ndarray) -> np.ndarray:
+    """Odometry alone, started at the first prior."""
+    from fusion.odometry import compose_relative
+
+    return compose_relative(np.asarray(start, float), relative)

@@ -1,0 +1,125 @@
+"""``g2s refine`` / ``g2s demo`` end to end on tiny synthetic towns with the shipped weights."""
+
+import csv
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fusion.cli import app
+from fusion.plots import cumulative_share
+from fusion.refine import FRAME_COLUMNS, RefineConfig, refine
+from fusion.viz import RerunRecorder, entity_paths
+from localizer.checkpoint import SHIPPED_WEIGHTS
+from sequences.errors import DataError
+from sequences.synthetic.synth import synthesize
+
+FRAMES = 24
+
+
+@pytest.fixture(scope="module")
+def town(tmp_path_factory):
+    return synthesize(tmp_path_factory.mktemp("refine") / "town", seed=77, frames=FRAMES, drives=1, town_size_m=400)
+
+
+def _drive(summary):
+    return summary.drives[0], summary.out / "map" / "orthophoto.tif"
+
+
+@pytest.fixture(scope="module")
+def refined(town, tmp_path_factory):
+    drive, ortho = _drive(town)
+    out = tmp_path_factory.mktemp("refined") / "out"
+    rrd = out.parent / "run.rrd"
+    result = refine(drive, ortho, out, None, RefineConfig(keyframe_every=2), recorder=RerunRecorder(save=rrd))
+    return result, drive, ortho, rrd
+
+
+def test_refine_writes_the_trajectory_table_csv_plots_and_maps(refined):
+    result, _, _, _ = refined
+    out = result.out
+    for name in ("fused.tum", "fused.kitti", "covariances.npy", "frames.csv", "measurements.jsonl", "similarity_maps.npz",
+                 "metrics.json", "table.txt", "config.json", "trajectories.png", "errors.png"):
+        assert (out / name).is_file(), name
+    assert np.load(out / "covariances.npy").shape == (FRAMES, 3, 3)
+    rows = list(csv.DictReader((out / "frames.csv").open()))
+    assert len(rows) == FRAMES and tuple(rows[0]) == FRAME_COLUMNS
+    keyframes = [int(r["frame"]) for r in rows if r["per_frame_x"]]
+    assert keyframes == list(range(0, FRAMES, 2))  # every 2nd frame registered, odometry carries the rest
+    maps = np.load(out / "similarity_maps.npz")
+    assert maps["maps"].shape[0] == len(keyframes) and list(maps["frames"]) == keyframes
+    assert set(result.metrics) == {"odometry", "gps_odometry", "per_frame", "fused"}
+    assert result.metrics["per_frame"]["frames"] == len(keyframes) and result.metrics["fused"]["frames"] == FRAMES
+    plot = cv2.imread(str(out / "trajectories.png"))
+    assert plot is not None and plot.shape[0] > 100 and plot.std() > 5
+    assert result.table.splitlines()[0].startswith("row")
+
+
+def test_the_recording_holds_every_entity_and_a_blueprint(refined):
+    import rerun.chunk as rc
+
+    result, drive, _, rrd = refined
+    paths = set(entity_paths(rrd))
+    root = f"/{drive.name}"
+    for entity in ("camera/image", "camera/confidence", "satellite/tile", "satellite/similarity", "satellite/positions",
+                   "overhead/features", "world/trajectory/ground_truth", "world/trajectory/gps_prior",
+                   "world/trajectory/per_frame", "world/trajectory/fused", "world/covariance/measurement",
+                   "world/covariance/fused", "map/fused", "map/trajectory/fused", "errors/lateral_m/fused",
+                   "errors/longitudinal_m/per_frame", "errors/yaw_deg/fused"):
+        assert f"{root}/{entity}" in paths, entity
+    assert rc.RrdReader(str(rrd)).blueprints
+    assert not rrd.with_name(rrd.name + ".partial").exists()
+
+
+def test_a_second_run_registers_nothing_again_and_another_config_is_refused(refined):
+    result, drive, ortho, _ = refined
+    again = refine(drive, ortho, result.out, None, RefineConfig(keyframe_every=2))
+    assert again.registered_now == 0
+    np.testing.assert_allclose(again.poses, result.poses, atol=1e-9)
+    with pytest.raises(ValueError, match="different refinement"):
+        refine(drive, ortho, result.out, None, RefineConfig(keyframe_every=2, robust_kernel="huber"))
+
+
+def test_an_interrupted_run_resumes_without_registering_twice(town, tmp_path):
+    drive, ortho = _drive(town)
+
+    def stop_after_5(step, done, total):
+        if step == "register" and done == 5:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        refine(drive, ortho, tmp_path / "out", None, RefineConfig(odometry="oxts"), progress=stop_after_5)
+    assert not (tmp_path / "out" / "fused.tum").exists()
+    resumed = refine(drive, ortho, tmp_path / "out", None, RefineConfig(odometry="oxts"))
+    assert resumed.registered_now == FRAMES - 5
+
+
+def test_bad_inputs_name_what_is_wrong(town, tmp_path):
+    drive, ortho = _drive(town)
+    no_lidar = tmp_path / "no_lidar" / drive.name
+    shutil.copytree(drive.parent, no_lidar.parent)
+    shutil.rmtree(no_lidar / "velodyne_points")
+    with pytest.raises(DataError, match="needs velodyne_points"):
+        refine(no_lidar, ortho, tmp_path / "a", None, RefineConfig(odometry="kiss-icp"))
+    other = synthesize(tmp_path / "other", seed=78, frames=2, drives=1, town_size_m=300)
+    with pytest.raises(DataError, match="does not cover the drive"):
+        refine(drive, other.out / "map" / "orthophoto.tif", tmp_path / "b", None, RefineConfig(odometry="oxts"))
+    uncalibrated = tmp_path / "uncalibrated"
+    uncalibrated.mkdir()
+    shutil.copy(SHIPPED_WEIGHTS / "checkpoint.pt", uncalibrated / "checkpoint.pt")
+    with pytest.raises(FileNotFoundError, match="calibration.json"):
+        refine(drive, ortho, tmp_path / "c", uncalibrated, RefineConfig(odometry="oxts"))
+    assert not any((tmp_path / name).exists() for name in ("a", "b", "c"))
+
+
+def test_demo_prints_the_table_and_where_it_wrote(tmp_path):
+    result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--frames", "20"])
+    assert result.exit_code == 0, result.output
+    assert "fused" in result.output and "gps_odometry" in result.output and "demo took" in result.output
+    assert (tmp_path / "demo" / "demo.rrd").is_file() and (tmp_path / "demo" / "refined" / "fused.tum").is_file()
+
+
+def test_cumulative_share_counts_frames_within_each_threshold():
+    np.testing.assert_allclose(cumulative_share(np.array([-0.5, 1.0, 2.5, 4.0]), np.array([0.0, 1.0, 3.0, 10.0])), [0, 0.5, 0.75, 1.0])
