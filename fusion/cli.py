@@ -194,31 +194,44 @@ def calibrate(
 
 @app.command("fuse")
 def fuse_command(
-    odometry: Annotated[Path, typer.Option(help="Odometry trajectory (KITTI format in the camera convention, or .tum).")],
-    measurements: Annotated[Path, typer.Option(help="Measurements, JSON Lines (frame, t, x, y, yaw, cov).")],
-    out: Annotated[Path, typer.Option(help="Output folder: fused.tum, fused.kitti, covariances.npy, metrics.json.")],
-    gt: Annotated[Path | None, typer.Option(help="Ground truth (same format as --odometry): adds the comparison table.")] = None,
+    odometry: Annotated[list[Path], typer.Option(help="Odometry trajectory (KITTI format in the camera convention, or .tum); repeat for several sequences.")],
+    measurements: Annotated[list[Path], typer.Option(help="Measurements, JSON Lines (frame, t, x, y, yaw, cov); one per --odometry.")],
+    out: Annotated[Path, typer.Option(help="Output folder: fused.tum, fused.kitti, covariances.npy, metrics.json (one subfolder per sequence when there are several).")],
+    gt: Annotated[list[Path] | None, typer.Option(help="Ground truth (same format as --odometry), one per sequence: adds the comparison table.")] = None,
     robust: Annotated[str, typer.Option(help="Robust kernel on the measurement factors: cauchy, huber, none, or gnc (graduated non-convexity, lm only).")] = "cauchy",
     seed: Annotated[int, typer.Option(help="Seed of the simulated GPS for the gps_odometry row.")] = 0,
-    times: Annotated[Path | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry).")] = None,
+    times: Annotated[list[Path] | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry); one per sequence.")] = None,
     solver: Annotated[str, typer.Option(help="lm: batch Levenberg-Marquardt; isam2: incremental, one pose per update.")] = "lm",
 ) -> None:
-    """Fuse odometry with per-frame measurements in a GTSAM factor graph."""
-    from fusion.fuse import fuse_files, format_table
+    """Fuse odometry with per-frame measurements in a GTSAM factor graph (several sequences in one call)."""
+    from fusion.fuse import SequenceFiles, format_table, fuse_sequence_files
     from fusion.graph import GraphConfig
     from sequences.errors import DataError
 
+    k = len(odometry)
+    gt, times = gt or [], times or []
+    for name, given in (("--measurements", measurements), ("--gt", gt), ("--times", times)):
+        if given and len(given) != k:
+            _fail(ValueError(f"{len(given)} {name} for {k} --odometry; give one per sequence"))
+    seqs = [SequenceFiles(odometry[i], measurements[i], gt[i] if gt else None, times[i] if times else None) for i in range(k)]
+    names = [p.stem for p in odometry]
+    if len(set(names)) < k:
+        names = [f"{i:02d}_{n}" for i, n in enumerate(names)]
+    outs = [out] if k == 1 else [out / n for n in names]
     try:
-        result = fuse_files(odometry, measurements, out, gt, GraphConfig(robust_kernel=robust), seed, times, solver)
+        results = fuse_sequence_files(seqs, outs, GraphConfig(robust_kernel=robust), seed, solver)
     except (DataError, ValueError) as e:
         _fail(e)
-    if result.metrics is not None:
-        typer.echo(format_table(result.metrics))
-        fused = result.metrics["fused"]
-        if "outliers" in fused:
-            typer.echo(f"measurements rejected {int(fused['measurements_rejected'])} of {int(fused['measurements'])}: "
-                       f"{int(fused['outliers_rejected'])} of {int(fused['outliers'])} outliers, {int(fused['inliers_lost'])} inliers lost")
-    typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy{', metrics.json' if result.metrics else ''} to {result.out}")
+    for name, result in zip(names, results):
+        if k > 1:
+            typer.echo(f"== {name}")
+        if result.metrics is not None:
+            typer.echo(format_table(result.metrics))
+            fused = result.metrics["fused"]
+            if "outliers" in fused:
+                typer.echo(f"measurements rejected {int(fused['measurements_rejected'])} of {int(fused['measurements'])}: "
+                           f"{int(fused['outliers_rejected'])} of {int(fused['outliers'])} outliers, {int(fused['inliers_lost'])} inliers lost")
+        typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy{', metrics.json' if result.metrics else ''} to {result.out}")
 
 
 def _recorder(rrd: Path | None, spawn: bool, serve: bool):

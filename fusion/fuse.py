@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.graph import GraphConfig, fuse, fuse_incremental
+from fusion.graph import FusionResult, GraphConfig, fuse, fuse_incremental, fuse_sequences
 from fusion.measurement_io import read_measurements
 from fusion.metrics import trajectory_metrics
 from localizer.metrics import RECALL_HEADER, recall_cells
@@ -91,6 +91,67 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class SequenceFiles:
+    """One sequence's inputs to ``g2s fuse``."""
+
+    odometry: Path
+    measurements: Path
+    ground_truth: Path | None = None
+    times: Path | None = None
+
+
+@dataclass(frozen=True)
+class _Sequence:
+    files: SequenceFiles
+    relative: np.ndarray
+    records: list
+    accepted: dict
+    times_s: np.ndarray
+    gt: np.ndarray | None
+
+
+def _read_sequence(files: SequenceFiles) -> _Sequence:
+    """Read and check one sequence before anything is solved or written."""
+    odo = read_odometry_file(files.odometry, timestamps=files.times)
+    records, _ = read_measurements(files.measurements)
+    n = len(odo.poses)
+    bad = [r.frame for r in records if not 0 <= r.frame < n]
+    if bad:
+        raise DataError(files.measurements, f"frames {bad[:5]} are not in the odometry's {n} poses ({files.odometry})")
+    accepted = {r.frame: (r.pose, r.cov) for r in records if r.quality.get("inlier", True)}
+    gt = None
+    if files.ground_truth is not None:
+        gt = read_odometry_file(files.ground_truth).poses
+        if len(gt) != n:
+            raise DataError(files.ground_truth, f"{len(gt)} ground-truth poses for {n} odometry poses in {files.odometry}")
+    times = odo.timestamps_s if odo.timestamps_s is not None else 0.1 * np.arange(n, dtype=float)
+    return _Sequence(files, relative_poses(odo.poses), records, accepted, times, gt)
+
+
+def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: GraphConfig, seed: int) -> FuseOutputs:
+    write_tum_trajectory(out / "fused.tum", planar_to_poses(result.poses), seq.times_s)
+    write_kitti_trajectory(out / "fused.kitti", planar_to_kitti_camera_poses(result.poses))
+    buffer = io.BytesIO()
+    np.save(buffer, result.covariances)
+    atomic_write_bytes(out / "covariances.npy", buffer.getvalue())
+    if seq.gt is None:
+        return FuseOutputs(out, None)
+    n, relative = len(seq.gt), seq.relative
+    first = min(seq.accepted)
+    anchored = compose_relative(seq.accepted[first][0], relative[first:])
+    odometry_only = np.vstack([np.full((first, 3), np.nan), anchored]) if first else anchored
+    per_frame = np.full((n, 3), np.nan)
+    for r in seq.records:
+        per_frame[r.frame] = r.pose
+    estimates = {"odometry": odometry_only, "gps_odometry": _gps_row(relative, seq.gt, seq.times_s, config, seed),
+                 "per_frame": per_frame, "fused": result.poses}
+    rows = comparison_rows(estimates, seq.gt, result.covariances)
+    rows["fused"].update(_rejections(seq.records, result.poses, result.covariances))
+    atomic_write_text(out / "metrics.json", json.dumps(rows, indent=2) + "\n")
+    return FuseOutputs(out, rows)
+
+
 def fuse_files(
     odometry: Path, measurements: Path, out: Path, ground_truth: Path | None = None, config: GraphConfig = GraphConfig(),
     seed: int = 0,
@@ -102,38 +163,21 @@ def fuse_files(
     ``times``: one timestamp per odometry pose (KITTI odometry keeps them in a separate file); without it
     the poses are taken as 0.1 s apart (10 Hz) for the GPS model of the ``gps_odometry`` row.
     """
-    odo = read_odometry_file(odometry, timestamps=times)
-    records, _ = read_measurements(measurements)
-    n = len(odo.poses)
-    bad = [r.frame for r in records if not 0 <= r.frame < n]
-    if bad:
-        raise DataError(measurements, f"frames {bad[:5]} are not in the odometry's {n} poses ({odometry})")
-    relative = relative_poses(odo.poses)
-    accepted = {r.frame: (r.pose, r.cov) for r in records if r.quality.get("inlier", True)}
+    return fuse_sequence_files([SequenceFiles(odometry, measurements, ground_truth, times)], [Path(out)], config, seed, solver)[0]
+
+
+def fuse_sequence_files(
+    sequences: list[SequenceFiles], outs: list[Path], config: GraphConfig = GraphConfig(), seed: int = 0, solver: str = "lm",
+) -> list[FuseOutputs]:
+    """Several sequences in one call: all are read and checked first, then solved (batch: in one graph;
+    iSAM2: one after another), then each is written into its own folder of ``outs``."""
     if solver not in ("lm", "isam2"):
         raise ValueError(f"unknown solver {solver!r}; expected lm or isam2")
-    result = (fuse if solver == "lm" else fuse_incremental)(relative, accepted, config)
-    times = odo.timestamps_s if odo.timestamps_s is not None else 0.1 * np.arange(n, dtype=float)
-    out = Path(out)
-    write_tum_trajectory(out / "fused.tum", planar_to_poses(result.poses), times)
-    write_kitti_trajectory(out / "fused.kitti", planar_to_kitti_camera_poses(result.poses))
-    buffer = io.BytesIO()
-    np.save(buffer, result.covariances)
-    atomic_write_bytes(out / "covariances.npy", buffer.getvalue())
-    if ground_truth is None:
-        return FuseOutputs(out, None)
-    gt = read_odometry_file(ground_truth).poses
-    if len(gt) != n:
-        raise DataError(ground_truth, f"{len(gt)} ground-truth poses for {n} odometry poses in {odometry}")
-    first = min(accepted)
-    anchored = compose_relative(accepted[first][0], relative[first:])
-    odometry_only = np.vstack([np.full((first, 3), np.nan), anchored]) if first else anchored
-    per_frame = np.full((n, 3), np.nan)
-    for r in records:
-        per_frame[r.frame] = r.pose
-    estimates = {"odometry": odometry_only, "gps_odometry": _gps_row(relative, gt, times, config, seed),
-                 "per_frame": per_frame, "fused": result.poses}
-    rows = comparison_rows(estimates, gt, result.covariances)
-    rows["fused"].update(_rejections(records, result.poses, result.covariances))
-    atomic_write_text(out / "metrics.json", json.dumps(rows, indent=2) + "\n")
-    return FuseOutputs(out, rows)
+    if len(outs) != len(sequences):
+        raise ValueError(f"{len(sequences)} sequences for {len(outs)} output folders")
+    read = [_read_sequence(f) for f in sequences]
+    if solver == "lm":
+        results = fuse_sequences([(r.relative, r.accepted) for r in read], config)
+    else:
+        results = [fuse_incremental(r.relative, r.accepted, config) for r in read]
+    return [_write_sequence(r, res, Path(o), config, seed) for r, res, o in zip(read, results, outs)]

@@ -90,43 +90,61 @@ def fuse(
 
     The initial guess is the odometry chain rigidly aligned to the measurements.
     """
-    n = len(relative) + 1
-    if not measured:
-        raise ValueError("fuse: no measurements to anchor the trajectory")
+    return fuse_sequences([(relative, measured)], config)[0]
+
+
+def fuse_sequences(
+    sequences: list[tuple[np.ndarray, dict[int, tuple[np.ndarray, np.ndarray]]]], config: GraphConfig
+) -> list[FusionResult]:
+    """Several sequences (each: relative poses, measurements) solved in one graph and one call; the poses of
+    sequence k get keys X(offset_k + i). Sequences share no factor, so each result equals its own solution."""
     graph = gtsam.NonlinearFactorGraph()
-    for i, step in enumerate(relative):
-        graph.add(odometry_factor(i, step, config))
-    # Measurements: a pose factor each, robust against wrong registrations.
-    for i, (pose, cov_world) in measured.items():
-        graph.add(measurement_factor(i, pose, cov_world, config))
-    # Initial guess: the odometry chain, aligned to the measurements.
-    chain = compose_relative(np.zeros(3), relative)
-    frames = np.array(sorted(measured))
-    target = np.stack([measured[i][0][:2] for i in frames])
-    theta, t = align_se2(chain[frames, :2], target)
-    c, s = np.cos(theta), np.sin(theta)
     initial = gtsam.Values()
-    for i, (x, y, yaw) in enumerate(chain):
-        initial.insert(X(i), gtsam.Pose2(c * x - s * y + t[0], s * x + c * y + t[1], yaw + theta))
+    odometry_factor_indices: list[int] = []
+    offsets, offset = [], 0
+    for k, (relative, measured) in enumerate(sequences):
+        n = len(relative) + 1
+        if not measured:
+            raise ValueError(f"fuse: no measurements to anchor the trajectory (sequence {k})")
+        offsets.append(offset)
+        for i, step in enumerate(relative):
+            odometry_factor_indices.append(graph.size())
+            graph.add(odometry_factor(offset + i, step, config))
+        # Measurements: a pose factor each, robust against wrong registrations.
+        for i, (pose, cov_world) in measured.items():
+            graph.add(measurement_factor(offset + i, pose, cov_world, config))
+        # Initial guess: the odometry chain, aligned to the measurements.
+        chain = compose_relative(np.zeros(3), relative)
+        frames = np.array(sorted(measured))
+        target = np.stack([measured[i][0][:2] for i in frames])
+        theta, t = align_se2(chain[frames, :2], target)
+        c, s = np.cos(theta), np.sin(theta)
+        for i, (x, y, yaw) in enumerate(chain):
+            initial.insert(X(offset + i), gtsam.Pose2(c * x - s * y + t[0], s * x + c * y + t[1], yaw + theta))
+        offset += n
     if config.robust_kernel == "gnc":
-        result = _optimize_gnc(graph, initial, odometry_factors=len(relative))
+        result = _optimize_gnc(graph, initial, odometry_factor_indices)
     else:
         result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
     marginals = gtsam.Marginals(graph, result)
-    poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(n))])
-    covs = np.stack([_to_world(marginals.marginalCovariance(X(i)), poses[i, 2]) for i in range(n)])
-    return FusionResult(poses, covs)
+    out = []
+    for (relative, _), start in zip(sequences, offsets):
+        n = len(relative) + 1
+        poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(start + i)) for i in range(n))])
+        covs = np.stack([_to_world(marginals.marginalCovariance(X(start + i)), poses[i, 2]) for i in range(n)])
+        out.append(FusionResult(poses, covs))
+    return out
 
 
 GNC_INLIER_PROBABILITY = 0.99  # a measurement factor counts as inlier below this chi-square quantile (3 DoF)
 
 
-def _optimize_gnc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, odometry_factors: int) -> gtsam.Values:
-    """Graduated non-convexity with the truncated-least-squares loss; the odometry factors (the graph's first
-    ``odometry_factors``) are known inliers. Measurement factors GNC rules out get weight zero."""
+def _optimize_gnc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, odometry_factors: list[int]) -> gtsam.Values:
+    """Graduated non-convexity with the truncated-least-squares loss; the odometry factors (their indices in the
+    graph) are known inliers. Measurement factors GNC rules out get weight zero."""
     params = gtsam.GncLMParams()
     params.setLossType(gtsam.GncLossType.TLS)
-    params.setKnownInliers(list(range(odometry_factors)))
+    params.setKnownInliers(odometry_factors)
     optimizer = gtsam.GncLMOptimizer(graph, initial, params)
     optimizer.setInlierCostThresholdsAtProbability(GNC_INLIER_PROBABILITY)
     return optimizer.optimize()

@@ -103,3 +103,31 @@ def test_gnc_holds_against_30_percent_confident_outliers(kitti_odometry_00, tmp_
 
     with pytest.raises(ValueError, match="GNC is a batch method"):
         fuse_incremental(np.zeros((3, 3)), {0: (np.zeros(3), np.eye(3))}, GraphConfig(robust_kernel="gnc"))
+
+
+def test_several_sequences_in_one_call_each_match_their_own_solution(kitti_odometry_00, tmp_path):
+    from fusion.odometry import read_odometry_file
+    from sequences.trajectory_io import planar_to_kitti_camera_poses, write_kitti_trajectory
+
+    gt = read_odometry_file(kitti_odometry_00 / "KITTI_00_gt.txt").poses
+    paths = []
+    for k, (a, b) in enumerate([(0, 500), (1000, 1400)]):
+        g = tmp_path / f"gt{k}.txt"
+        o = tmp_path / f"odo{k}.txt"
+        write_kitti_trajectory(g, planar_to_kitti_camera_poses(gt[a:b]))
+        write_kitti_trajectory(o, planar_to_kitti_camera_poses(read_odometry_file(kitti_odometry_00 / "KITTI_00_ORB.txt").poses[a:b]))
+        paths.append((o, write_simulated_measurements(g, tmp_path / f"m{k}.jsonl", RegistrationErrorModel(), k), g))
+    args = ["fuse", "--out", str(tmp_path / "both")]
+    for o, m, g in paths:
+        args += ["--odometry", str(o), "--measurements", str(m), "--gt", str(g)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "== odo0" in result.output and "== odo1" in result.output
+    for k, (o, m, g) in enumerate(paths):
+        alone = fuse_files(o, m, tmp_path / f"alone{k}", g).metrics["fused"]
+        together = np.load(tmp_path / "both" / f"odo{k}" / "covariances.npy")
+        np.testing.assert_allclose(together, np.load(tmp_path / f"alone{k}" / "covariances.npy"), rtol=1e-6, atol=1e-9)
+        assert (tmp_path / "both" / f"odo{k}" / "metrics.json").is_file() and alone["ate_rmse_m"] < 1.0
+    mismatch = CliRunner().invoke(app, ["fuse", "--out", str(tmp_path / "x"), "--odometry", str(paths[0][0]),
+                                        "--odometry", str(paths[1][0]), "--measurements", str(paths[0][1])])
+    assert mismatch.exit_code == 2 and "1 --measurements for 2 --odometry" in mismatch.output

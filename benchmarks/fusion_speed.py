@@ -1,0 +1,90 @@
+"""Fusion speed: batch Levenberg-Marquardt and iSAM2 on KITTI odometry 00 (4,541 poses), and KISS-ICP.
+
+    python benchmarks/fusion_speed.py --kitti-00 ../shared/data/kitti_odometry_00 \
+        [--lidar ../shared/data/kitti_lidar_sample --calib ../shared/data/kitti_raw_0001/2011_09_26]
+
+Rows: graph construction + LM + all marginals (``fusion.graph.fuse``, the figure issue 4 asks for), the same
+with GNC, iSAM2 over the whole sequence with its per-update latency (median, 95th percentile), and KISS-ICP
+frames per second on the 20 real velodyne scans. Best of ``--repeats`` runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from fusion.graph import GraphConfig, fuse, measurement_factor, odometry_factor
+from fusion.odometry import kiss_icp_poses, read_odometry_file, relative_poses
+from fusion.simulate import RegistrationErrorModel, simulate_registrations
+
+
+def _best_of(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def isam2_latencies(relative: np.ndarray, measured: dict, config: GraphConfig) -> np.ndarray:
+    """Seconds of each iSAM2 update (one pose, its odometry factor and its measurement per update)."""
+    isam = gtsam.ISAM2(gtsam.ISAM2Params())
+    pose = np.array(measured[0][0])
+    out = []
+    for i in range(len(relative) + 1):
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if i > 0:
+            graph.add(odometry_factor(i - 1, relative[i - 1], config))
+            prev = isam.calculateEstimatePose2(X(i - 1))
+            c, s = np.cos(prev.theta()), np.sin(prev.theta())
+            dx, dy, dyaw = relative[i - 1]
+            pose = np.array([prev.x() + c * dx - s * dy, prev.y() + s * dx + c * dy, prev.theta() + dyaw])
+        if i in measured:
+            graph.add(measurement_factor(i, *measured[i], config))
+        values.insert(X(i), gtsam.Pose2(*pose))
+        t = time.perf_counter()
+        isam.update(graph, values)
+        out.append(time.perf_counter() - t)
+    return np.array(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--kitti-00", type=Path, required=True)
+    parser.add_argument("--lidar", type=Path, default=None, help="kitti_lidar_sample folder (velodyne .bin scans)")
+    parser.add_argument("--calib", type=Path, default=None, help="KITTI date folder with the calibration files (the day's, for --lidar)")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+
+    gt = read_odometry_file(args.kitti_00 / "KITTI_00_gt.txt").poses
+    relative = relative_poses(read_odometry_file(args.kitti_00 / "KITTI_00_ORB.txt").poses)
+    sim = simulate_registrations(gt, RegistrationErrorModel(), np.random.default_rng(0))
+    measured = {i: (sim.poses[i], sim.covariances[i]) for i in range(len(gt))}
+    config = GraphConfig()
+    print(f"{len(gt)} poses, a measurement on every pose (KITTI 00, ORB odometry)")
+    print(f"{'what':42} {'seconds':>9}")
+    print(f"{'LM + all marginals (cauchy)':42} {_best_of(lambda: fuse(relative, measured, config), args.repeats):9.3f}")
+    gnc = GraphConfig(robust_kernel="gnc")
+    print(f"{'GNC (TLS) + all marginals':42} {_best_of(lambda: fuse(relative, measured, gnc), 1):9.3f}")
+    lat = isam2_latencies(relative, measured, config)
+    print(f"{'iSAM2, whole sequence':42} {lat.sum():9.3f}")
+    print(f"{'iSAM2 per update, median':42} {np.median(lat):9.5f}")
+    print(f"{'iSAM2 per update, 95th percentile':42} {np.quantile(lat, 0.95):9.5f}")
+    if args.lidar is not None and args.calib is not None:
+        from sequences.kitti_calib import load_kitti_calibration
+        from sequences.lidar_io import read_velodyne_bin
+
+        scans = [read_velodyne_bin(p) for p in sorted(args.lidar.rglob("*.bin"))]
+        calib = load_kitti_calibration(args.calib, 2)
+        t = _best_of(lambda: kiss_icp_poses(scans, calib.T_velo_body), args.repeats)
+        print(f"{f'KISS-ICP, {len(scans)} real scans (frames per second)':42} {len(scans) / t:9.1f}")
+
+
+if __name__ == "__main__":
+    main()
