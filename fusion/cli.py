@@ -305,14 +305,23 @@ def demo(
 
 
 @app.command()
-def view(recording: Annotated[Path, typer.Argument(help="A .rrd recording written by g2s refine or g2s demo.")]) -> None:
-    """Open a rerun recording in the rerun viewer."""
+def view(
+    recording: Annotated[Path, typer.Argument(help="A .rrd recording written by g2s refine or g2s demo.")],
+    png: Annotated[Path | None, typer.Option(help="Render one frame of the recording to this PNG instead of opening a viewer.")] = None,
+    frame: Annotated[int, typer.Option(help="The frame --png renders.")] = 0,
+) -> None:
+    """Open a rerun recording in the rerun viewer (or render one frame of it to a PNG, headless)."""
     import shutil
     import subprocess
     import sys
 
     if not recording.is_file():
         _fail(FileNotFoundError(f"{recording}: no such recording"))
+    if png is not None:
+        from fusion.render_recording import write_frame_png
+
+        typer.echo(f"wrote {write_frame_png(recording, frame, png)}")
+        return
     viewer = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
     raise typer.Exit(subprocess.call([viewer, str(recording)]))
 

@@ -73,6 +73,14 @@ def test_the_recording_holds_every_entity_and_a_blueprint(refined):
     assert not rrd.with_name(rrd.name + ".partial").exists()
 
 
+def test_a_frame_of_the_recording_renders_headless(refined, tmp_path):
+    _, _, _, rrd = refined
+    result = CliRunner().invoke(app, ["view", str(rrd), "--png", str(tmp_path / "frame.png"), "--frame", "4"])
+    assert result.exit_code == 0, result.output
+    image = cv2.imread(str(tmp_path / "frame.png"))
+    assert image is not None and image.shape[1] > 1000 and image.std() > 20
+
+
 def test_a_second_run_registers_nothing_again_and_another_config_is_refused(refined):
     result, drive, ortho, _ = refined
     again = refine(drive, ortho, result.out, None, RefineConfig(keyframe_every=2))
