@@ -71,9 +71,17 @@ class Localizer:
         """A translation-stage run folder (or its checkpoint file), which records its rotation stage."""
         ckpt = load_checkpoint(Path(path))
         config = LocalizerConfig.from_dict(ckpt["config"])
+        if ckpt.get("stage") != "translation" or "rotation" not in ckpt:
+            raise ValueError(f"{path}: a {ckpt.get('stage')!r}-stage checkpoint; registration needs a translation-stage run "
+                             "(it holds both stages)")
         rotation, translation = RotationEstimator(config), TranslationEstimator(config)
-        rotation.load_state_dict(ckpt["rotation"])
-        translation.load_state_dict(ckpt["translation"])
+        for name, module in (("rotation", rotation), ("translation", translation)):
+            try:
+                module.load_state_dict(ckpt[name])
+            except RuntimeError as e:
+                first = str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
+                raise ValueError(f"{path}: the {name} weights do not fit the architecture of the checkpoint's own config "
+                                 f"({first[:300]})") from None
         return cls(config, rotation, translation)
 
     @torch.no_grad()
@@ -90,6 +98,12 @@ class Localizer:
             raise ValueError(
                 f"frame {frame.index}: the tile is {tile.grid.size_hw} px at {tile.grid.metres_per_pixel} m/px; "
                 f"this model expects {geometry.satellite_px} px at {geometry.satellite_mpp} m/px"
+            )
+        offset_m = float(np.hypot(tile.grid.centre_en[0] - prior.x_m, tile.grid.centre_en[1] - prior.y_m))
+        if offset_m > geometry.satellite_mpp:
+            raise ValueError(
+                f"frame {frame.index}: the tile is centred {offset_m:.1f} m from the prior; the search window "
+                f"(+-{self.translation.grid.size_hw[0] // 2 * geometry.feature_mpp:.0f} m) is laid around the tile centre, so cut the tile at the prior"
             )
         image, K = ground_at_model_size(frame, geometry)
         ground = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0

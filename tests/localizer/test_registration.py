@@ -1,0 +1,71 @@
+"""``Localizer``: loading checkpoints and refusing what does not fit, with errors naming the mismatch."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from localizer.checkpoint import save_checkpoint
+from localizer.config import cpu_config
+from localizer.feature_extractor import FeatureExtractorConfig
+from localizer.model import RotationEstimator, TranslationEstimator
+from localizer.registration import Localizer
+from sequences.drive_log import Frame
+from sequences.geometry import PlanarPose
+from sequences.satellite_map import SatelliteTile, TileGrid
+
+
+def _config(width: int = 8):
+    cfg = cpu_config()
+    geometry = dataclasses.replace(cfg.geometry, ground_size_wh=(256, 64), satellite_px=128, satellite_mpp=0.6)
+    feats = FeatureExtractorConfig(backbone="small", out_channels=16, small_width=width)
+    return dataclasses.replace(cfg, geometry=geometry, rotation_features=feats, translation_features=feats)
+
+
+def _save(path, config, weights_config=None, stage="translation"):
+    wc = weights_config or config
+    payload = {"stage": stage, "config": config.to_dict(), "step": 1, "rotation": RotationEstimator(wc).state_dict()}
+    if stage == "translation":
+        payload["translation"] = TranslationEstimator(wc).state_dict()
+    return save_checkpoint(path / "checkpoint.pt", payload)
+
+
+def _frame(prior: PlanarPose) -> Frame:
+    K = np.array([[150.0, 0, 128], [0, 150.0, 32], [0, 0, 1]])
+    T = np.array([[0, -1, 0, 0], [0, 0, -1, 0.72], [1, 0, 0, -0.27], [0, 0, 0, 1]], float)
+    image = np.random.default_rng(0).integers(0, 255, (64, 256, 3), dtype=np.uint8)
+    return Frame(0, 0.0, image, K, T, 1.65, prior, None)
+
+
+def _tile(centre, px=128, mpp=0.6):
+    return SatelliteTile(np.zeros((px, px, 3), np.uint8), TileGrid(centre, (px, px), mpp))
+
+
+def test_a_matching_checkpoint_registers_a_frame_on_its_metric_grid(tmp_path):
+    _save(tmp_path, _config())
+    localizer = Localizer.from_checkpoint(tmp_path)
+    prior = PlanarPose(10.0, 20.0, 0.5)
+    reg = localizer.register(_frame(prior), _tile((10.0, 20.0)), keep_views=True)
+    assert reg.similarity.shape == reg.grid.size_hw and reg.views is not None
+    east, north = reg.cell_centres_en()
+    assert abs(east[reg.grid.crop_row, reg.grid.crop_col] - 10.0) < 1e-9 and abs(north[reg.grid.crop_row, reg.grid.crop_col] - 20.0) < 1e-9
+
+
+def test_a_checkpoint_of_another_architecture_is_refused_naming_the_mismatch(tmp_path):
+    _save(tmp_path, _config(width=8), weights_config=_config(width=16))
+    with pytest.raises(ValueError, match="do not fit the architecture"):
+        Localizer.from_checkpoint(tmp_path)
+    (tmp_path / "rot").mkdir()
+    _save(tmp_path / "rot", _config(), stage="rotation")
+    with pytest.raises(ValueError, match="needs a translation-stage run"):
+        Localizer.from_checkpoint(tmp_path / "rot")
+
+
+def test_a_tile_of_the_wrong_size_or_off_the_prior_is_refused(tmp_path):
+    _save(tmp_path, _config())
+    localizer = Localizer.from_checkpoint(tmp_path)
+    prior = PlanarPose(10.0, 20.0, 0.5)
+    with pytest.raises(ValueError, match=r"expects 128 px at 0.6 m/px"):
+        localizer.register(_frame(prior), _tile((10.0, 20.0), px=256))
+    with pytest.raises(ValueError, match="centred 25.0 m from the prior"):
+        localizer.register(_frame(prior), _tile((10.0, 45.0)))
