@@ -4,9 +4,13 @@ the number of dimensions (2 for the position, 1 for the heading, 3 together).
 
 Table of contents:
 1. ``measurement_nees``: one frame's NEES split into its position and heading parts.
-2. ``fit_calibration``: the heading sigma is the RMS heading error of the inlier frames (so its NEES
-   averages 1); the temperature is the one, on a log grid refined by bisection, whose inlier frames'
-   position NEES averages 2 (a larger temperature flattens the softmax and widens the covariance).
+2. ``fit_calibration``: robustly, on the medians, because a few registrations that pass the inlier rule are
+   still gross failures (the factor graph's robust kernel is what handles those): the heading sigma is
+   median |heading error| / 0.6745 (the median of a chi-square with 1 DoF is then matched), and the temperature
+   is the one, on a log grid refined by bisection, whose inlier frames' median position NEES is the median of
+   a chi-square with 2 DoF (a larger temperature flattens the softmax and widens the covariance). Reported:
+   the mean and median 3-DoF NEES before and after, and the mean after without the gross failures (NEES
+   above the chi-square 99.9 % bound, counted), which for a calibrated Gaussian is about 3.
 3. ``save_calibration`` / ``load_calibration``: ``calibration.json`` beside the checkpoint it belongs to.
 
 NEES is averaged over the frames the rules accept as inliers: the rejected ones get no factor (or a
@@ -28,7 +32,8 @@ from sequences.files import atomic_write_text
 from sequences.geometry import wrap_angle_rad
 
 CALIBRATION_NAME = "calibration.json"
-TARGET_POSITION_NEES = 2.0
+CHI2_MEDIAN = {1: 0.4549, 2: 1.3863, 3: 2.3660}  # medians of chi-square with 1, 2, 3 DoF
+GROSS_NEES_3DOF = 16.27  # 99.9 % quantile of chi-square with 3 DoF
 
 
 @dataclass(frozen=True)
@@ -38,8 +43,11 @@ class Calibration:
     frames: int  # validation frames fitted on
     inliers: int  # of them accepted by the rules after calibration
     nees_before: float  # mean 3-DoF NEES of the inliers under the uncalibrated rules
-    nees_after: float
+    nees_after: float  # the same under the calibrated rules
+    nees_median_before: float
     nees_median_after: float
+    nees_after_without_gross: float  # mean after, without the inliers whose NEES exceeds the 99.9 % bound
+    gross_after: int  # how many those are
     source: str = ""  # what it was fitted on
 
     def rules(self, base: MeasurementRules = MeasurementRules()) -> MeasurementRules:
@@ -66,34 +74,44 @@ def _inlier_nees(registrations: list[Registration], truths: np.ndarray, rules: M
     return np.array(flags, bool), np.array(pos), np.array(yaw_err)
 
 
-def mean_nees(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> tuple[float, float, int]:
-    """(mean, median) 3-DoF NEES over the inlier frames under ``rules``, and how many inliers there were."""
+def nees_summary(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> dict[str, float]:
+    """3-DoF NEES of the inlier frames under ``rules``: mean, median, mean without gross failures, their count."""
     flags, pos, yaw_err = _inlier_nees(registrations, truths, rules)
     if not flags.any():
-        return math.nan, math.nan, 0
+        return {"mean": math.nan, "median": math.nan, "mean_without_gross": math.nan, "gross": 0, "inliers": 0}
     total = pos[flags] + yaw_err[flags] ** 2 / rules.yaw_sigma_rad**2
-    return float(total.mean()), float(np.median(total)), int(flags.sum())
+    ok = total <= GROSS_NEES_3DOF
+    return {"mean": float(total.mean()), "median": float(np.median(total)),
+            "mean_without_gross": float(total[ok].mean()) if ok.any() else math.nan, "gross": int((~ok).sum()),
+            "inliers": int(flags.sum())}
+
+
+def mean_nees(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> tuple[float, float, int]:
+    """(mean, median) 3-DoF NEES over the inlier frames under ``rules``, and how many inliers there were."""
+    s = nees_summary(registrations, truths, rules)
+    return s["mean"], s["median"], s["inliers"]
 
 
 def fit_calibration(
     registrations: list[Registration], truths: np.ndarray, base: MeasurementRules = MeasurementRules(),
-    temperature_range: tuple[float, float] = (1e-3, 1.0), source: str = "",
+    temperature_range: tuple[float, float] = (1e-3, 10.0), source: str = "",
 ) -> Calibration:
     """Fit temperature and heading sigma on registered validation frames with their true poses (N, 3)."""
     truths = np.asarray(truths, float)
     if len(registrations) != len(truths) or not registrations:
         raise ValueError(f"calibration needs one true pose per registration; got {len(registrations)} and {len(truths)}")
-    before, _, _ = mean_nees(registrations, truths, base)
+    before = nees_summary(registrations, truths, base)
 
     def position_nees(log_t: float) -> float:
         flags, pos, _ = _inlier_nees(registrations, truths, replace(base, temperature=math.exp(log_t)))
-        return float(pos[flags].mean()) if flags.any() else 0.0
+        return float(np.median(pos[flags])) if flags.any() else 0.0
 
+    target = CHI2_MEDIAN[2]
     lo, hi = (math.log(t) for t in temperature_range)
-    grid = np.linspace(lo, hi, 13)
+    grid = np.linspace(lo, hi, 17)
     values = [position_nees(g) for g in grid]
     # NEES falls as the temperature rises; take the bracket around the target and bisect in it.
-    above = [i for i, v in enumerate(values) if v >= TARGET_POSITION_NEES]
+    above = [i for i, v in enumerate(values) if v >= target]
     if not above:
         log_t = lo
     elif above[-1] == len(grid) - 1:
@@ -102,15 +120,16 @@ def fit_calibration(
         a, b = grid[above[-1]], grid[above[-1] + 1]
         for _ in range(12):
             mid = 0.5 * (a + b)
-            a, b = (mid, b) if position_nees(mid) >= TARGET_POSITION_NEES else (a, mid)
+            a, b = (mid, b) if position_nees(mid) >= target else (a, mid)
         log_t = 0.5 * (a + b)
     rules = replace(base, temperature=math.exp(log_t))
     flags, _, yaw_err = _inlier_nees(registrations, truths, rules)
-    chosen = yaw_err[flags] if flags.any() else yaw_err
-    yaw_sigma = max(float(np.sqrt(np.mean(chosen**2))), math.radians(0.05))
+    chosen = np.abs(yaw_err[flags] if flags.any() else yaw_err)
+    yaw_sigma = max(float(np.median(chosen)) / math.sqrt(CHI2_MEDIAN[1]), math.radians(0.05))
     rules = replace(rules, yaw_sigma_rad=yaw_sigma)
-    after, median_after, inliers = mean_nees(registrations, truths, rules)
-    return Calibration(rules.temperature, yaw_sigma, len(registrations), inliers, before, after, median_after, source)
+    after = nees_summary(registrations, truths, rules)
+    return Calibration(rules.temperature, yaw_sigma, len(registrations), after["inliers"], before["mean"], after["mean"],
+                       before["median"], after["median"], after["mean_without_gross"], after["gross"], source)
 
 
 def _run_folder(run: Path) -> Path:

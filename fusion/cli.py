@@ -187,8 +187,9 @@ def calibrate(
         _fail(e)
     typer.echo(f"temperature {cal.temperature:.4g}, heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg "
                f"({cal.inliers} inliers of {cal.frames} frames)")
-    typer.echo(f"mean NEES of the inliers: before {cal.nees_before:.2f}, after {cal.nees_after:.2f} "
-               f"(median {cal.nees_median_after:.2f}; 3 is calibrated)")
+    typer.echo(f"3-DoF NEES of the inliers: mean {cal.nees_before:.2f} -> {cal.nees_after:.2f}, median "
+               f"{cal.nees_median_before:.2f} -> {cal.nees_median_after:.2f} (calibrated: 2.37); without the {cal.gross_after} "
+               f"gross failures (NEES > 16.3) the mean after is {cal.nees_after_without_gross:.2f} (calibrated: about 3)")
     typer.echo(f"wrote {save_calibration(checkpoint, cal)}")
 
 
@@ -269,6 +270,7 @@ def refine(
     robust: Annotated[str, typer.Option(help="Robust kernel: cauchy, huber, none or gnc.")] = "cauchy",
     max_frames: Annotated[int | None, typer.Option(help="Refine only the first N frames.")] = None,
     prior: Annotated[str, typer.Option(help="auto: oxts_noisy/ where present, else the GPS model; file; gps.")] = "auto",
+    gps: Annotated[bool, typer.Option(help="Also use the log's GPS/compass priors as factors (default: registrations and odometry only).")] = False,
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
@@ -278,7 +280,7 @@ def refine(
     from fusion.refine import refine as run_refine
     from sequences.errors import DataError
 
-    config = RefineConfig(odometry=odometry, keyframe_every=every, robust_kernel=robust, prior=prior, max_frames=max_frames)
+    config = RefineConfig(odometry=odometry, keyframe_every=every, robust_kernel=robust, prior=prior, max_frames=max_frames, use_gps=gps)
     try:
         result = run_refine(log, map, out, checkpoint, config, progress=_ProgressBars().update, recorder=_recorder(rrd, spawn, serve))
     except (DataError, ValueError, FileNotFoundError) as e:

@@ -85,24 +85,28 @@ def fuse(
     relative: np.ndarray,
     measured: dict[int, tuple[np.ndarray, np.ndarray]],
     config: GraphConfig,
+    extra: list[tuple[int, np.ndarray, np.ndarray]] | None = None,
 ) -> FusionResult:
     """Odometry (N - 1, 3) relative poses and {frame: (pose (3,), world covariance (3, 3))} -> fused poses.
 
-    The initial guess is the odometry chain rigidly aligned to the measurements.
+    ``extra``: more pose factors (frame, pose, world covariance), e.g. GPS/compass priors, robust like the
+    measurements. The initial guess is the odometry chain rigidly aligned to the measurements.
     """
-    return fuse_sequences([(relative, measured)], config)[0]
+    return fuse_sequences([(relative, measured, extra or [])], config)[0]
 
 
 def fuse_sequences(
-    sequences: list[tuple[np.ndarray, dict[int, tuple[np.ndarray, np.ndarray]]]], config: GraphConfig
+    sequences: list[tuple], config: GraphConfig
 ) -> list[FusionResult]:
-    """Several sequences (each: relative poses, measurements) solved in one graph and one call; the poses of
+    """Several sequences (each: relative poses, measurements[, extra pose factors]) solved in one graph and one call; the poses of
     sequence k get keys X(offset_k + i). Sequences share no factor, so each result equals its own solution."""
     graph = gtsam.NonlinearFactorGraph()
     initial = gtsam.Values()
     odometry_factor_indices: list[int] = []
     offsets, offset = [], 0
-    for k, (relative, measured) in enumerate(sequences):
+    for k, sequence in enumerate(sequences):
+        relative, measured = sequence[0], sequence[1]
+        extra = sequence[2] if len(sequence) > 2 else []
         n = len(relative) + 1
         if not measured:
             raise ValueError(f"fuse: no measurements to anchor the trajectory (sequence {k})")
@@ -112,6 +116,8 @@ def fuse_sequences(
             graph.add(odometry_factor(offset + i, step, config))
         # Measurements: a pose factor each, robust against wrong registrations.
         for i, (pose, cov_world) in measured.items():
+            graph.add(measurement_factor(offset + i, pose, cov_world, config))
+        for i, pose, cov_world in extra:
             graph.add(measurement_factor(offset + i, pose, cov_world, config))
         # Initial guess: the odometry chain, aligned to the measurements.
         chain = compose_relative(np.zeros(3), relative)
@@ -128,8 +134,8 @@ def fuse_sequences(
         result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
     marginals = gtsam.Marginals(graph, result)
     out = []
-    for (relative, _), start in zip(sequences, offsets):
-        n = len(relative) + 1
+    for sequence, start in zip(sequences, offsets):
+        n = len(sequence[0]) + 1
         poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(start + i)) for i in range(n))])
         covs = np.stack([_to_world(marginals.marginalCovariance(X(start + i)), poses[i, 2]) for i in range(n)])
         out.append(FusionResult(poses, covs))

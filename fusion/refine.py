@@ -8,7 +8,8 @@ Table of contents of :func:`refine` (each step a function below):
    interruption) registers nothing twice.
 3. ``measurements_from``: similarity maps -> calibrated pose measurements (``measurements.jsonl``).
 4. ``odometry_for``: KISS-ICP on the lidar, OXTS dead reckoning, or a trajectory file.
-5. ``fuse``: the GTSAM factor graph (``fusion.graph``).
+5. ``fuse``: the GTSAM factor graph (``fusion.graph``): odometry, the accepted registrations, and (``use_gps``)
+   the log's GPS/compass priors, all but the odometry under the robust kernel.
 6. ``write_outputs``: ``fused.tum``, ``fused.kitti``, ``covariances.npy``, ``frames.csv``, ``similarity_maps.npz``,
    and with ground truth ``metrics.json`` and the comparison table; plots (``trajectories.png``, ``errors.png``).
 7. Optionally a rerun recording (``fusion.viz``).
@@ -29,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.calibration import Calibration, load_calibration
-from fusion.fuse import comparison_rows, format_table, gps_odometry_poses
+from fusion.fuse import GPS_SIGMA_M, GPS_YAW_SIGMA_DEG, comparison_rows, format_table, gps_odometry_poses
 from fusion.graph import FusionResult, GraphConfig, fuse
 from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
 from fusion.measurement_io import MeasurementRecord, write_measurements
@@ -51,6 +52,7 @@ REGISTRATIONS_DIR = "registrations"
 CONFIG_NAME = "config.json"
 #: Default ground band KISS-ICP drops on logs whose roads are flat (see ``fusion.odometry.kiss_icp_poses``).
 KISS_ICP_GROUND_BAND_M = 0.2
+GPS_COVARIANCE = np.diag([GPS_SIGMA_M**2, GPS_SIGMA_M**2, math.radians(GPS_YAW_SIGMA_DEG) ** 2])
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,10 @@ class RefineConfig:
     prior: str = "auto"  # auto: oxts_noisy/ where the log has it, else the GPS model; file; gps
     prior_seed: int = 0
     max_frames: int | None = None  # refine only the first N frames (quick looks)
+    # The log's GPS/compass priors as (robust) factors too. Off by default: GPS errors wander (a correlated
+    # bias), so one independent factor per frame overweights them; on the synthetic towns they pulled the
+    # fused lateral error from 71.5 % within 1 m (without) to 30 % (with).
+    use_gps: bool = False
 
     def graph(self) -> GraphConfig:
         return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise)
@@ -361,8 +367,9 @@ def refine(
     if not accepted:
         log.warning("no registration passed the inlier rule; the trajectory is anchored by all of them (robust kernel)")
         accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov) for m in measurements}
-    fused = fuse(relative, accepted, config.graph())
     priors = log_.prior_poses()[:n]
+    gps = [(i, priors[i], GPS_COVARIANCE) for i in range(n)] if config.use_gps else None
+    fused = fuse(relative, accepted, config.graph(), extra=gps)
     gt = None if log_.ground_truth_poses() is None else log_.ground_truth_poses()[:n]
     write_trajectories(out, fused.poses, times)
     write_covariances(out / "covariances.npy", fused.covariances)
@@ -372,8 +379,8 @@ def refine(
     per_frame = np.full((n, 3), np.nan)
     for m in measurements:
         per_frame[m.frame] = (m.x_m, m.y_m, m.yaw_rad)
-    gps = gps_odometry_poses(relative, priors, config.graph())
-    estimates = {"odometry": _anchored(priors[0], relative), "gps_odometry": gps, "per_frame": per_frame, "fused": fused.poses}
+    gps_only = gps_odometry_poses(relative, priors, config.graph())
+    estimates = {"odometry": _anchored(priors[0], relative), "gps_odometry": gps_only, "per_frame": per_frame, "fused": fused.poses}
     if gt is not None:
         metrics = comparison_rows(estimates, gt, fused.covariances)
         metrics["fused"].update({"measurements": float(len(measurements)), "measurements_inlier": float(len(accepted)),

@@ -36,13 +36,24 @@ def test_fitted_calibration_brings_the_nees_to_the_number_of_dimensions():
     base = MeasurementRules()
     cal = fit_calibration(regs, truths, base)
     assert cal.nees_before > 6  # the default temperature is far too confident for 1.5-m errors
-    assert cal.nees_after == pytest.approx(3.0, abs=0.5)
+    assert cal.nees_after == pytest.approx(3.0, abs=0.5) and cal.nees_median_after == pytest.approx(2.37, abs=0.4)
+    assert cal.nees_after_without_gross == pytest.approx(3.0, abs=0.5) and cal.gross_after <= 2
     assert math.degrees(cal.yaw_sigma_rad) == pytest.approx(0.8, rel=0.25)
     assert cal.temperature > base.temperature and cal.inliers == 80
     # The fitted rules, applied to fresh frames of the same error model, stay calibrated.
     fresh_regs, fresh_truths = _frames(80, sigma_m=1.5, yaw_sigma_deg=0.8, seed=1)
     fresh, _, _ = mean_nees(fresh_regs, fresh_truths, cal.rules(base))
     assert fresh == pytest.approx(3.0, abs=0.8)
+
+
+def test_a_few_gross_failures_do_not_move_the_fit():
+    regs, truths = _frames(80, sigma_m=1.5, yaw_sigma_deg=0.8)
+    clean = fit_calibration(regs, truths)
+    for k in range(0, 80, 10):  # 10 % of the frames confidently wrong by 12 m
+        truths[k, 0] += 12.0
+    dirty = fit_calibration(regs, truths)
+    assert dirty.temperature == pytest.approx(clean.temperature, rel=0.3)
+    assert dirty.gross_after >= 6 and dirty.nees_after > 5 and dirty.nees_after_without_gross == pytest.approx(3.0, abs=0.8)
 
 
 def test_calibration_is_stored_beside_the_checkpoint_and_a_missing_one_is_named(tmp_path):
