@@ -336,12 +336,13 @@ def simulate_command(
     outlier_rate: Annotated[float, typer.Option(help="Share of frames wrong by up to --outlier-max-m.")] = 0.10,
     outlier_max_m: Annotated[float, typer.Option()] = 20.0,
     every: Annotated[int, typer.Option(min=1, help="Simulate every k-th frame.")] = 1,
+    times: Annotated[Path | None, typer.Option(help="Timestamps of the ground-truth poses, one per line (KITTI odometry).")] = None,
 ) -> None:
     """Registrations simulated from ground truth (lateral 1 m, longitudinal 5 m, yaw 0.5 deg, outliers)."""
     from fusion.simulate import RegistrationErrorModel, write_simulated_measurements
 
     model = RegistrationErrorModel(outlier_rate=outlier_rate, outlier_max_m=outlier_max_m)
-    typer.echo(f"wrote {write_simulated_measurements(gt, out, model, seed, every)}")
+    typer.echo(f"wrote {write_simulated_measurements(gt, out, model, seed, every, times)}")
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ def comparison_rows(estimates: dict[str, np.ndarray], gt: np.ndarray, fused_cova
     return rows
 
 
+TIME_TOLERANCE_S = 0.05  # a measurement's t and its odometry pose's timestamp may differ by this much
 REJECT_CHI2_3DOF = 11.34  # 99 % quantile of chi-square with 3 degrees of freedom
 
 
@@ -119,13 +120,19 @@ def _read_sequence(files: SequenceFiles) -> _Sequence:
     bad = [r.frame for r in records if not 0 <= r.frame < n]
     if bad:
         raise DataError(files.measurements, f"frames {bad[:5]} are not in the odometry's {n} poses ({files.odometry})")
+    times = odo.timestamps_s if odo.timestamps_s is not None else 0.1 * np.arange(n, dtype=float)
+    off = [(r.frame, r.t_s, times[r.frame]) for r in records if abs(r.t_s - times[r.frame]) > TIME_TOLERANCE_S]
+    if off:
+        f, t, t_odo = off[0]
+        raise DataError(files.measurements, f"{len(off)} measurements disagree with the odometry's timestamps by more than "
+                                            f"{TIME_TOLERANCE_S} s (first: frame {f} at t = {t:.3f} s, odometry pose {f} at "
+                                            f"{t_odo:.3f} s); frames are matched by index, so both files must describe the same poses")
     accepted = {r.frame: (r.pose, r.cov) for r in records if r.quality.get("inlier", True)}
     gt = None
     if files.ground_truth is not None:
         gt = read_odometry_file(files.ground_truth).poses
         if len(gt) != n:
             raise DataError(files.ground_truth, f"{len(gt)} ground-truth poses for {n} odometry poses in {files.odometry}")
-    times = odo.timestamps_s if odo.timestamps_s is not None else 0.1 * np.arange(n, dtype=float)
     return _Sequence(files, relative_poses(odo.poses), records, accepted, times, gt)
 
 

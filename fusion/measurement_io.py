@@ -59,8 +59,8 @@ def read_measurements(path: Path) -> tuple[list[MeasurementRecord], tuple[float,
             raise DataError(where, f"missing fields {missing}")
         cov = np.asarray(obj["cov"], dtype=float)
         pose = np.array([obj["x"], obj["y"], obj["yaw"]], dtype=float)
-        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)) or not np.all(np.isfinite(pose)):
-            raise DataError(where, "expected finite x, y, yaw and a 3x3 'cov'")
+        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)) or not np.all(np.isfinite(pose)) or not np.isfinite(float(obj["t"])):
+            raise DataError(where, "expected finite t, x, y, yaw and a 3x3 'cov'")
         if not np.allclose(cov, cov.T, atol=1e-9) or np.linalg.eigvalsh(cov).min() <= 0:
             raise DataError(where, "'cov' is not symmetric positive definite")
         quality = {k: v for k, v in obj.items() if k not in ("frame", "t", "x", "y", "yaw", "cov")}

@@ -266,6 +266,26 @@ def odometry_for(inputs: RefineInputs, config: RefineConfig) -> Odometry:
     return Odometry(odo.poses[:n], None if odo.timestamps_s is None else odo.timestamps_s[:n])
 
 
+ODOMETRY_CACHE = "odometry.tum"
+
+
+def cached_odometry(out: Path, inputs: RefineInputs, config: RefineConfig, progress: Progress | None = None) -> Odometry:
+    """The odometry, from ``DIR/odometry.tum`` when an earlier run of this config wrote it (KISS-ICP is slow)."""
+    path = Path(out) / ODOMETRY_CACHE
+    if path.is_file():
+        cached = read_odometry_file(path)
+        if len(cached.poses) == inputs.frames:
+            return cached
+    if progress is not None:
+        progress("odometry", 0, 1)
+    odo = odometry_for(inputs, config)
+    times = odo.timestamps_s if odo.timestamps_s is not None else inputs.log.timestamps_s[: inputs.frames]
+    write_tum_trajectory(path, planar_to_poses(odo.poses), times)
+    if progress is not None:
+        progress("odometry", 1, 1)
+    return read_odometry_file(path)  # as a later run will read it, so runs agree to the last digit
+
+
 class _FirstFrames:
     """The first ``n`` frames of a log, as KISS-ICP odometry reads it."""
 
@@ -357,11 +377,7 @@ def refine(
     write_measurements(out / "measurements.jsonl", measurement_records(measurements),
                        (log_.local_frame.origin_lat_deg, log_.local_frame.origin_lon_deg))
     write_similarity_maps(out / "similarity_maps.npz", regs)
-    if progress is not None:
-        progress("odometry", 0, 1)
-    odo = odometry_for(inputs, config)
-    if progress is not None:
-        progress("odometry", 1, 1)
+    odo = cached_odometry(out, inputs, config, progress)
     relative = relative_poses(odo.poses)
     accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov) for m in measurements if m.inlier}
     if not accepted:

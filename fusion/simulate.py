@@ -58,15 +58,18 @@ def simulate_registrations(ground_truth: np.ndarray, model: RegistrationErrorMod
 
 def write_simulated_measurements(
     ground_truth: Path, out: Path, model: RegistrationErrorModel = RegistrationErrorModel(), seed: int = 0,
-    every: int = 1,
+    every: int = 1, times: Path | None = None,
 ) -> Path:
-    """Simulate registrations for every ``every``-th pose of a trajectory file and write them as JSON Lines."""
+    """Simulate registrations for every ``every``-th pose of a trajectory file and write them as JSON Lines.
+
+    ``times``: the poses' timestamps (one per line, KITTI odometry keeps them apart); without them a KITTI file's
+    poses are taken as 0.1 s apart (10 Hz), the same rule ``g2s fuse`` applies."""
     from fusion.measurement_io import MeasurementRecord, write_measurements
     from fusion.odometry import read_odometry_file
 
-    traj = read_odometry_file(Path(ground_truth))
+    traj = read_odometry_file(Path(ground_truth), timestamps=times)
     sim = simulate_registrations(traj.poses, model, np.random.default_rng(seed))
-    times = traj.timestamps_s if traj.timestamps_s is not None else np.arange(len(traj.poses), dtype=float)
+    times = traj.timestamps_s if traj.timestamps_s is not None else 0.1 * np.arange(len(traj.poses), dtype=float)
     records = [
         MeasurementRecord(i, float(times[i]), sim.poses[i], sim.covariances[i], {"simulated_outlier": bool(sim.is_outlier[i])})
         for i in range(0, len(traj.poses), every)

@@ -38,8 +38,9 @@ def test_world_covariance_goes_into_the_body_frame_as_gtsam_expects():
 @pytest.mark.parametrize("odometry, seed", [("KITTI_00_ORB.txt", 0), ("KITTI_00_SPTAM.txt", 1), ("KITTI_00_ORB.txt", 7)])
 def test_kitti_00_targets(kitti_odometry_00, tmp_path, odometry, seed):
     gt = kitti_odometry_00 / "KITTI_00_gt.txt"
-    meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(), seed)
-    out = fuse_files(kitti_odometry_00 / odometry, meas, tmp_path / "out", gt, times=kitti_odometry_00 / "KITTI_00_gt_times.txt")
+    times = kitti_odometry_00 / "KITTI_00_gt_times.txt"
+    meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(), seed, times=times)
+    out = fuse_files(kitti_odometry_00 / odometry, meas, tmp_path / "out", gt, times=times)
     rows = out.metrics
     fused = rows["fused"]
     assert fused["ate_rmse_m"] <= 0.7 and fused["lateral_within_1m"] >= 0.97 and fused["longitudinal_within_1m"] >= 0.90
@@ -131,3 +132,15 @@ def test_several_sequences_in_one_call_each_match_their_own_solution(kitti_odome
     mismatch = CliRunner().invoke(app, ["fuse", "--out", str(tmp_path / "x"), "--odometry", str(paths[0][0]),
                                         "--odometry", str(paths[1][0]), "--measurements", str(paths[0][1])])
     assert mismatch.exit_code == 2 and "1 --measurements for 2 --odometry" in mismatch.output
+
+
+def test_measurements_whose_times_disagree_with_the_odometry_are_refused(kitti_odometry_00, tmp_path):
+    gt = kitti_odometry_00 / "KITTI_00_gt.txt"
+    times = kitti_odometry_00 / "KITTI_00_gt_times.txt"
+    meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(), 0)  # 10 Hz, not the real times
+    with pytest.raises(DataError, match="disagree with the odometry's timestamps"):
+        fuse_files(kitti_odometry_00 / "KITTI_00_ORB.txt", meas, tmp_path / "out", gt, times=times)
+    assert not (tmp_path / "out").exists()
+    (tmp_path / "nan.jsonl").write_text('{"frame": 0, "t": NaN, "x": 0, "y": 0, "yaw": 0, "cov": [[1,0,0],[0,1,0],[0,0,1]]}\n')
+    with pytest.raises(DataError, match="nan.jsonl, line 1: expected finite t"):
+        read_measurements(tmp_path / "nan.jsonl")
