@@ -40,6 +40,7 @@ GROSS_NEES_3DOF = 16.27  # 99.9 % quantile of chi-square with 3 DoF
 class Calibration:
     temperature: float
     yaw_sigma_rad: float
+    mode_delta_ncc: float  # the dominant mode's depth the fit was made with (see fusion.measurement)
     frames: int  # validation frames fitted on
     inliers: int  # of them accepted by the rules after calibration
     nees_before: float  # mean 3-DoF NEES of the inliers under the uncalibrated rules
@@ -51,7 +52,7 @@ class Calibration:
     source: str = ""  # what it was fitted on
 
     def rules(self, base: MeasurementRules = MeasurementRules()) -> MeasurementRules:
-        return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad)
+        return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad, mode_delta_ncc=self.mode_delta_ncc)
 
 
 def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float, float]:
@@ -128,7 +129,7 @@ def fit_calibration(
     yaw_sigma = max(float(np.median(chosen)) / math.sqrt(CHI2_MEDIAN[1]), math.radians(0.05))
     rules = replace(rules, yaw_sigma_rad=yaw_sigma)
     after = nees_summary(registrations, truths, rules)
-    return Calibration(rules.temperature, yaw_sigma, len(registrations), after["inliers"], before["mean"], after["mean"],
+    return Calibration(rules.temperature, yaw_sigma, rules.mode_delta_ncc, len(registrations), after["inliers"], before["mean"], after["mean"],
                        before["median"], after["median"], after["mean_without_gross"], after["gross"], source)
 
 

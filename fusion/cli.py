@@ -185,7 +185,7 @@ def calibrate(
         cal = calibrate_checkpoint(checkpoint, data, every, prior, prior_seed, max_frames, progress=_ProgressBars().update)
     except (ValueError, FileNotFoundError) as e:
         _fail(e)
-    typer.echo(f"temperature {cal.temperature:.4g}, heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg "
+    typer.echo(f"temperature {cal.temperature:.4g}, mode depth {cal.mode_delta_ncc:g} NCC, heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg "
                f"({cal.inliers} inliers of {cal.frames} frames)")
     typer.echo(f"3-DoF NEES of the inliers: mean {cal.nees_before:.2f} -> {cal.nees_after:.2f}, median "
                f"{cal.nees_median_before:.2f} -> {cal.nees_median_after:.2f} (calibrated: 2.37); without the {cal.gross_after} "
@@ -267,7 +267,7 @@ def refine(
     odometry: Annotated[str, typer.Option(help="kiss-icp (the log's lidar), oxts (dead reckoning), or a trajectory file.")] = "kiss-icp",
     checkpoint: Annotated[Path | None, typer.Option(help="A calibrated translation-stage run (default: the shipped weights).")] = None,
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame (keyframes); odometry carries the rest.")] = 1,
-    robust: Annotated[str, typer.Option(help="Robust kernel: cauchy, huber, none or gnc.")] = "cauchy",
+    robust: Annotated[str, typer.Option(help="Robust kernel: gnc (graduated non-convexity), cauchy, huber or none.")] = "gnc",
     max_frames: Annotated[int | None, typer.Option(help="Refine only the first N frames.")] = None,
     prior: Annotated[str, typer.Option(help="auto: oxts_noisy/ where present, else the GPS model; file; gps.")] = "auto",
     gps: Annotated[bool, typer.Option(help="Also use the log's GPS/compass priors as factors (default: registrations and odometry only).")] = False,

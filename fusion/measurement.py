@@ -1,20 +1,24 @@
 """From a registration's similarity map to a pose measurement with a covariance and quality figures.
 
 The map is turned into a distribution over the body's position by a temperature-scaled softmax,
-p(cell) ~ exp(S(cell) / T). Its dominant mode (the cells within ``mode_radius_m`` of the peak) gives the
-mean and the 2x2 position covariance: elongated along the road where the map is. The heading's variance
-is a constant of the calibration. Quality: the peak ratio (the dominant mode's peak over the best peak
-outside it, in probability), the normalised entropy of the distribution, and the probability mass of
-the mode. A frame whose map is flat or multi-modal is flagged an outlier by rule (see ``MeasurementRules``).
-The quality figures are taken at a fixed ``quality_temperature``, so the inlier rule does not move when
-the covariance's ``temperature`` and the heading variance are fitted on validation frames
-(``fusion.calibration``).
+p(cell) ~ exp(S(cell) / T). Its dominant mode is the connected region of cells whose similarity lies within
+``mode_delta_ncc`` of the peak (8-connected, containing the peak, at most ``mode_radius_m`` from it): on a
+straight road that region is the ridge along it, so the mode's mean and 2x2 covariance are elongated along
+the road as far as the map is ambiguous (a fixed disc around the peak would cut the ridge short and claim
+a longitudinal accuracy the map does not have; measured on validation drives, that bias is what held the
+fused longitudinal error back). The heading's variance is a constant of the calibration. Quality: the peak
+ratio (the peak's probability over the best one outside the mode), the normalised entropy of the
+distribution, and the mode's probability mass, all at a fixed ``quality_temperature`` so the inlier rule
+does not move when the covariance's ``temperature`` and the heading variance are fitted on validation frames
+(``fusion.calibration``). A flat map, or one with a second peak as high as the first, is flagged an outlier
+(``MeasurementRules``); the graph's robust kernel (GNC by default in ``g2s refine``) handles the rest.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from localizer.registration import Registration
@@ -25,9 +29,10 @@ class MeasurementRules:
     temperature: float = 0.02  # softmax temperature of the mean and covariance, in NCC units (calibrated)
     quality_temperature: float = 0.02  # softmax temperature of the quality figures and the inlier rule (fixed)
     yaw_sigma_rad: float = np.deg2rad(1.0)  # standard deviation of the heading estimate
-    mode_radius_m: float = 6.0  # cells this close to the peak form the dominant mode
-    min_peak_ratio: float = 3.0  # the mode's peak at least this many times any other peak's probability
-    min_mode_mass: float = 0.5  # and at least this share of the probability
+    mode_delta_ncc: float = 0.02  # cells connected to the peak and within this much of its NCC form the mode
+    mode_radius_m: float = 40.0  # and at most this far from the peak
+    min_peak_ratio: float = 1.05  # the peak at least this many times as probable as any cell outside the mode
+    max_entropy: float = 0.98  # a map flatter than this (normalised entropy) localises nothing
 
 
 @dataclass(frozen=True)
@@ -44,6 +49,18 @@ class PoseMeasurement:
     inlier: bool
 
 
+def dominant_mode(sim: np.ndarray, peak: tuple[int, int], delta: float) -> np.ndarray:
+    """(h, w) bool: the 8-connected region of cells with ``sim >= max - delta`` that contains ``peak``."""
+    above = (sim >= sim[peak] - delta).astype(np.uint8)
+    _, labels = cv2.connectedComponents(above, connectivity=8)
+    return labels == labels[peak]
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """The mask grown by one cell: its rim belongs to the mode's slope, not to another peak."""
+    return cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+
 def _softmax(sim: np.ndarray, temperature: float) -> np.ndarray:
     p = np.exp((sim - sim.max()) / temperature)
     return p / p.sum()
@@ -53,11 +70,11 @@ def measurement_from_registration(reg: Registration, t_s: float, rules: Measurem
     sim = reg.similarity.astype(np.float64)
     east, north = reg.cell_centres_en()
     peak = np.unravel_index(np.argmax(sim), sim.shape)
-    mode = np.hypot(east - east[peak], north - north[peak]) <= rules.mode_radius_m
+    mode = dominant_mode(sim, peak, rules.mode_delta_ncc) & (np.hypot(east - east[peak], north - north[peak]) <= rules.mode_radius_m)
     # Quality at the fixed temperature: how dominant the mode is.
     q = _softmax(sim, rules.quality_temperature)
     mass = float(q[mode].sum())
-    outside = q[~mode]
+    outside = q[~_dilate(mode)]
     peak_ratio = float(q[peak] / outside.max()) if outside.size else float("inf")
     entropy = float(-(q * np.log(np.clip(q, 1e-300, None))).sum() / np.log(q.size))
     # Mean and covariance of the dominant mode at the calibrated temperature.
@@ -72,6 +89,6 @@ def measurement_from_registration(reg: Registration, t_s: float, rules: Measurem
     cov = np.zeros((3, 3))
     cov[:2, :2] = cov_xy
     cov[2, 2] = rules.yaw_sigma_rad**2
-    inlier = peak_ratio >= rules.min_peak_ratio and mass >= rules.min_mode_mass
+    inlier = peak_ratio >= rules.min_peak_ratio and entropy <= rules.max_entropy
     return PoseMeasurement(reg.frame_index, float(t_s), float(mean[0]), float(mean[1]), float(reg.yaw_rad), cov,
                            peak_ratio, entropy, mass, bool(inlier))

@@ -61,7 +61,7 @@ class RefineConfig:
 
     odometry: str = "kiss-icp"  # kiss-icp | oxts | a trajectory file (KITTI camera convention or .tum)
     keyframe_every: int = 1  # register every k-th frame; odometry carries the rest
-    robust_kernel: str = "cauchy"
+    robust_kernel: str = "gnc"  # gnc (batch; measured best on validation drives), cauchy, huber or none
     kiss_icp_ground_band_m: float | None = KISS_ICP_GROUND_BAND_M
     odometry_noise: OdometryNoise = field(default_factory=OdometryNoise)
     prior: str = "auto"  # auto: oxts_noisy/ where the log has it, else the GPS model; file; gps
@@ -141,7 +141,7 @@ def prepare_output(out: Path, identity: dict) -> None:
             raise ValueError(f"{out}: holds results of a different refinement ({', '.join(different)} differ); "
                              "pick another --out or remove it")
         return
-    if out.exists() and any(p.name != REGISTRATIONS_DIR for p in out.iterdir()):
+    if out.exists() and any(p.name not in (REGISTRATIONS_DIR, ODOMETRY_CACHE) for p in out.iterdir()):
         raise ValueError(f"{out}: exists and is not a g2s refine output folder; pick another --out")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(identity, indent=2) + "\n")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
 from typing import Any
 
@@ -67,11 +68,12 @@ def export_weights(run: Path, out: Path, half: bool = True) -> Path:
         return out
 
     payload = {"stage": "translation", "config": ckpt["config"], "step": ckpt["step"],
-               "rotation": shrink(ckpt["rotation"]), "translation": shrink(ckpt["translation"]), "exported_from": str(run)}
+               "rotation": shrink(ckpt["rotation"]), "translation": shrink(ckpt["translation"])}
     out = Path(out)
     path = save_checkpoint(out / CHECKPOINT_NAME, payload)
+    # The model's config (no data paths: those belong to the training run, not to the weights).
+    atomic_write_bytes(out / "config.json", (json.dumps(ckpt["config"], indent=2) + "\n").encode())
     src = Path(run) if Path(run).is_dir() else Path(run).parent
-    for name in ("calibration.json", "config.json"):
-        if (src / name).is_file():
-            atomic_write_bytes(out / name, (src / name).read_bytes())
+    if (src / "calibration.json").is_file():
+        atomic_write_bytes(out / "calibration.json", (src / "calibration.json").read_bytes())
     return path

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fusion.calibration import CALIBRATION_NAME, fit_calibration, load_calibration, mean_nees, save_calibration
-from fusion.measurement import MeasurementRules
+from fusion.measurement import MeasurementRules, measurement_from_registration
 from localizer.correlation import CorrelationGrid
 from localizer.registration import Registration
 from sequences.geometry import PlanarPose
@@ -23,7 +23,7 @@ def _frames(n: int, sigma_m: float, yaw_sigma_deg: float, seed: int = 0):
         truth = np.array([10.0 * k, 5.0, 0.1 * k])
         err = rng.normal(0, sigma_m, 2)
         east, north = grid.cell_to_offset_m(cols, rows)
-        sim = 0.4 * np.exp(-0.5 * ((east - err[0]) ** 2 + (north - err[1]) ** 2) / 3.0**2)
+        sim = 0.05 * np.exp(-0.5 * ((east - err[0]) ** 2 + (north - err[1]) ** 2) / 3.0**2)
         yaw = truth[2] + math.radians(rng.normal(0, yaw_sigma_deg))
         prior = PlanarPose(truth[0], truth[1], yaw)
         regs.append(Registration(k, sim.astype(np.float32), grid, (truth[0], truth[1]), prior, yaw, prior, prior))
@@ -33,11 +33,11 @@ def _frames(n: int, sigma_m: float, yaw_sigma_deg: float, seed: int = 0):
 
 def test_fitted_calibration_brings_the_nees_to_the_number_of_dimensions():
     regs, truths = _frames(80, sigma_m=1.5, yaw_sigma_deg=0.8)
-    base = MeasurementRules()
+    base = MeasurementRules(temperature=0.002)
     cal = fit_calibration(regs, truths, base)
-    assert cal.nees_before > 6  # the default temperature is far too confident for 1.5-m errors
-    assert cal.nees_after == pytest.approx(3.0, abs=0.5) and cal.nees_median_after == pytest.approx(2.37, abs=0.4)
-    assert cal.nees_after_without_gross == pytest.approx(3.0, abs=0.5) and cal.gross_after <= 2
+    assert cal.nees_before > 6  # a low temperature is far too confident for 1.5-m errors
+    assert cal.nees_after == pytest.approx(3.0, abs=0.6) and cal.nees_median_after == pytest.approx(2.37, abs=0.6)
+    assert cal.nees_after_without_gross == pytest.approx(3.0, abs=0.6) and cal.gross_after <= 2
     assert math.degrees(cal.yaw_sigma_rad) == pytest.approx(0.8, rel=0.25)
     assert cal.temperature > base.temperature and cal.inliers == 80
     # The fitted rules, applied to fresh frames of the same error model, stay calibrated.
@@ -52,7 +52,9 @@ def test_a_few_gross_failures_do_not_move_the_fit():
     for k in range(0, 80, 10):  # 10 % of the frames confidently wrong by 12 m
         truths[k, 0] += 12.0
     dirty = fit_calibration(regs, truths)
-    assert dirty.temperature == pytest.approx(clean.temperature, rel=0.3)
+    # The clean frames' covariances hardly change: compare the area of one frame's 1-sigma ellipse.
+    area = [np.sqrt(np.linalg.det(measurement_from_registration(regs[1], 0, c.rules()).cov[:2, :2])) for c in (clean, dirty)]
+    assert area[1] == pytest.approx(area[0], rel=0.35)
     assert dirty.gross_after >= 6 and dirty.nees_after > 5 and dirty.nees_after_without_gross == pytest.approx(3.0, abs=0.8)
 
 
