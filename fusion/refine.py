@@ -24,7 +24,7 @@ import json
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +34,7 @@ from fusion.fuse import GPS_SIGMA_M, GPS_YAW_SIGMA_DEG, comparison_rows, format_
 from fusion.graph import FusionResult, GraphConfig, fuse
 from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
 from fusion.measurement_io import MeasurementRecord, write_measurements
-from fusion.odometry import Odometry, OdometryNoise, kiss_icp_odometry, oxts_dead_reckoning, read_odometry_file, relative_poses
+from fusion.odometry import Odometry, OdometryNoise, compose_relative, kiss_icp_odometry, oxts_dead_reckoning, read_odometry_file, relative_poses
 from fusion.plots import write_error_curves, write_trajectory_plot
 from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
 from localizer.correlation import CorrelationGrid
@@ -415,6 +415,4 @@ def refine(
 
 def _anchored(start: np.ndarray, relative: np.ndarray) -> np.ndarray:
     """Odometry alone, started at the first prior."""
-    from fusion.odometry import compose_relative
-
     return compose_relative(np.asarray(start, float), relative)

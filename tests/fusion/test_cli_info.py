@@ -24,7 +24,12 @@ def test_info_on_a_folder_without_drives_fails_clearly(tmp_path):
     assert "no KITTI raw drive found" in result.output
 
 
-def test_evaluate_without_weights_says_what_to_pass(tmp_path):
+def test_evaluate_uses_the_shipped_weights_and_without_them_says_what_to_pass(tmp_path, monkeypatch):
+    import localizer.checkpoint
+
+    result = CliRunner().invoke(app, ["evaluate", "--data", str(tmp_path), "--out", str(tmp_path / "m.json")])
+    assert result.exit_code == 2 and "expected a g2s synth town" in result.output  # the weights loaded; the data is wrong
+    monkeypatch.setattr(localizer.checkpoint, "SHIPPED_WEIGHTS", tmp_path / "none")
     result = CliRunner().invoke(app, ["evaluate", "--data", str(tmp_path), "--out", str(tmp_path / "m.json")])
     assert result.exit_code == 2 and "--checkpoint" in result.output
     assert not (tmp_path / "m.json").exists()
