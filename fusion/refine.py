@@ -24,7 +24,7 @@ import json
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +71,11 @@ class RefineConfig:
     # bias), so one independent factor per frame overweights them; on the synthetic towns they pulled the
     # fused lateral error from 71.5 % within 1 m (without) to 30 % (with).
     use_gps: bool = False
+    # Heading measurements are the prior's compass heading corrected by the rotation stage, so they carry the
+    # compass's slowly wandering bias, which a per-frame calibration cannot see: their sigma is at least this.
+    # Chosen on validation town 204 (sum of lateral, longitudinal and yaw within-1 recalls: 1.23 deg 1.49,
+    # 3 deg 2.20, 10 deg 1.73, 30 deg 1.66).
+    min_heading_sigma_deg: float = 3.0
 
     def graph(self) -> GraphConfig:
         return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise)
@@ -373,6 +378,7 @@ def refine(
     regs, computed = register_frames(inputs, out, inputs.keyframes, progress)
     times = log_.timestamps_s[:n]
     rules = inputs.calibration.rules(MeasurementRules())
+    rules = replace(rules, yaw_sigma_rad=max(rules.yaw_sigma_rad, math.radians(config.min_heading_sigma_deg)))
     measurements = measurements_from(regs, times, rules)
     write_measurements(out / "measurements.jsonl", measurement_records(measurements),
                        (log_.local_frame.origin_lat_deg, log_.local_frame.origin_lon_deg))

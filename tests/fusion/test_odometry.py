@@ -48,3 +48,13 @@ def test_kiss_icp_tracks_a_synthetic_drive_with_the_ground_dropped(synthetic_dri
     gt = relative_poses(synthetic_drive.ground_truth_poses())[5:, 0].sum()
     dropped = relative_poses(kiss_icp_odometry(synthetic_drive, ground_band_m=0.2).poses)[5:, 0].sum()
     assert abs(dropped / gt - 1) < 0.05
+
+
+def test_an_empty_scan_in_the_middle_keeps_kiss_icp_going(kitti_lidar_sample, kitti_raw_0001):
+    """Rule: an empty (or all-ground) scan registers nothing; KISS-ICP carries its motion model over it."""
+    calib = load_kitti_calibration(kitti_raw_0001.parent, 2)
+    scans = [read_velodyne_bin(p) for p in sorted(kitti_lidar_sample.rglob("*.bin"))][:6]
+    scans.insert(3, np.zeros((0, 4), np.float32))
+    poses = kiss_icp_poses(scans, calib.T_velo_body)
+    assert poses.shape == (7, 3) and np.all(np.isfinite(poses))
+    assert poses[-1, 0] > poses[2, 0]  # still moving forward after the gap

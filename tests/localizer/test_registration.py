@@ -69,3 +69,18 @@ def test_a_tile_of_the_wrong_size_or_off_the_prior_is_refused(tmp_path):
         localizer.register(_frame(prior), _tile((10.0, 20.0), px=256))
     with pytest.raises(ValueError, match="centred 25.0 m from the prior"):
         localizer.register(_frame(prior), _tile((10.0, 45.0)))
+
+
+def test_a_checkpoint_of_another_version_is_refused(tmp_path):
+    import io
+
+    import torch
+
+    buffer = io.BytesIO()
+    torch.save({"version": 0, "stage": "translation"}, buffer)
+    (tmp_path / "checkpoint.pt").write_bytes(buffer.getvalue())
+    with pytest.raises(ValueError, match="checkpoint version 0, this code reads version 1"):
+        Localizer.from_checkpoint(tmp_path)
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        Localizer.from_checkpoint(tmp_path)
