@@ -131,3 +131,11 @@ def test_demo_prints_the_table_and_where_it_wrote(tmp_path):
 
 def test_cumulative_share_counts_frames_within_each_threshold():
     np.testing.assert_allclose(cumulative_share(np.array([-0.5, 1.0, 2.5, 4.0]), np.array([0.0, 1.0, 3.0, 10.0])), [0, 0.5, 0.75, 1.0])
+
+
+def test_refine_on_the_real_kitti_sample_gives_a_clear_answer(kitti_raw_0001, town, tmp_path):
+    # The sample has no satellite imagery here; a map of another place must be named as not covering it.
+    _, ortho = _drive(town)
+    with pytest.raises(DataError, match="does not cover the drive"):
+        refine(kitti_raw_0001, ortho, tmp_path / "out", None, RefineConfig(odometry="oxts"))
+    assert not (tmp_path / "out").exists()
