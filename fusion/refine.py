@@ -409,7 +409,7 @@ def refine(
                                  "keyframes_outside_map": float(len(range(0, n, config.keyframe_every)) - len(inputs.keyframes))})
         atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
         atomic_write_text(out / "table.txt", format_table(metrics) + "\n")
-        write_error_curves(out / "errors.png", {k: v for k, v in estimates.items()}, gt)
+        write_error_curves(out / "errors.png", estimates, gt)
     write_trajectory_plot(out / "trajectories.png", inputs.satellite, {"ground truth": gt, "gps prior": priors,
                           "per frame": per_frame, "fused": fused.poses})
     recording = None
