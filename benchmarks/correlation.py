@@ -10,22 +10,15 @@ Prints seconds per batch and the speed-up of the FFT over each.
 from __future__ import annotations
 
 import argparse
-import time
 
 import cv2
 import numpy as np
+from timing import best_of
 import torch
 
 from localizer.correlation import direct_weighted_ncc, weighted_ncc
 
 
-def _best_of(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def opencv_ncc(sat: np.ndarray, kernels: np.ndarray, masks: np.ndarray) -> np.ndarray:
@@ -59,11 +52,11 @@ def main() -> None:
     with torch.no_grad():
         fft = weighted_ncc(sat, kernels, mask)
         direct = direct_weighted_ncc(sat, kernels, mask)
-        t_fft = _best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats)
-        t_direct = _best_of(lambda: direct_weighted_ncc(sat, kernels, mask), max(1, args.repeats // 3))
+        t_fft = best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats)
+        t_direct = best_of(lambda: direct_weighted_ncc(sat, kernels, mask), max(1, args.repeats // 3))
     s_np, k_np, m_np = sat.numpy(), kernels.numpy(), mask.numpy()
     ref = opencv_ncc(s_np, k_np, m_np)
-    t_cv = _best_of(lambda: opencv_ncc(s_np, k_np, m_np), max(1, args.repeats // 3))
+    t_cv = best_of(lambda: opencv_ncc(s_np, k_np, m_np), max(1, args.repeats // 3))
     print(f"B={args.batch} ({args.batch ** 2} maps), C={args.channels}, satellite {args.size}x{args.size}, "
           f"kernel {args.kernel}x{args.kernel}, torch threads {torch.get_num_threads()}")
     print(f"{'method':28} {'s per batch':>12} {'FFT speed-up':>13} {'max |diff| vs FFT':>18}")

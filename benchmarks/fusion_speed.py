@@ -16,6 +16,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
+from timing import best_of
 from gtsam.symbol_shorthand import X
 
 from fusion.graph import GraphConfig, fuse, measurement_factor, odometry_factor
@@ -23,13 +24,6 @@ from fusion.odometry import kiss_icp_poses, read_odometry_file, relative_poses
 from fusion.simulate import RegistrationErrorModel, simulate_registrations
 
 
-def _best_of(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def isam2_latencies(relative: np.ndarray, measured: dict, config: GraphConfig) -> np.ndarray:
@@ -69,9 +63,9 @@ def main() -> None:
     config = GraphConfig()
     print(f"{len(gt)} poses, a measurement on every pose (KITTI 00, ORB odometry)")
     print(f"{'what':42} {'seconds':>9}")
-    print(f"{'LM + all marginals (cauchy)':42} {_best_of(lambda: fuse(relative, measured, config), args.repeats):9.3f}")
+    print(f"{'LM + all marginals (cauchy)':42} {best_of(lambda: fuse(relative, measured, config), args.repeats):9.3f}")
     gnc = GraphConfig(robust_kernel="gnc")
-    print(f"{'GNC (TLS) + all marginals':42} {_best_of(lambda: fuse(relative, measured, gnc), 1):9.3f}")
+    print(f"{'GNC (TLS) + all marginals':42} {best_of(lambda: fuse(relative, measured, gnc), 1):9.3f}")
     lat = isam2_latencies(relative, measured, config)
     print(f"{'iSAM2, whole sequence':42} {lat.sum():9.3f}")
     print(f"{'iSAM2 per update, median':42} {np.median(lat):9.5f}")
@@ -82,7 +76,7 @@ def main() -> None:
 
         scans = [read_velodyne_bin(p) for p in sorted(args.lidar.rglob("*.bin"))]
         calib = load_kitti_calibration(args.calib, 2)
-        t = _best_of(lambda: kiss_icp_poses(scans, calib.T_velo_body), args.repeats)
+        t = best_of(lambda: kiss_icp_poses(scans, calib.T_velo_body), args.repeats)
         print(f"{f'KISS-ICP, {len(scans)} real scans (frames per second)':42} {len(scans) / t:9.1f}")
 
 

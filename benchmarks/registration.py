@@ -13,11 +13,11 @@ throughput through torch, so each extractor's time can be read against the machi
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from timing import best_of
 
 from fusion.measurement import MeasurementRules, measurement_from_registration
 from localizer.checkpoint import SHIPPED_WEIGHTS
@@ -28,14 +28,6 @@ from localizer.registration import Registration
 from sequences.geometry import PlanarPose
 
 
-def best_of(fn, repeats: int) -> float:
-    fn()  # warm up
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
 
 
 def conv_flops(module: torch.nn.Module, *inputs: torch.Tensor) -> float:
@@ -64,7 +56,7 @@ def machine_conv_gflops(repeats: int) -> float:
     x = torch.randn(1, 64, 256, 256)
     conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False)
     with torch.no_grad():
-        t = best_of(lambda: conv(x), repeats)
+        t = best_of(lambda: conv(x), repeats, warm_up=True)
     return 2.0 * 64 * 9 * 64 * 256 * 256 / t / 1e9
 
 
@@ -85,20 +77,20 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     hb, yaw = torch.tensor([0.93]), torch.tensor([0.3])
     rows: list[tuple[str, float, float | None]] = []
     with torch.no_grad():
-        rows.append(("rotation stage (extractor x2 + regressor)", best_of(lambda: rot.forward_ground(ground, K, T, hb, yaw, sat), repeats),
+        rows.append(("rotation stage (extractor x2 + regressor)", best_of(lambda: rot.forward_ground(ground, K, T, hb, yaw, sat), repeats, warm_up=True),
                      conv_flops(rot.extractor, ground) + conv_flops(rot.extractor, sat)))
         feats, conf = tr.ground_extractor(ground)
-        rows.append(("ground features", best_of(lambda: tr.ground_extractor(ground), repeats), conv_flops(tr.ground_extractor, ground)))
-        rows.append(("satellite features", best_of(lambda: tr.satellite_features(sat), repeats), conv_flops(tr.satellite_extractor, sat)))
+        rows.append(("ground features", best_of(lambda: tr.ground_extractor(ground), repeats, warm_up=True), conv_flops(tr.ground_extractor, ground)))
+        rows.append(("satellite features", best_of(lambda: tr.satellite_features(sat), repeats, warm_up=True), conv_flops(tr.satellite_extractor, sat)))
         sat_feats = tr.satellite_features(sat)
-        rows.append(("projection (homography, grid_sample)", best_of(lambda: tr.kernels_from_features(feats, conf, (h, w), K, T, hb, yaw), repeats), None))
+        rows.append(("projection (homography, grid_sample)", best_of(lambda: tr.kernels_from_features(feats, conf, (h, w), K, T, hb, yaw), repeats, warm_up=True), None))
         kernels, mask, _, _ = tr.kernels_from_features(feats, conf, (h, w), K, T, hb, yaw)
-        rows.append(("correlation (FFT weighted NCC)", best_of(lambda: tr.similarity(kernels, mask, sat_feats), repeats), None))
+        rows.append(("correlation (FFT weighted NCC)", best_of(lambda: tr.similarity(kernels, mask, sat_feats), repeats, warm_up=True), None))
         sim = tr.similarity(kernels, mask, sat_feats)[0, 0]
-        rows.append(("sub-cell peak", best_of(lambda: subpixel_peak(sim), repeats), None))
+        rows.append(("sub-cell peak", best_of(lambda: subpixel_peak(sim), repeats, warm_up=True), None))
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
-    rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats), None))
+    rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True), None))
     total = sum(t for _, t, _ in rows)
     print(f"\n== {name}: ground {w}x{h}, satellite {g.satellite_px} px, encoder {config.translation_features.backbone}")
     print(f"{'part':42} {'ms':>9} {'share':>7} {'GFLOP':>8} {'GFLOP/s':>8} {'of peak':>8}")
