@@ -130,15 +130,21 @@ def kiss_icp_poses(
     return np.stack(out)
 
 
-def kiss_icp_odometry(log: "KittiRawLog", ground_band_m: float | None = None) -> Odometry:
-    """KISS-ICP over a log's velodyne scans, in the body frame; a log without lidar is an error naming it."""
+def kiss_icp_odometry(log: "KittiRawLog", ground_band_m: float | None = None, frames: int | None = None) -> Odometry:
+    """KISS-ICP over a log's velodyne scans (the first ``frames``, or all), in the body frame, each scan read once;
+    a log without lidar, or a frame without its scan, is an error naming it."""
     if not log.has_lidar:
         raise DataError(log.drive_dir, "KISS-ICP odometry needs velodyne_points/, which this log lacks")
-    missing = [i for i in range(len(log)) if log.lidar(i) is None]
-    if missing:
-        raise DataError(log.drive_dir, f"frames {missing[:5]} have no velodyne scan")
+    n = len(log) if frames is None else min(frames, len(log))
+
+    def scans():
+        for i in range(n):
+            scan = log.lidar(i)
+            if scan is None:
+                raise DataError(log.drive_dir, f"frame {i} has no velodyne scan")
+            yield scan
+
     body_height = log.options.camera_height_m - np.linalg.inv(log.calibration.T_cam_body)[2, 3]
     lidar_height = body_height + np.linalg.inv(log.calibration.T_velo_body)[2, 3]
-    poses = kiss_icp_poses((log.lidar(i) for i in range(len(log))), log.calibration.T_velo_body, ground_band_m=ground_band_m,
-                           lidar_height_m=lidar_height)
-    return Odometry(poses, log.timestamps_s.copy())
+    poses = kiss_icp_poses(scans(), log.calibration.T_velo_body, ground_band_m=ground_band_m, lidar_height_m=lidar_height)
+    return Odometry(poses, log.timestamps_s[:n].copy())

@@ -10,11 +10,16 @@ from localizer.metrics import heading_frame_errors
 from sequences.files import atomic_write_bytes
 from sequences.satellite_map import SatelliteMap
 
-#: BGR colour of each trajectory or comparison row.
-COLOURS = {
-    "ground truth": (40, 200, 40), "gps prior": (0, 165, 255), "per frame": (255, 120, 0), "fused": (40, 40, 230),
-    "odometry": (180, 180, 180), "gps_odometry": (0, 165, 255), "per_frame": (255, 120, 0),
-}
+#: RGB colour of each trajectory or comparison row (names as in metrics.json), shared with the rerun recording.
+ROW_COLOURS = {"ground_truth": (40, 200, 40), "gps_prior": (255, 165, 0), "per_frame": (0, 120, 255), "fused": (230, 40, 40),
+               "odometry": (180, 180, 180), "gps_odometry": (255, 165, 0)}
+
+
+def _bgr(name: str, default: tuple[int, int, int]) -> tuple[int, int, int]:
+    r, g, b = ROW_COLOURS.get(name, default)
+    return b, g, r
+
+
 MAX_PLOT_PX = 1600
 
 
@@ -39,19 +44,19 @@ def write_trajectory_plot(path, satellite: SatelliteMap, trajectories: dict[str,
     for name, t in trajectories.items():
         if t is None:
             continue
-        colour = COLOURS.get(name, (255, 255, 255))
+        colour = _bgr(name, (255, 255, 255))
         ok = np.all(np.isfinite(t[:, :2]), axis=1)
         col, row = tile.grid.en_to_pixel(t[ok, 0], t[ok, 1])
         pts = np.stack([col, row], axis=1).round().astype(np.int32)
-        if name == "per frame":
+        if name == "per_frame":
             for c, r in pts:
                 cv2.circle(canvas, (int(c), int(r)), 2, colour, -1, cv2.LINE_AA)
         else:
             cv2.polylines(canvas, [pts.reshape(-1, 1, 2)], False, colour, 2, cv2.LINE_AA)
     for k, name in enumerate(n for n, t in trajectories.items() if t is not None):
         y = 24 + 22 * k
-        cv2.rectangle(canvas, (10, y - 12), (26, y + 2), COLOURS.get(name, (255, 255, 255)), -1)
-        cv2.putText(canvas, name, (32, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.rectangle(canvas, (10, y - 12), (26, y + 2), _bgr(name, (255, 255, 255)), -1)
+        cv2.putText(canvas, name.replace("_", " "), (32, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.putText(canvas, f"{mpp:.2f} m/px, north up", (10, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                 (255, 255, 255), 1, cv2.LINE_AA)
     return _write_png(path, canvas)
@@ -90,9 +95,9 @@ def write_error_curves(path, estimates: dict[str, np.ndarray], ground_truth: np.
             values = (lat, lon, yaw)[k]
             share = cumulative_share(values, thresholds)
             pts = np.stack([x0 + thresholds / max_error * panel_w, y0 + panel_h - share * panel_h], axis=1)
-            cv2.polylines(canvas, [pts.round().astype(np.int32).reshape(-1, 1, 2)], False, COLOURS.get(name, (0, 0, 0)), 2, cv2.LINE_AA)
+            cv2.polylines(canvas, [pts.round().astype(np.int32).reshape(-1, 1, 2)], False, _bgr(name, (0, 0, 0)), 2, cv2.LINE_AA)
     for j, name in enumerate(errors):
         x = pad + j * 160
-        cv2.rectangle(canvas, (x, canvas.shape[0] - 22), (x + 14, canvas.shape[0] - 10), COLOURS.get(name, (0, 0, 0)), -1)
-        cv2.putText(canvas, name, (x + 20, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.rectangle(canvas, (x, canvas.shape[0] - 22), (x + 14, canvas.shape[0] - 10), _bgr(name, (0, 0, 0)), -1)
+        cv2.putText(canvas, name.replace("_", " "), (x + 20, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     return _write_png(path, canvas)

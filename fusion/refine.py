@@ -259,8 +259,7 @@ def odometry_for(inputs: RefineInputs, config: RefineConfig) -> Odometry:
     """The configured odometry over the refined frames (N poses)."""
     log_, n = inputs.log, inputs.frames
     if config.odometry == "kiss-icp":
-        source = log_ if n == len(log_) else _FirstFrames(log_, n)
-        odo = kiss_icp_odometry(source, ground_band_m=config.kiss_icp_ground_band_m)
+        odo = kiss_icp_odometry(log_, ground_band_m=config.kiss_icp_ground_band_m, frames=n)
     elif config.odometry == "oxts":
         odo = oxts_dead_reckoning(log_)
     else:
@@ -289,21 +288,6 @@ def cached_odometry(out: Path, inputs: RefineInputs, config: RefineConfig, progr
     if progress is not None:
         progress("odometry", 1, 1)
     return read_odometry_file(path)  # as a later run will read it, so runs agree to the last digit
-
-
-class _FirstFrames:
-    """The first ``n`` frames of a log, as KISS-ICP odometry reads it."""
-
-    def __init__(self, log_: KittiRawLog, n: int) -> None:
-        self._log, self._n = log_, n
-        self.drive_dir, self.options, self.calibration, self.has_lidar = log_.drive_dir, log_.options, log_.calibration, log_.has_lidar
-        self.timestamps_s = log_.timestamps_s[:n]
-
-    def __len__(self) -> int:
-        return self._n
-
-    def lidar(self, i: int) -> np.ndarray | None:
-        return self._log.lidar(i)
 
 
 # 6. Outputs ---------------------------------------------------------------------------------------------
@@ -410,8 +394,8 @@ def refine(
         atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
         atomic_write_text(out / "table.txt", format_table(metrics) + "\n")
         write_error_curves(out / "errors.png", estimates, gt)
-    write_trajectory_plot(out / "trajectories.png", inputs.satellite, {"ground truth": gt, "gps prior": priors,
-                          "per frame": per_frame, "fused": fused.poses})
+    write_trajectory_plot(out / "trajectories.png", inputs.satellite, {"ground_truth": gt, "gps_prior": priors,
+                          "per_frame": per_frame, "fused": fused.poses})
     recording = None
     if recorder is not None:
         recording = recorder.log_refinement(log_, inputs.satellite, inputs.localizer.config.geometry, regs, measurements,

@@ -21,14 +21,13 @@ import cv2
 import numpy as np
 
 from fusion.measurement import PoseMeasurement
+from fusion.plots import ROW_COLOURS
 from localizer.config import GeometryConfig
 from localizer.metrics import heading_frame_errors
 from localizer.registration import Registration
 from sequences.drive_log import DriveLog
 from sequences.satellite_map import SatelliteMap
 
-ROW_COLOURS = {"ground_truth": (40, 200, 40), "gps_prior": (255, 165, 0), "per_frame": (0, 120, 255), "fused": (230, 40, 40),
-               "odometry": (180, 180, 180), "gps_odometry": (255, 165, 0)}
 SIGMA_SCALE = 2.0  # ellipses are drawn at 2 sigma
 
 
