@@ -8,11 +8,19 @@ the rotation stage (its extractor on ground and satellite, the regressor), the t
 features, satellite features, projection, correlation, sub-cell peak and the measurement's covariance; it
 counts the convolutions' floating-point operations (multiply-add = 2) and measures a 3x3 convolution's
 throughput through torch, so each extractor's time can be read against the machine's limit.
+
+Then, for each preset but ``paper``, a drive log (``--drive-frames`` frames a metre apart over a random
+GeoTIFF map): ``Localizer.register`` per pair (each frame's tile through the extractors) against the same
+with the satellite features computed once per map area (``Localizer.area_features``, block computations
+included), side by side.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +32,12 @@ from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.config import LocalizerConfig, cpu_config, paper_config
 from localizer.correlation import subpixel_peak
 from localizer.model import RotationEstimator, TranslationEstimator
-from localizer.registration import Registration
+from localizer.registration import Localizer, Registration
+from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose
+from sequences.geotiff import write_geotiff
+from sequences.local_frame import LocalFrame
+from sequences.satellite_map import GeoTiffMap
 
 
 
@@ -103,11 +115,51 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     return rows
 
 
+def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float, float]:
+    """Seconds per frame over a drive: per pair, and with satellite features once per map area."""
+    g = localizer.config.geometry
+    frame_ll = LocalFrame(48.0, 9.0)  # UTM zone 32N
+    origin = frame_ll.transformer_to(32632).transform(0.0, 0.0)  # the local origin in UTM metres
+    side = int(2 * (frames + 200) / g.satellite_mpp)
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_geotiff(Path(tmp) / "map.tif", rng.integers(0, 255, (side, side, 3), dtype=np.uint8), 32632,
+                             (origin[0] - side * g.satellite_mpp / 2, origin[1] + side * g.satellite_mpp / 2), g.satellite_mpp)
+        satellite = GeoTiffMap(path, frame_ll)
+    w, h = g.ground_size_wh
+    fx = w / 2 / np.tan(np.radians(41))
+    K = np.array([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1]])
+    T = np.array([[0, -1, 0, 0], [0, 0, -1, 0.72], [1, 0, 0, -0.27], [0, 0, 0, 1]], float)
+    drive = []
+    for k in range(frames):  # a metre apart, gently curving
+        yaw = 0.4 * math.sin(k / 40)
+        drive.append(Frame(k, 0.1 * k, rng.integers(0, 255, (h, w, 3), dtype=np.uint8), K, T, 1.65,
+                           PlanarPose(k - frames / 2, 10 * math.sin(k / 40), yaw), None))
+    localizer.register(drive[0], satellite.cut_tile((drive[0].prior.x_m, drive[0].prior.y_m), g.satellite_px, g.satellite_mpp))
+    start = time.perf_counter()
+    for f in drive:
+        localizer.register(f, satellite.cut_tile((f.prior.x_m, f.prior.y_m), g.satellite_px, g.satellite_mpp))
+    per_pair = (time.perf_counter() - start) / frames
+    start = time.perf_counter()
+    area = localizer.area_features(satellite)
+    for f in drive:
+        localizer.register(f, None, features=area.tile((f.prior.x_m, f.prior.y_m)))
+    per_area = (time.perf_counter() - start) / frames
+    print(f"\n== {name}: a drive log of {frames} frames a metre apart (satellite features once per map area: "
+          f"{area.blocks_computed} blocks of {area.block_side_m:.0f} m)")
+    print(f"{'mode':52} {'ms per frame':>12} {'of per pair':>12}")
+    print(f"{'per pair (each tile through the extractors)':52} {1e3 * per_pair:12.1f} {1.0:12.0%}")
+    print(f"{'satellite features once per map area':52} {1e3 * per_area:12.1f} {per_area / per_pair:12.0%}")
+    print(f"per-area cost {per_area / per_pair:.0%} of the per-pair cost (target <= 60 %)")
+    return per_pair, per_area
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["cpu", "shipped", "paper"])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--drive-frames", type=int, default=100, help="frames of the drive-log comparison (0: skip it)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -116,6 +168,10 @@ def main() -> None:
     for name in args.presets:
         if name == "cpu":
             bench(name, cpu_config(), None, args.repeats, peak)
+            if args.drive_frames:
+                torch.manual_seed(0)
+                drive_log_cost(name, Localizer(cpu_config(), RotationEstimator(cpu_config()), TranslationEstimator(cpu_config())),
+                               args.drive_frames)
         elif name == "paper":
             bench(name, paper_config(), None, args.repeats, peak)
         elif name == "shipped":
@@ -124,6 +180,8 @@ def main() -> None:
                 continue
             config = LocalizerConfig.from_dict(torch.load(SHIPPED_WEIGHTS / "checkpoint.pt", weights_only=True)["config"])
             bench(name, config, SHIPPED_WEIGHTS, args.repeats, peak)
+            if args.drive_frames:
+                drive_log_cost(name, Localizer.from_checkpoint(SHIPPED_WEIGHTS), args.drive_frames)
 
 
 if __name__ == "__main__":

@@ -271,6 +271,8 @@ def refine(
     max_frames: Annotated[int | None, typer.Option(help="Refine only the first N frames.")] = None,
     prior: Annotated[str, typer.Option(help="auto: oxts_noisy/ where present, else the GPS model; file; gps.")] = "auto",
     gps: Annotated[bool, typer.Option(help="Also use the log's GPS/compass priors as factors (default: registrations and odometry only).")] = False,
+    satellite_features: Annotated[str, typer.Option(help="per-area: satellite features once per map block, shared by the frames; "
+                                                         "per-frame: each tile through the extractors (the paper's per pair).")] = "per-area",
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
@@ -280,7 +282,8 @@ def refine(
     from fusion.refine import refine as run_refine
     from sequences.errors import DataError
 
-    config = RefineConfig(odometry=odometry, keyframe_every=every, robust_kernel=robust, prior=prior, max_frames=max_frames, use_gps=gps)
+    config = RefineConfig(odometry=odometry, keyframe_every=every, robust_kernel=robust, prior=prior, max_frames=max_frames, use_gps=gps,
+                          satellite_features=satellite_features)
     try:
         result = run_refine(log, map, out, checkpoint, config, progress=_ProgressBars().update, recorder=_recorder(rrd, spawn, serve))
     except (DataError, ValueError, FileNotFoundError) as e:

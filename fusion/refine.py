@@ -3,7 +3,8 @@
 Table of contents of :func:`refine` (each step a function below):
 1. ``open_inputs``: the log (priors from its noisy GPS/compass, ``oxts_noisy/``, or the GPS model), the map
    (a GeoTIFF or a cross-view tile folder), the checkpoint and its calibration; the output folder's config.
-2. ``register_frames``: a satellite tile around each keyframe's prior -> ``Localizer.register``; every
+2. ``register_frames``: each keyframe's prior and its satellite features (computed once per map block,
+   ``localizer.area_features``, or per tile) -> ``Localizer.register``; every
    registration is cached in ``DIR/registrations/`` as it is made, so a second run (or one after an
    interruption) registers nothing twice.
 3. ``measurements_from``: similarity maps -> calibrated pose measurements (``measurements.jsonl``).
@@ -76,6 +77,11 @@ class RefineConfig:
     # Chosen on validation town 204 (sum of lateral, longitudinal and yaw within-1 recalls: 1.23 deg 1.49,
     # 3 deg 2.20, 10 deg 1.73, 30 deg 1.66).
     min_heading_sigma_deg: float = 3.0
+    # per-area: the satellite features of a GeoTIFF map are computed once per block of the map and shared by
+    # the frames whose tiles overlap it (each tile centre snapped to the feature lattice, <= half a cell);
+    # per-frame: every keyframe's tile through the extractors, as the paper does per pair. Tile-folder maps
+    # (cross-view tiles, one per frame) are always per-frame.
+    satellite_features: str = "per-area"
 
     def graph(self) -> GraphConfig:
         return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise)
@@ -216,9 +222,21 @@ def load_registration(path: Path) -> Registration:
         )
 
 
-def register_frames(inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None) -> tuple[list[Registration], int]:
-    """Registrations of ``keyframes``, from the cache where they are there; -> (registrations, how many were computed)."""
+SATELLITE_FEATURES = ("per-area", "per-frame")
+
+
+def _per_area(inputs: RefineInputs, config: RefineConfig) -> bool:
+    return config.satellite_features == "per-area" and isinstance(inputs.satellite, GeoTiffMap)
+
+
+def register_frames(inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None,
+                    per_area: bool = False) -> tuple[list[Registration], int]:
+    """Registrations of ``keyframes``, from the cache where they are there; -> (registrations, how many were computed).
+
+    ``per_area``: satellite features computed once per map block (``localizer.area_features``) instead of per tile.
+    """
     g = inputs.localizer.config.geometry
+    area = inputs.localizer.area_features(inputs.satellite) if per_area else None
     regs, computed = [], 0
     for done, i in enumerate(keyframes, start=1):
         path = _cache_path(out, i)
@@ -231,8 +249,11 @@ def register_frames(inputs: RefineInputs, out: Path, keyframes: list[int], progr
         if reg is None:
             frame = inputs.log[i]
             p = frame.prior
-            tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
-            reg = inputs.localizer.register(frame, tile, keep_views=True)
+            if area is None:
+                tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+                reg = inputs.localizer.register(frame, tile, keep_views=True)
+            else:
+                reg = inputs.localizer.register(frame, None, keep_views=True, features=area.tile((p.x_m, p.y_m)))
             save_registration(path, reg)
             computed += 1
         regs.append(reg)
@@ -355,11 +376,13 @@ def refine(
     """
     if config.keyframe_every < 1:
         raise ValueError(f"keyframe_every must be >= 1, got {config.keyframe_every}")
+    if config.satellite_features not in SATELLITE_FEATURES:
+        raise ValueError(f"satellite_features must be one of {SATELLITE_FEATURES}, got {config.satellite_features!r}")
     out = Path(out)
     inputs = open_inputs(log_dir, map_path, checkpoint, config)
     prepare_output(out, _identity(log_dir, map_path, inputs.checkpoint, config))
     n, log_ = inputs.frames, inputs.log
-    regs, computed = register_frames(inputs, out, inputs.keyframes, progress)
+    regs, computed = register_frames(inputs, out, inputs.keyframes, progress, per_area=_per_area(inputs, config))
     times = log_.timestamps_s[:n]
     rules = inputs.calibration.rules(MeasurementRules())
     rules = replace(rules, yaw_sigma_rad=max(rules.yaw_sigma_rad, math.radians(config.min_heading_sigma_deg)))

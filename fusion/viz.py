@@ -181,8 +181,7 @@ class RerunRecorder:
             s.log(f"{root}/camera/confidence", rr.Image(heat(conf, 0.0, 1.0)))
             overhead = np.where(reg.views.overhead_mask, reg.views.overhead, np.nan)
             s.log(f"{root}/overhead/features", rr.Image(heat(np.nan_to_num(overhead, nan=0.0))))
-        p = reg.prior
-        tile = satellite.cut_tile((p.x_m, p.y_m), geometry.satellite_px, geometry.satellite_mpp, allow_outside=True)
+        tile = satellite.cut_tile(reg.tile_centre_en, geometry.satellite_px, geometry.satellite_mpp, allow_outside=True)
         s.log(f"{root}/satellite/tile", rr.Image(tile.image))
         s.log(f"{root}/satellite/similarity", rr.Image(similarity_overlay(reg, geometry.satellite_px, geometry.satellite_mpp)))
         names, points, colours = [], [], []

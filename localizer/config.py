@@ -55,6 +55,7 @@ class TrainingConfig:
     lambda_weight: float = 0.0  # the paper's lambda: 0 = noisy labels only
     label_radius_m: float = 5.0  # d of the lambda term
     num_workers: int = 0
+    accumulate_batches: int = 1  # k: a step's gradient is the mean over k batches (per process under torchrun)
 
 
 @dataclass(frozen=True)

@@ -81,9 +81,17 @@ class RotationEstimator(nn.Module):
         self.extractor = build_feature_extractor(config.rotation_features, confidence=False)
         self.regressor = PoseRegressor(config.regressor)
 
+    def satellite_features(self, satellite: torch.Tensor) -> torch.Tensor:
+        """Satellite images (B, 3, S, S) -> the rotation stage's satellite features (B, C, n, n)."""
+        feats, _ = self.extractor(satellite)
+        return feats
+
     def from_overhead(self, query_feats: torch.Tensor, query_mask: torch.Tensor, satellite: torch.Tensor) -> torch.Tensor:
         """Overhead query features (B, C, n, n) with their mask, satellite images (B, 3, S, S) -> (B, 3) prior units."""
-        sat_feats, _ = self.extractor(satellite)
+        return self.from_features(query_feats, query_mask, self.satellite_features(satellite))
+
+    def from_features(self, query_feats: torch.Tensor, query_mask: torch.Tensor, sat_feats: torch.Tensor) -> torch.Tensor:
+        """Overhead query features with their mask and satellite features, all (B, ., n, n) -> (B, 3) prior units."""
         residual = normalise(query_feats * query_mask) - normalise(sat_feats)
         return self.regressor(residual)
 
@@ -95,11 +103,16 @@ class RotationEstimator(nn.Module):
 
     def forward_ground(
         self, ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor,
-        prior_yaw_rad: torch.Tensor, satellite: torch.Tensor,
+        prior_yaw_rad: torch.Tensor, satellite: torch.Tensor | None, satellite_feats: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Inference: the query is the ground image projected at the prior heading."""
+        """Inference: the query is the ground image projected at the prior heading; against the satellite
+        images (B, 3, S, S), or their features (B, C, n, n) where they were computed beforehand."""
         q_feats, _, mask = project_ground(self.extractor, self.geometry, ground, K, T_cam_body, body_height_m, prior_yaw_rad)
-        return self.from_overhead(q_feats, mask, satellite)
+        if satellite_feats is None:
+            if satellite is None:
+                raise ValueError("forward_ground needs the satellite images or their features")
+            satellite_feats = self.satellite_features(satellite)
+        return self.from_features(q_feats, mask, satellite_feats)
 
     def to_metric(self, units: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 3) prior units -> shift (B, 2) metres east/north and delta yaw (B,) radians."""

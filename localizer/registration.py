@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from localizer.area_features import AreaFeatures, TileFeatures
 from localizer.checkpoint import load_checkpoint
 from localizer.config import LocalizerConfig
 from localizer.correlation import CorrelationGrid, subpixel_peak
@@ -20,7 +21,7 @@ from localizer.data import body_height_m, ground_at_model_size
 from localizer.model import RotationEstimator, TranslationEstimator
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose, wrap_angle_rad
-from sequences.satellite_map import SatelliteTile
+from sequences.satellite_map import SatelliteMap, SatelliteTile
 
 
 @dataclass(frozen=True)
@@ -30,7 +31,7 @@ class Registration:
     frame_index: int
     similarity: np.ndarray  # (h, w) float32 NCC of the body being at each cell
     grid: CorrelationGrid  # cell -> offset from the tile centre
-    tile_centre_en: tuple[float, float]  # local east/north of the tile centre (the prior's position)
+    tile_centre_en: tuple[float, float]  # local east/north of the tile centre (the prior, or the lattice point nearest it)
     prior: PlanarPose
     yaw_rad: float  # estimated heading
     regressor_pose: PlanarPose  # the rotation stage's own (coarse) translation and heading
@@ -84,36 +85,53 @@ class Localizer:
                                  f"({first[:300]})") from None
         return cls(config, rotation, translation)
 
+    def area_features(self, satellite: SatelliteMap) -> AreaFeatures:
+        """Satellite features of ``satellite`` computed once per map area (block by block) for both stages."""
+        return AreaFeatures(self.rotation.satellite_features, self.translation.satellite_features, satellite,
+                            self.config.geometry)
+
     @torch.no_grad()
-    def register(self, frame: Frame, tile: SatelliteTile, prior: PlanarPose | None = None, keep_views: bool = False) -> Registration:
+    def register(self, frame: Frame, tile: SatelliteTile | None, prior: PlanarPose | None = None, keep_views: bool = False,
+                 features: TileFeatures | None = None) -> Registration:
         """Register one frame against a north-up tile centred on its prior (at the configured size and m/px).
 
+        ``features``: the tile's satellite features computed beforehand (:meth:`area_features`); then the
+        tile is not run through the extractors (and may be None), and its centre is the features' lattice point.
         ``keep_views`` keeps the confidence map and the projected overhead features in ``Registration.views``.
         """
         geometry = self.config.geometry
         prior = prior or frame.prior
         if prior is None:
             raise ValueError(f"frame {frame.index}: no prior pose to refine")
-        if tile.grid.size_hw != (geometry.satellite_px,) * 2 or abs(tile.grid.metres_per_pixel - geometry.satellite_mpp) > 1e-9:
+        if tile is None and features is None:
+            raise ValueError(f"frame {frame.index}: register needs a satellite tile or its features")
+        if tile is not None and (
+            tile.grid.size_hw != (geometry.satellite_px,) * 2 or abs(tile.grid.metres_per_pixel - geometry.satellite_mpp) > 1e-9
+        ):
             raise ValueError(
                 f"frame {frame.index}: the tile is {tile.grid.size_hw} px at {tile.grid.metres_per_pixel} m/px; "
                 f"this model expects {geometry.satellite_px} px at {geometry.satellite_mpp} m/px"
             )
-        offset_m = float(np.hypot(tile.grid.centre_en[0] - prior.x_m, tile.grid.centre_en[1] - prior.y_m))
-        if offset_m > geometry.satellite_mpp:
+        if tile is not None and features is not None and np.hypot(
+            tile.grid.centre_en[0] - features.centre_en[0], tile.grid.centre_en[1] - features.centre_en[1]
+        ) > 1e-6:
+            raise ValueError(f"frame {frame.index}: the tile and the satellite features given are not centred on the same point")
+        cx, cy = features.centre_en if features is not None else tile.grid.centre_en
+        offset_m = float(np.hypot(cx - prior.x_m, cy - prior.y_m))
+        if offset_m > geometry.feature_mpp:  # per-area features snap the centre by up to half a cell per axis
             raise ValueError(
                 f"frame {frame.index}: the tile is centred {offset_m:.1f} m from the prior; the search window "
                 f"(+-{self.translation.grid.size_hw[0] // 2 * geometry.feature_mpp:.0f} m) is laid around the tile centre, so cut the tile at the prior"
             )
         image, K = ground_at_model_size(frame, geometry)
         ground = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
-        sat = torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0
+        sat = None if tile is None else torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0
         K_t = torch.from_numpy(K)[None].float()
         T = torch.from_numpy(frame.T_cam_body)[None].float()
         h = torch.tensor([body_height_m(frame)])
         yaw0 = torch.tensor([prior.yaw_rad], dtype=torch.float32)
 
-        units = self.rotation.forward_ground(ground, K_t, T, h, yaw0, sat)
+        units = self.rotation.forward_ground(ground, K_t, T, h, yaw0, sat, None if features is None else features.rotation)
         shift, dyaw = self.rotation.to_metric(units)
         yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
         feats, conf = self.translation.ground_extractor(ground)
@@ -125,11 +143,11 @@ class Localizer:
             weighted = (proj_conf * projected)[0].norm(dim=0)
             views = RegistrationViews(conf[0, 0].numpy().astype(np.float32), weighted.numpy().astype(np.float32),
                                       (proj_conf[0, 0] > 0).numpy())
-        sim = self.translation.similarity(kernels, mask, self.translation.satellite_features(sat))[0, 0]
+        sat_feats = self.translation.satellite_features(sat) if features is None else features.translation
+        sim = self.translation.similarity(kernels, mask, sat_feats)[0, 0]
         row, col, _ = subpixel_peak(sim)
         grid = self.translation.grid
         de, dn = grid.cell_to_offset_m(float(row), float(col))
-        cx, cy = tile.grid.centre_en
         return Registration(
             frame_index=frame.index,
             similarity=sim.numpy().astype(np.float32),

@@ -8,12 +8,16 @@ ground-truth pose: samples are built with ``with_ground_truth=False``.
 
 The schedule (which frames form step s's batch, which random poses its pairs get) is a pure function of
 the seed and s, so a run resumed from a checkpoint continues exactly as if it had not stopped. Under
-``torchrun`` each rank takes its own batches of every step and DistributedDataParallel averages the
-gradients; rank 0 alone writes.
+``torchrun`` with W processes each rank takes its own batches of every step (its shard of the schedule) and
+DistributedDataParallel averages the gradients; rank 0 alone writes. ``accumulate_batches = k`` averages the
+gradients of k batches per step in one process; a step of W processes with k batches each takes the same W*k
+batches of the schedule however they are split, and BatchNorm's running statistics are averaged the same way
+(``_RunningStats``), so one process with k = 2 trains what two processes with k = 1 train.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -100,9 +104,8 @@ def _translation_batches(index: FrameIndex, config: LocalizerConfig, epoch: int)
     return draw_separated_batches(index.positions, t.batch_size, t.min_negative_distance_m, rng, index.areas)
 
 
-def _batch_for_step(step: int, make_epoch: Callable[[int], list[list[int]]], cache: dict) -> list[int]:
-    rank, world = _world()
-    global_batch = step * world + rank
+def _batch_at(global_batch: int, make_epoch: Callable[[int], list[list[int]]], cache: dict) -> list[int]:
+    """The ``global_batch``-th batch of the schedule (epoch after epoch)."""
     epoch = 0
     while True:
         if epoch not in cache:
@@ -117,8 +120,47 @@ def _batch_for_step(step: int, make_epoch: Callable[[int], list[list[int]]], cac
 
 def _wrap_ddp(model: torch.nn.Module) -> torch.nn.Module:
     if _world()[1] > 1:
-        return torch.nn.parallel.DistributedDataParallel(model)
+        # Buffers are not broadcast from rank 0: _RunningStats averages every rank's BatchNorm statistics instead.
+        return torch.nn.parallel.DistributedDataParallel(model, broadcast_buffers=False)
     return model
+
+
+class _RunningStats:
+    """BatchNorm running statistics of a step as the mean of each of its batches' updates from the same start.
+
+    A step's batches may be split between processes (torchrun) and micro-batches (``accumulate_batches``); this
+    makes the statistics, like the averaged gradient, the same however they are split.
+    """
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        self.norms = [m for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
+
+    def snapshot(self) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        return [(m.running_mean.clone(), m.running_var.clone(), m.num_batches_tracked.clone()) for m in self.norms]
+
+    def restore(self, snap: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]) -> None:
+        for m, (mean, var, count) in zip(self.norms, snap):
+            m.running_mean.copy_(mean)
+            m.running_var.copy_(var)
+            m.num_batches_tracked.copy_(count)
+
+    def set_mean_of(self, snaps: list[list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]]) -> None:
+        world = _world()[1]
+        for j, m in enumerate(self.norms):
+            for k, buffer in ((0, m.running_mean), (1, m.running_var)):
+                buffer.copy_(torch.stack([snap[j][k] for snap in snaps]).mean(dim=0))
+                if world > 1:
+                    dist.all_reduce(buffer)
+                    buffer.div_(world)
+            m.num_batches_tracked.copy_(snaps[-1][j][2])
+
+
+def _mean_over_ranks(value: float) -> float:
+    if _world()[1] == 1:
+        return value
+    t = torch.tensor([value], dtype=torch.float64)
+    dist.all_reduce(t)
+    return float(t[0]) / _world()[1]
 
 
 def train(
@@ -130,6 +172,8 @@ def train(
     progress: Progress | None = None,
 ) -> TrainResult:
     """Train one stage into ``out`` (resuming what is there); returns the run folder and the loss history."""
+    if config.training.accumulate_batches < 1:
+        raise ValueError(f"training.accumulate_batches must be >= 1, got {config.training.accumulate_batches}")
     _maybe_init_distributed()
     rank, _ = _world()
     torch.manual_seed(config.training.seed)
@@ -163,18 +207,36 @@ def train(
         start = int(resume["step"])
     cache: dict = {}
     t = config.training
+    _, world = _world()
+    k = t.accumulate_batches
+    stats = _RunningStats(trained)
+    if stage == "rotation":
+        def make_epoch(e: int) -> list[list[int]]:
+            return _rotation_batches(len(index), t.batch_size, t.seed, e)
+    else:
+        def make_epoch(e: int) -> list[list[int]]:
+            return _translation_batches(index, config, e)
     for step in range(start, t.steps):
-        generator = torch.Generator().manual_seed(t.seed * 1_000_003 + step)
-        if stage == "rotation":
-            batch = _batch_for_step(step, lambda e: _rotation_batches(len(index), t.batch_size, t.seed, e), cache)
-            loss = _rotation_step(model, index, batch, config, generator)
-        else:
-            batch = _batch_for_step(step, lambda e: _translation_batches(index, config, e), cache)
-            loss = _translation_step(model, rotation, translation.crop, index, batch, config)
+        # Step s takes batches s*W*k ... s*W*k + W*k - 1 of the schedule: rank r the k from (s*W + r)*k.
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        before, after, step_loss = stats.snapshot(), [], 0.0
+        for micro in range(k):
+            slot = (step * world + rank) * k + micro
+            if micro:
+                stats.restore(before)
+            batch = _batch_at(slot, make_epoch, cache)
+            if stage == "rotation":
+                loss = _rotation_step(model, index, batch, config, torch.Generator().manual_seed(t.seed * 1_000_003 + slot))
+            else:
+                loss = _translation_step(model, rotation, translation.crop, index, batch, config)
+            sync = model.no_sync() if world > 1 and micro < k - 1 else contextlib.nullcontext()
+            with sync:
+                (loss / k).backward()
+            after.append(stats.snapshot())
+            step_loss += float(loss.detach()) / k
+        stats.set_mean_of(after)
         optimizer.step()
-        losses.append(float(loss.detach()))
+        losses.append(_mean_over_ranks(step_loss))
         done = step + 1
         if rank == 0 and (done % t.checkpoint_every == 0 or done == t.steps):
             payload = {"stage": stage, "config": config.to_dict(), "step": done, "losses": losses,

@@ -1,7 +1,10 @@
 """Training mechanics on tiny synthetic towns: losses fall, runs resume exactly, no ground truth is read."""
 
 import dataclasses
+import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -113,3 +116,30 @@ def test_a_finished_run_goes_on_when_given_more_steps(towns, rotation_run, tmp_p
     longer = train("translation", towns, tmp_path / "run", _config(4), rotation_run)
     assert len(longer.losses) == 4 and longer.losses[:2] == first.losses
     assert load_checkpoint(tmp_path / "run")["step"] == 4
+
+
+@pytest.mark.parametrize("stage", ["rotation", "translation"])
+def test_two_processes_under_torchrun_train_what_one_process_averaging_two_batches_trains(stage, towns, rotation_run, tmp_path):
+    """DDP (gloo, two CPU processes, each its own shard of the schedule) against one process taking the same two
+    batches per step (``accumulate_batches = 2``): the same losses and the same final weights and statistics."""
+    cfg = _config(3, batch=3)
+    one = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, accumulate_batches=2))
+    single = train(stage, towns, tmp_path / "one", one, rotation_run if stage == "translation" else None)
+    cfg.save(tmp_path / "config.json")
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "fusion.cli",
+               "train", stage, "--data", str(towns[0]), "--data", str(towns[1]), "--out", str(tmp_path / "two"),
+               "--config", str(tmp_path / "config.json")]
+    if stage == "translation":
+        command += ["--rotation", str(rotation_run)]
+    done = subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    two = load_checkpoint(tmp_path / "two")
+    assert two["step"] == 3
+    assert two["losses"] == pytest.approx(single.losses, abs=1e-5)
+    a, b = load_checkpoint(single.run_dir)[stage], two[stage]
+    assert a.keys() == b.keys()
+    for name in a:
+        torch.testing.assert_close(b[name], a[name], atol=1e-5, rtol=1e-4, msg=lambda m: f"{name}: {m}")
+    # The schedule really was split: one process taking one batch per step trains something else.
+    alone = train(stage, towns, tmp_path / "alone", cfg, rotation_run if stage == "translation" else None)
+    assert alone.losses[1:] != pytest.approx(single.losses[1:], abs=1e-5)
