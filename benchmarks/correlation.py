@@ -4,7 +4,9 @@
 
 The paper's sizes by default: 128 x 128 satellite features, a 51 x 51 overhead kernel, 64 channels, B = 8
 (64 maps). OpenCV's matchTemplate is run per channel and summed (what the tests use as the reference).
-Prints seconds per batch and the speed-up of the FFT over each.
+Prints seconds per batch and the speed-up of the FFT over each. The FFT is timed twice: with glibc's default
+allocator settings (every large temporary page-faulted in afresh), then with freed memory kept for reuse
+(``localizer.allocator.keep_freed_memory``, what the ``g2s`` command applies); the other rows run after it.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 from timing import best_of
 import torch
 
+from localizer.allocator import keep_freed_memory
 from localizer.correlation import direct_weighted_ncc, weighted_ncc
 
 
@@ -52,7 +55,9 @@ def main() -> None:
     with torch.no_grad():
         fft = weighted_ncc(sat, kernels, mask)
         direct = direct_weighted_ncc(sat, kernels, mask)
-        t_fft = best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats)
+        t_fft_default = best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats)
+        tuned = keep_freed_memory()
+        t_fft = best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats, warm_up=True)
         t_direct = best_of(lambda: direct_weighted_ncc(sat, kernels, mask), max(1, args.repeats // 3))
     s_np, k_np, m_np = sat.numpy(), kernels.numpy(), mask.numpy()
     ref = opencv_ncc(s_np, k_np, m_np)
@@ -60,7 +65,8 @@ def main() -> None:
     print(f"B={args.batch} ({args.batch ** 2} maps), C={args.channels}, satellite {args.size}x{args.size}, "
           f"kernel {args.kernel}x{args.kernel}, torch threads {torch.get_num_threads()}")
     print(f"{'method':28} {'s per batch':>12} {'FFT speed-up':>13} {'max |diff| vs FFT':>18}")
-    print(f"{'FFT (localizer.correlation)':28} {t_fft:12.4f} {1.0:13.1f} {0.0:18.2e}")
+    print(f"{'FFT, default malloc':28} {t_fft_default:12.4f} {t_fft_default / t_fft:13.1f} {0.0:18.2e}")
+    print(f"{'FFT (localizer.correlation)':28} {t_fft:12.4f} {1.0:13.1f} {0.0:18.2e}  freed memory kept: {tuned}")
     print(f"{'direct conv2d':28} {t_direct:12.4f} {t_direct / t_fft:13.1f} {float((direct - fft).abs().max()):18.2e}")
     print(f"{'OpenCV matchTemplate':28} {t_cv:12.4f} {t_cv / t_fft:13.1f} {float(np.abs(ref - fft.numpy()).max()):18.2e}")
 

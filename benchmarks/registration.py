@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from timing import best_of
 
+from localizer.allocator import keep_freed_memory
+
 from fusion.measurement import MeasurementRules, measurement_from_registration
 from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.config import LocalizerConfig, cpu_config, paper_config
@@ -160,7 +162,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--drive-frames", type=int, default=100, help="frames of the drive-log comparison (0: skip it)")
+    parser.add_argument("--default-malloc", action="store_true", help="leave glibc's allocator as it is (g2s tunes it)")
     args = parser.parse_args()
+    if not args.default_malloc:
+        keep_freed_memory()  # as the g2s command does (localizer.allocator)
     if args.threads:
         torch.set_num_threads(args.threads)
     peak = machine_conv_gflops(args.repeats)

@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from localizer.allocator import keep_freed_memory
 from localizer.config import cpu_config
 from localizer.train import train
 from sequences.synthetic.synth import synthesize
@@ -33,7 +34,10 @@ def main() -> None:
     parser.add_argument("--data", type=Path, action="append", default=None)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--backbone", nargs="+", default=["small", "efficientnet-lite0"])
+    parser.add_argument("--default-malloc", action="store_true", help="leave glibc's allocator as it is (g2s tunes it)")
     args = parser.parse_args()
+    if not args.default_malloc:
+        keep_freed_memory()  # as the g2s command does (localizer.allocator)
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data or [synthesize(Path(tmp) / "town", seed=9001, frames=60, drives=4).out]
         base = cpu_config()

@@ -26,6 +26,9 @@ class Preset(str, Enum):
 @app.callback()
 def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from localizer.allocator import tune_from_environment
+
+    tune_from_environment()  # freed tensor memory is reused, not faulted in again (G2S_MALLOC_TUNING=0: off)
 
 
 class _ProgressBars:
@@ -286,7 +289,7 @@ def refine(
                           satellite_features=satellite_features)
     try:
         result = run_refine(log, map, out, checkpoint, config, progress=_ProgressBars().update, recorder=_recorder(rrd, spawn, serve))
-    except (DataError, ValueError, FileNotFoundError) as e:
+    except (DataError, ValueError, OSError) as e:
         _fail(e)
     _print_refine_result(result)
 

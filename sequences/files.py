@@ -21,10 +21,21 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> Path:
     try:
         write(tmp)
         os.replace(tmp, path)
+    except OSError as e:  # a full disk, a file-size limit, a read-only file system: say which file
+        _discard(tmp)
+        raise OSError(e.errno, f"could not write {path} ({e.strerror or e}); the previous version, if any, is unchanged") from e
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _discard(tmp)
         raise
     return path
+
+
+def _discard(tmp: Path) -> None:
+    """Remove a temporary file if it is there (on a read-only file system even that fails: then nothing was written)."""
+    try:
+        tmp.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def atomic_write_text(path: Path, text: str) -> Path:

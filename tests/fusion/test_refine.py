@@ -1,7 +1,14 @@
 """``g2s refine`` / ``g2s demo`` end to end on tiny synthetic towns with the shipped weights."""
 
 import csv
+import errno
+import hashlib
+import os
+import resource
 import shutil
+import signal
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -139,3 +146,66 @@ def test_refine_on_the_real_kitti_sample_gives_a_clear_answer(kitti_raw_0001, to
     with pytest.raises(DataError, match="does not cover the drive"):
         refine(kitti_raw_0001, ortho, tmp_path / "out", None, RefineConfig(odometry="oxts"))
     assert not (tmp_path / "out").exists()
+
+
+def _digests(folder):
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _limit_file_size(max_bytes):
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
+    return limit
+
+
+def test_writes_the_kernel_refuses_leave_the_earlier_results_whole(refined, tmp_path):
+    """A second `g2s refine` in a process that may write no file over 4 KB (the kernel refuses the writes, as a
+    full disk does): it exits with an error naming the file, and every earlier output is byte for byte intact."""
+    result, drive, ortho, _ = refined
+    out = tmp_path / "out"
+    shutil.copytree(result.out, out)
+    before = _digests(out)
+    command = [sys.executable, "-m", "fusion.cli", "refine", str(drive), "--map", str(ortho), "--out", str(out), "--every", "2"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, preexec_fn=_limit_file_size(4096),
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "could not write" in done.stderr and str(out) in done.stderr and "File too large" in done.stderr
+    assert _digests(out) == before  # nothing lost, nothing half-written, no temporary left
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 3 MB tmpfs (a real file system that fills up), or a skip where mounting is not allowed."""
+    mount_point = tmp_path / "disk"
+    mount_point.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mount_point)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root); the file-size-limit test stands in")
+    try:
+        yield mount_point
+    finally:
+        subprocess.run(["umount", "-l", str(mount_point)], check=False)
+
+
+def test_a_full_disk_and_a_read_only_folder_leave_the_earlier_results_whole(refined, small_disk):
+    result, drive, ortho, _ = refined
+    out = small_disk / "out"
+    shutil.copytree(result.out, out)
+    before = _digests(out)
+    with open(small_disk / "filler", "wb") as f:  # fill the disk to the last byte
+        try:
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
+        except OSError as e:
+            assert e.errno == errno.ENOSPC
+    with pytest.raises(OSError, match="could not write") as full:
+        refine(drive, ortho, out, None, RefineConfig(keyframe_every=2))
+    assert full.value.errno == errno.ENOSPC
+    assert _digests(out) == before
+    (small_disk / "filler").unlink()
+    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    with pytest.raises(OSError, match="could not write") as read_only:
+        refine(drive, ortho, out, None, RefineConfig(keyframe_every=2))
+    assert read_only.value.errno == errno.EROFS
+    assert _digests(out) == before
