@@ -4,11 +4,16 @@ the number of dimensions (2 for the position, 1 for the heading, 3 together).
 
 Table of contents:
 1. ``measurement_nees``: one frame's NEES split into its position and heading parts.
-2. ``fit_calibration``: robustly, on the medians, because a few registrations that pass the inlier rule are
-   still gross failures (the factor graph's robust kernel is what handles those): the heading sigma is
-   median |heading error| / 0.6745 (the median of a chi-square with 1 DoF is then matched), and the temperature
-   is the one, on a log grid refined by bisection, whose inlier frames' median position NEES is the median of
-   a chi-square with 2 DoF (a larger temperature flattens the softmax and widens the covariance). Reported:
+2. ``fit_calibration``: robustly, on the core of the distribution, because many registrations that pass the
+   inlier rule are still gross failures (on validation town 202 more than half: the peak on the wrong stretch
+   of road, position NEES in the thousands; the factor graph's robust kernel is what handles those, and it can
+   only if the covariance of the right ones stays tight). The core is the frames whose position NEES lies
+   within the chi-square 99.9 % bound. The temperature is the one, on a log grid refined by bisection, whose
+   core median position NEES is the median of a chi-square with 2 DoF (a larger temperature flattens the
+   softmax and widens the covariance); where no temperature reaches it (the dominant mode is narrower than the
+   errors, and a temperature only reweights the mode's cells), the position covariance is scaled by the factor
+   that does (``covariance_scale``). The heading sigma is median |heading error| / 0.6745 over the inliers
+   (the median of a chi-square with 1 DoF is then matched). Reported:
    the mean and median 3-DoF NEES before and after, and the mean after without the gross failures (NEES
    above the chi-square 99.9 % bound, counted), which for a calibrated Gaussian is about 3.
 3. ``save_calibration`` / ``load_calibration``: ``calibration.json`` beside the checkpoint it belongs to.
@@ -34,6 +39,7 @@ from sequences.geometry import wrap_angle_rad
 CALIBRATION_NAME = "calibration.json"
 CHI2_MEDIAN = {1: 0.4549, 2: 1.3863, 3: 2.3660}  # medians of chi-square with 1, 2, 3 DoF
 GROSS_NEES_3DOF = 16.27  # 99.9 % quantile of chi-square with 3 DoF
+GROSS_NEES_2DOF = 13.82  # and with 2 DoF
 
 
 @dataclass(frozen=True)
@@ -50,9 +56,11 @@ class Calibration:
     nees_after_without_gross: float  # mean after, without the inliers whose NEES exceeds the 99.9 % bound
     gross_after: int  # how many those are
     source: str = ""  # what it was fitted on
+    covariance_scale: float = 1.0  # the position covariance's factor (1: the temperature alone calibrates it)
 
     def rules(self, base: MeasurementRules = MeasurementRules()) -> MeasurementRules:
-        return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad, mode_delta_ncc=self.mode_delta_ncc)
+        return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad, mode_delta_ncc=self.mode_delta_ncc,
+                       covariance_scale=self.covariance_scale)
 
 
 def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float, float]:
@@ -93,11 +101,43 @@ def mean_nees(registrations: list[Registration], truths: np.ndarray, rules: Meas
     return s["mean"], s["median"], s["inliers"]
 
 
+def core_median(position_nees: np.ndarray) -> float:
+    """Median position NEES of the frames within the chi-square (2 DoF) 99.9 % bound: the registrations that
+    are right. Most validation frames that pass the inlier rule are, but a share are gross failures (the
+    peak on the wrong stretch of road) whose NEES in the thousands would otherwise set the median."""
+    core = position_nees[position_nees <= GROSS_NEES_2DOF]
+    return float(np.median(core)) if core.size else math.inf
+
+
+def core_scale(position_nees: np.ndarray, iterations: int = 50) -> float:
+    """The covariance factor s whose scaled NEES (NEES / s) has :func:`core_median` on the chi-square median.
+
+    A fixed point: the core is re-drawn at every step, since a larger s lets more frames into it.
+    """
+    s = 1.0
+    for _ in range(iterations):
+        m = core_median(position_nees / s)
+        if not math.isfinite(m):
+            s *= 10.0
+            continue
+        new = s * m / CHI2_MEDIAN[2]
+        if abs(new - s) <= 1e-6 * s:
+            break
+        s = new
+    return s
+
+
 def fit_calibration(
     registrations: list[Registration], truths: np.ndarray, base: MeasurementRules = MeasurementRules(),
-    temperature_range: tuple[float, float] = (1e-3, 10.0), source: str = "",
+    temperature_range: tuple[float, float] = (1e-3, 10.0), source: str = "", scale_covariance: bool = False,
 ) -> Calibration:
-    """Fit temperature and heading sigma on registered validation frames with their true poses (N, 3)."""
+    """Fit temperature and heading sigma on registered validation frames with their true poses (N, 3).
+
+    ``scale_covariance``: also fit ``covariance_scale`` where the temperature cannot reach the target. Off by
+    default: on the shipped weights it calibrates the right registrations' NEES (factor 3.1 on town 202) but
+    the fused trajectory got worse with it (validation town 204: lateral within 1 m 53.7 -> 28.7 %,
+    docs/localizer-status.md), the wider covariances letting the robust kernel accept more wrong ones.
+    """
     truths = np.asarray(truths, float)
     if len(registrations) != len(truths) or not registrations:
         raise ValueError(f"calibration needs one true pose per registration; got {len(registrations)} and {len(truths)}")
@@ -105,7 +145,7 @@ def fit_calibration(
 
     def position_nees(log_t: float) -> float:
         flags, pos, _ = _inlier_nees(registrations, truths, replace(base, temperature=math.exp(log_t)))
-        return float(np.median(pos[flags])) if flags.any() else 0.0
+        return core_median(pos[flags])
 
     target = CHI2_MEDIAN[2]
     lo, hi = (math.log(t) for t in temperature_range)
@@ -124,13 +164,20 @@ def fit_calibration(
             a, b = (mid, b) if position_nees(mid) >= target else (a, mid)
         log_t = 0.5 * (a + b)
     rules = replace(base, temperature=math.exp(log_t))
-    flags, _, yaw_err = _inlier_nees(registrations, truths, rules)
+    flags, pos, yaw_err = _inlier_nees(registrations, truths, rules)
+    # Where the temperature cannot reach the target (the mode is narrower than the errors), scale the
+    # covariance: a position NEES scales as 1 / scale.
+    if scale_covariance and flags.any():
+        scale = core_scale(pos[flags])
+        if abs(scale - 1.0) > 0.05:
+            rules = replace(rules, covariance_scale=base.covariance_scale * scale)
+            flags, _, yaw_err = _inlier_nees(registrations, truths, rules)
     chosen = np.abs(yaw_err[flags] if flags.any() else yaw_err)
     yaw_sigma = max(float(np.median(chosen)) / math.sqrt(CHI2_MEDIAN[1]), math.radians(0.05))
     rules = replace(rules, yaw_sigma_rad=yaw_sigma)
     after = nees_summary(registrations, truths, rules)
     return Calibration(rules.temperature, yaw_sigma, rules.mode_delta_ncc, len(registrations), after["inliers"], before["mean"], after["mean"],
-                       before["median"], after["median"], after["mean_without_gross"], after["gross"], source)
+                       before["median"], after["median"], after["mean_without_gross"], after["gross"], source, rules.covariance_scale)
 
 
 def _run_folder(run: Path) -> Path:
@@ -160,7 +207,7 @@ def load_calibration(run: Path) -> Calibration:
 
 def calibrate_checkpoint(
     checkpoint: Path, data: list[Path], every: int = 1, prior: str = "uniform", prior_seed: int = 0,
-    max_frames: int | None = None, base: MeasurementRules = MeasurementRules(), progress=None,
+    max_frames: int | None = None, base: MeasurementRules = MeasurementRules(), progress=None, scale_covariance: bool = False,
 ) -> Calibration:
     """Register validation frames of ``data`` (towns not trained on) and fit the calibration of ``checkpoint``."""
     from localizer.evaluate import frames_with_tiles
@@ -175,4 +222,4 @@ def calibrate_checkpoint(
     if not regs:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")
     source = f"{', '.join(str(d) for d in data)}; every {every}; prior {prior} (seed {prior_seed})"
-    return fit_calibration(regs, np.stack(truths), base, source=source)
+    return fit_calibration(regs, np.stack(truths), base, source=source, scale_covariance=scale_covariance)

@@ -180,15 +180,19 @@ def calibrate(
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
     prior: Annotated[str, typer.Option(help="uniform: +-20 m / +-10 deg; file: the log's noisy GPS.")] = "uniform",
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
+    scale_covariance: Annotated[bool, typer.Option(help="Also scale the position covariance where no temperature "
+                                                         "calibrates it (calibrates the NEES; measured to hurt the fused accuracy).")] = False,
 ) -> None:
     """Fit the measurement temperature and heading variance so the measurements' NEES averages 3."""
     from fusion.calibration import calibrate_checkpoint, save_calibration
 
     try:
-        cal = calibrate_checkpoint(checkpoint, data, every, prior, prior_seed, max_frames, progress=_ProgressBars().update)
+        cal = calibrate_checkpoint(checkpoint, data, every, prior, prior_seed, max_frames, progress=_ProgressBars().update,
+                                   scale_covariance=scale_covariance)
     except (ValueError, FileNotFoundError) as e:
         _fail(e)
-    typer.echo(f"temperature {cal.temperature:.4g}, mode depth {cal.mode_delta_ncc:g} NCC, heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg "
+    typer.echo(f"temperature {cal.temperature:.4g}, covariance scale {cal.covariance_scale:.3g}, mode depth {cal.mode_delta_ncc:g} NCC, "
+               f"heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg "
                f"({cal.inliers} inliers of {cal.frames} frames)")
     typer.echo(f"3-DoF NEES of the inliers: mean {cal.nees_before:.2f} -> {cal.nees_after:.2f}, median "
                f"{cal.nees_median_before:.2f} -> {cal.nees_median_after:.2f} (calibrated: 2.37); without the {cal.gross_after} "
@@ -274,8 +278,9 @@ def refine(
     max_frames: Annotated[int | None, typer.Option(help="Refine only the first N frames.")] = None,
     prior: Annotated[str, typer.Option(help="auto: oxts_noisy/ where present, else the GPS model; file; gps.")] = "auto",
     gps: Annotated[bool, typer.Option(help="Also use the log's GPS/compass priors as factors (default: registrations and odometry only).")] = False,
-    satellite_features: Annotated[str, typer.Option(help="per-area: satellite features once per map block, shared by the frames; "
-                                                         "per-frame: each tile through the extractors (the paper's per pair).")] = "per-area",
+    satellite_features: Annotated[str, typer.Option(help="per-frame: each tile through the extractors (the paper's per pair); "
+                                                         "per-area: satellite features once per map block, shared by the frames "
+                                                         "(faster; less accurate with the shipped weights).")] = "per-frame",
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,

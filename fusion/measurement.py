@@ -6,7 +6,8 @@ p(cell) ~ exp(S(cell) / T). Its dominant mode is the connected region of cells w
 straight road that region is the ridge along it, so the mode's mean and 2x2 covariance are elongated along
 the road as far as the map is ambiguous (a fixed disc around the peak would cut the ridge short and claim
 a longitudinal accuracy the map does not have; measured on validation drives, that bias is what held the
-fused longitudinal error back). The heading's variance is a constant of the calibration. Quality: the peak
+fused longitudinal error back); a calibrated ``covariance_scale`` multiplies it where the mode is narrower than
+the errors. The heading's variance is a constant of the calibration. Quality: the peak
 ratio (the peak's probability over the best one outside the mode), the normalised entropy of the
 distribution, and the mode's probability mass, all at a fixed ``quality_temperature`` so the inlier rule
 does not move when the covariance's ``temperature`` and the heading variance are fitted on validation frames
@@ -31,6 +32,9 @@ class MeasurementRules:
     yaw_sigma_rad: float = np.deg2rad(1.0)  # standard deviation of the heading estimate
     mode_delta_ncc: float = 0.02  # cells connected to the peak and within this much of its NCC form the mode
     mode_radius_m: float = 40.0  # and at most this far from the peak
+    # The position covariance is the mode's, times this (calibrated): where the mode is narrower than the
+    # errors (the temperature cannot widen a mode beyond its own cells), the calibration scales it up.
+    covariance_scale: float = 1.0
     min_peak_ratio: float = 1.05  # the peak at least this many times as probable as any cell outside the mode
     max_entropy: float = 0.98  # a map flatter than this (normalised entropy) localises nothing
 
@@ -85,7 +89,7 @@ def measurement_from_registration(reg: Registration, t_s: float, rules: Measurem
     cell = reg.grid.metres_per_cell
     quantisation = cell * cell / 12.0  # a cell's own extent
     cov_xy = np.array([[np.sum(w * de * de), np.sum(w * de * dn)], [np.sum(w * de * dn), np.sum(w * dn * dn)]])
-    cov_xy += quantisation * np.eye(2)
+    cov_xy = rules.covariance_scale * (cov_xy + quantisation * np.eye(2))
     cov = np.zeros((3, 3))
     cov[:2, :2] = cov_xy
     cov[2, 2] = rules.yaw_sigma_rad**2

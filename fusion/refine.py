@@ -77,11 +77,14 @@ class RefineConfig:
     # Chosen on validation town 204 (sum of lateral, longitudinal and yaw within-1 recalls: 1.23 deg 1.49,
     # 3 deg 2.20, 10 deg 1.73, 30 deg 1.66).
     min_heading_sigma_deg: float = 3.0
-    # per-area: the satellite features of a GeoTIFF map are computed once per block of the map and shared by
-    # the frames whose tiles overlap it (each tile centre snapped to the feature lattice, <= half a cell);
-    # per-frame: every keyframe's tile through the extractors, as the paper does per pair. Tile-folder maps
-    # (cross-view tiles, one per frame) are always per-frame.
-    satellite_features: str = "per-area"
+    # per-frame: every keyframe's tile through the extractors, as the paper does per pair (and as the shipped
+    # weights were trained). per-area: the satellite features of a GeoTIFF map computed once per block of the
+    # map and shared by the frames whose tiles overlap it (each tile centre snapped to the feature lattice,
+    # <= half a cell): 54-56 % of the per-pair cost (benchmarks/registration.py), but the shipped weights
+    # learnt their satellite features on single tiles with zero padding, and features with the real context
+    # around them register worse (per-frame lateral within 3 m 75.8 -> 66.2 % on town 203, 62.3 -> 48.7 % on
+    # town 204). Tile-folder maps (cross-view tiles, one per frame) are always per-frame.
+    satellite_features: str = "per-frame"
 
     def graph(self) -> GraphConfig:
         return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise)

@@ -13,8 +13,8 @@ from sequences.geometry import PlanarPose
 MPP = 0.5
 
 
-def _frames(n: int, sigma_m: float, yaw_sigma_deg: float, seed: int = 0):
-    """Registrations whose peaks sit at the truth plus N(0, sigma_m^2) error, maps of a fixed 3-m blob."""
+def _frames(n: int, sigma_m: float, yaw_sigma_deg: float, seed: int = 0, blob_m: float = 3.0, peak_ncc: float = 0.05):
+    """Registrations whose peaks sit at the truth plus N(0, sigma_m^2) error, maps of a fixed blob of ``blob_m``."""
     rng = np.random.default_rng(seed)
     rows, cols = np.meshgrid(np.arange(61), np.arange(61), indexing="ij")
     grid = CorrelationGrid((61, 61), 30, 30, MPP)
@@ -23,7 +23,7 @@ def _frames(n: int, sigma_m: float, yaw_sigma_deg: float, seed: int = 0):
         truth = np.array([10.0 * k, 5.0, 0.1 * k])
         err = rng.normal(0, sigma_m, 2)
         east, north = grid.cell_to_offset_m(cols, rows)
-        sim = 0.05 * np.exp(-0.5 * ((east - err[0]) ** 2 + (north - err[1]) ** 2) / 3.0**2)
+        sim = peak_ncc * np.exp(-0.5 * ((east - err[0]) ** 2 + (north - err[1]) ** 2) / blob_m**2)
         yaw = truth[2] + math.radians(rng.normal(0, yaw_sigma_deg))
         prior = PlanarPose(truth[0], truth[1], yaw)
         regs.append(Registration(k, sim.astype(np.float32), grid, (truth[0], truth[1]), prior, yaw, prior, prior))
@@ -56,6 +56,19 @@ def test_a_few_gross_failures_do_not_move_the_fit():
     area = [np.sqrt(np.linalg.det(measurement_from_registration(regs[1], 0, c.rules()).cov[:2, :2])) for c in (clean, dirty)]
     assert area[1] == pytest.approx(area[0], rel=0.35)
     assert dirty.gross_after >= 6 and dirty.nees_after > 5 and dirty.nees_after_without_gross == pytest.approx(3.0, abs=0.8)
+
+
+def test_a_mode_narrower_than_the_errors_is_scaled_and_gross_failures_do_not_inflate_the_scale():
+    regs, truths = _frames(120, sigma_m=1.5, yaw_sigma_deg=0.8, blob_m=0.4, peak_ncc=0.3)  # a one-cell peak, 1.5-m errors
+    assert fit_calibration(regs, truths).covariance_scale == 1.0  # only when asked
+    clean = fit_calibration(regs, truths, scale_covariance=True)
+    assert clean.nees_median_before > 10 and clean.covariance_scale > 3  # no temperature widens a one-cell mode
+    assert clean.nees_median_after == pytest.approx(2.37, abs=0.7) and clean.nees_after_without_gross == pytest.approx(3.0, abs=0.8)
+    for k in range(0, 120, 5):  # 20 % confidently wrong by 15 m, along the road
+        truths[k, 0] += 15.0
+    dirty = fit_calibration(regs, truths, scale_covariance=True)
+    assert dirty.gross_after >= 20 and dirty.nees_after > 10
+    assert dirty.covariance_scale == pytest.approx(clean.covariance_scale, rel=0.35)  # set by the right frames
 
 
 def test_calibration_is_stored_beside_the_checkpoint_and_a_missing_one_is_named(tmp_path):

@@ -209,3 +209,19 @@ def test_a_full_disk_and_a_read_only_folder_leave_the_earlier_results_whole(refi
         refine(drive, ortho, out, None, RefineConfig(keyframe_every=2))
     assert read_only.value.errno == errno.EROFS
     assert _digests(out) == before
+
+
+def test_per_area_satellite_features_register_every_keyframe_at_a_lattice_point_near_its_prior(town, tmp_path):
+    drive, ortho = _drive(town)
+    result = refine(drive, ortho, tmp_path / "out", None, RefineConfig(keyframe_every=4, odometry="oxts", satellite_features="per-area"))
+    assert len(result.measurements) == FRAMES // 4 and np.all(np.isfinite(result.poses))
+    with np.load(tmp_path / "out" / "similarity_maps.npz") as maps:
+        centres, frames = maps["tile_centre_en"], maps["frames"]
+    cell = 4 * 0.4  # the shipped weights' feature cell, metres
+    np.testing.assert_allclose(centres / cell, np.round(centres / cell), atol=1e-9)
+    with open(tmp_path / "out" / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    priors = np.array([[float(rows[i]["prior_x"]), float(rows[i]["prior_y"])] for i in frames])
+    assert np.all(np.abs(centres - priors) <= cell / 2 + 1e-3)
+    with pytest.raises(ValueError, match="satellite_features"):
+        refine(drive, ortho, tmp_path / "bad", None, RefineConfig(satellite_features="per-block"))
