@@ -3,11 +3,11 @@
 Table of contents of :func:`refine` (each step a function below):
 1. ``open_inputs``: the log (priors from its noisy GPS/compass, ``oxts_noisy/``, or the GPS model), the map
    (a GeoTIFF or a cross-view tile folder), the checkpoint and its calibration; the output folder's config.
-2. ``register_frames``: each keyframe's prior and its satellite features (computed once per map block,
-   ``localizer.area_features``, or per tile) -> ``Localizer.register``; every
+2. ``register_frames``: each keyframe's prior and its satellite features (per tile, or computed once per map
+   block, ``localizer.area_features``) -> ``Localizer.register`` -> its calibrated measurement; every
    registration is cached in ``DIR/registrations/`` as it is made, so a second run (or one after an
    interruption) registers nothing twice.
-3. ``measurements_from``: similarity maps -> calibrated pose measurements (``measurements.jsonl``).
+3. ``measurement_records``: the calibrated pose measurements as ``measurements.jsonl``.
 4. ``odometry_for``: KISS-ICP on the lidar, OXTS dead reckoning, or a trajectory file.
 5. ``fuse``: the GTSAM factor graph (``fusion.graph``): odometry, the accepted registrations, and (``use_gps``)
    the log's GPS/compass priors, all but the odometry under the robust kernel.
@@ -24,7 +24,7 @@ import io
 import json
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -41,7 +41,7 @@ from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
 from localizer.correlation import CorrelationGrid
 from localizer.registration import Localizer, Registration, RegistrationViews
 from sequences.errors import DataError
-from sequences.files import atomic_write_bytes, atomic_write_text
+from sequences.files import atomic_write, atomic_write_bytes, atomic_write_text
 from sequences.geometry import PlanarPose
 from sequences.kitti_raw import NOISY_OXTS, KittiRawLog, KittiRawOptions
 from sequences.satellite_map import GeoTiffMap, SatelliteMap, TileGrid
@@ -211,17 +211,24 @@ def save_registration(path: Path, reg: Registration) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def load_registration(path: Path) -> Registration:
+def load_views(path: Path) -> RegistrationViews | None:
+    """The inspection images of a cached registration (None where it was stored without them)."""
+    with np.load(path) as z:
+        if "confidence" not in z:
+            return None
+        return RegistrationViews(z["confidence"].astype(np.float32), z["overhead"].astype(np.float32), z["overhead_mask"])
+
+
+def load_registration(path: Path, views: bool = True) -> Registration:
+    """A cached registration; ``views=False`` leaves its inspection images on disk (:func:`load_views`)."""
     with np.load(path) as z:
         h, w, r, c, mpc = z["grid"]
-        views = None
-        if "confidence" in z:
-            views = RegistrationViews(z["confidence"].astype(np.float32), z["overhead"].astype(np.float32), z["overhead_mask"])
         return Registration(
             frame_index=int(z["frame"]), similarity=z["similarity"], grid=CorrelationGrid((int(h), int(w)), int(r), int(c), float(mpc)),
             tile_centre_en=(float(z["tile_centre_en"][0]), float(z["tile_centre_en"][1])),
             prior=PlanarPose.from_array(z["prior"]), yaw_rad=float(z["yaw"]),
-            regressor_pose=PlanarPose.from_array(z["regressor_pose"]), pose=PlanarPose.from_array(z["pose"]), views=views,
+            regressor_pose=PlanarPose.from_array(z["regressor_pose"]), pose=PlanarPose.from_array(z["pose"]),
+            views=load_views(path) if views else None,
         )
 
 
@@ -232,24 +239,46 @@ def _per_area(inputs: RefineInputs, config: RefineConfig) -> bool:
     return config.satellite_features == "per-area" and isinstance(inputs.satellite, GeoTiffMap)
 
 
-def register_frames(inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None,
-                    per_area: bool = False) -> tuple[list[Registration], int]:
-    """Registrations of ``keyframes``, from the cache where they are there; -> (registrations, how many were computed).
+@dataclass(frozen=True)
+class SimilarityMaps:
+    """Every keyframe's similarity map in one array (allocated once: held per frame, small arrays would
+    fragment the heap of a long log), with each map's metric grid."""
+
+    frames: np.ndarray  # (K,) frame index of each map
+    maps: np.ndarray  # (K, h, w) float32 NCC
+    tile_centre_en: np.ndarray  # (K, 2) local east/north of each map's tile centre
+    grid: CorrelationGrid  # cell -> offset from the tile centre (the same for every map)
+
+
+@dataclass(frozen=True)
+class RegisteredFrames:
+    """What the pipeline keeps of a log's registrations (the registrations themselves stay in the cache)."""
+
+    maps: SimilarityMaps
+    measurements: list[PoseMeasurement]
+    computed: int  # registrations computed in this run (the rest came from the cache)
+
+
+def registrations(inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None,
+                  per_area: bool = False) -> Iterator[tuple[Registration, bool]]:
+    """Each keyframe's registration, from the cache where it is there, else registered and cached at once;
+    -> (registration without its inspection images, whether it was computed now).
 
     ``per_area``: satellite features computed once per map block (``localizer.area_features``) instead of per tile.
+    The inspection images stay in the cache files (:func:`load_views`).
     """
     g = inputs.localizer.config.geometry
     area = inputs.localizer.area_features(inputs.satellite) if per_area else None
-    regs, computed = [], 0
     for done, i in enumerate(keyframes, start=1):
         path = _cache_path(out, i)
         reg = None
         if path.is_file():
             try:
-                reg = load_registration(path)
+                reg = load_registration(path, views=False)
             except (OSError, ValueError, KeyError) as e:  # a damaged cache entry is registered again
                 log.warning("%s: unreadable cached registration (%s); registering again", path, e)
-        if reg is None:
+        computed = reg is None
+        if computed:
             frame = inputs.log[i]
             p = frame.prior
             if area is None:
@@ -258,18 +287,33 @@ def register_frames(inputs: RefineInputs, out: Path, keyframes: list[int], progr
             else:
                 reg = inputs.localizer.register(frame, None, keep_views=True, features=area.tile((p.x_m, p.y_m)))
             save_registration(path, reg)
-            computed += 1
-        regs.append(reg)
+            reg = replace(reg, views=None)
+        yield reg, computed
         if progress is not None:
             progress("register", done, len(keyframes))
-    return regs, computed
+
+
+def register_frames(inputs: RefineInputs, out: Path, keyframes: list[int], rules: MeasurementRules, times_s: np.ndarray,
+                    progress: Progress | None = None, per_area: bool = False) -> RegisteredFrames:
+    """Register (or read from the cache) every keyframe and turn each into its measurement as it comes:
+    memory stays flat with the log's length but for one similarity map and one measurement per keyframe."""
+    geometry = inputs.localizer.config.geometry
+    grid = inputs.localizer.translation.grid
+    k = len(keyframes)
+    maps = np.empty((k,) + grid.size_hw, np.float32)
+    centres = np.empty((k, 2))
+    measurements, computed = [], 0
+    for j, (reg, now) in enumerate(registrations(inputs, out, keyframes, progress, per_area)):
+        if reg.similarity.shape != maps.shape[1:]:
+            raise ValueError(f"{_cache_path(out, reg.frame_index)}: a {reg.similarity.shape} similarity map; this model's "
+                             f"{geometry.satellite_px}-px tiles give {maps.shape[1:]} (a cache of another checkpoint?)")
+        maps[j], centres[j] = reg.similarity, reg.tile_centre_en
+        measurements.append(measurement_from_registration(reg, float(times_s[reg.frame_index]), rules))
+        computed += now
+    return RegisteredFrames(SimilarityMaps(np.asarray(keyframes), maps, centres, grid), measurements, computed)
 
 
 # 3. Measurements ----------------------------------------------------------------------------------------
-
-def measurements_from(regs: list[Registration], times_s: np.ndarray, rules: MeasurementRules) -> list[PoseMeasurement]:
-    return [measurement_from_registration(r, float(times_s[r.frame_index]), rules) for r in regs]
-
 
 def measurement_records(measurements: list[PoseMeasurement]) -> list[MeasurementRecord]:
     return [MeasurementRecord(m.frame, m.t_s, np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov,
@@ -344,16 +388,18 @@ def write_frames_csv(path: Path, times_s: np.ndarray, priors: np.ndarray, fused:
     return atomic_write_text(path, buffer.getvalue())
 
 
-def write_similarity_maps(path: Path, regs: list[Registration]) -> Path:
+def write_similarity_maps(path: Path, maps: SimilarityMaps) -> Path:
     """All similarity maps of the log in one ``.npz``: ``maps`` (K, h, w), ``frames``, and each map's metric grid
     (``tile_centre_en`` (K, 2), ``crop_rc`` (2,), ``metres_per_cell``): cell (r, c) is the body at
     tile centre + ((c - crop_c) * m, -(r - crop_r) * m)."""
-    buffer = io.BytesIO()
-    g = regs[0].grid
-    np.savez_compressed(buffer, maps=np.stack([r.similarity for r in regs]), frames=np.array([r.frame_index for r in regs]),
-                        tile_centre_en=np.array([r.tile_centre_en for r in regs]), crop_rc=np.array([g.crop_row, g.crop_col]),
-                        metres_per_cell=np.array(g.metres_per_cell))
-    return atomic_write_bytes(path, buffer.getvalue())
+    g = maps.grid
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # straight to the file: no second copy of the maps in memory
+            np.savez_compressed(f, maps=maps.maps, frames=maps.frames, tile_centre_en=maps.tile_centre_en,
+                                crop_rc=np.array([g.crop_row, g.crop_col]), metres_per_cell=np.array(g.metres_per_cell))
+
+    return atomic_write(path, write)
 
 
 def write_trajectories(out: Path, poses: np.ndarray, times_s: np.ndarray) -> None:
@@ -385,14 +431,14 @@ def refine(
     inputs = open_inputs(log_dir, map_path, checkpoint, config)
     prepare_output(out, _identity(log_dir, map_path, inputs.checkpoint, config))
     n, log_ = inputs.frames, inputs.log
-    regs, computed = register_frames(inputs, out, inputs.keyframes, progress, per_area=_per_area(inputs, config))
     times = log_.timestamps_s[:n]
     rules = inputs.calibration.rules(MeasurementRules())
     rules = replace(rules, yaw_sigma_rad=max(rules.yaw_sigma_rad, math.radians(config.min_heading_sigma_deg)))
-    measurements = measurements_from(regs, times, rules)
+    registered = register_frames(inputs, out, inputs.keyframes, rules, times, progress, per_area=_per_area(inputs, config))
+    measurements, computed = registered.measurements, registered.computed
     write_measurements(out / "measurements.jsonl", measurement_records(measurements),
                        (log_.local_frame.origin_lat_deg, log_.local_frame.origin_lon_deg))
-    write_similarity_maps(out / "similarity_maps.npz", regs)
+    write_similarity_maps(out / "similarity_maps.npz", registered.maps)
     odo = cached_odometry(out, inputs, config, progress)
     relative = relative_poses(odo.poses)
     accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov) for m in measurements if m.inlier}
@@ -424,8 +470,10 @@ def refine(
                           "per_frame": per_frame, "fused": fused.poses})
     recording = None
     if recorder is not None:
-        recording = recorder.log_refinement(log_, inputs.satellite, inputs.localizer.config.geometry, regs, measurements,
-                                            estimates, fused.covariances, gt, progress)
+        keyframes = set(inputs.keyframes)
+        recording = recorder.log_refinement(log_, inputs.satellite, inputs.localizer.config.geometry,
+                                            lambda i: load_registration(_cache_path(out, i)) if i in keyframes else None,
+                                            measurements, estimates, fused.covariances, gt, progress)
     return RefineResult(out, fused.poses, fused.covariances, measurements, metrics, computed, recording)
 
 

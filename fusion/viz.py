@@ -116,10 +116,11 @@ class RerunRecorder:
         )
 
     def log_refinement(
-        self, log: DriveLog, satellite: SatelliteMap, geometry: GeometryConfig, regs: list[Registration],
+        self, log: DriveLog, satellite: SatelliteMap, geometry: GeometryConfig, registration: Callable[[int], Registration | None],
         measurements: list[PoseMeasurement], estimates: dict[str, np.ndarray], fused_covariances: np.ndarray,
         ground_truth: np.ndarray | None, progress: Callable[[str, int, int], None] | None = None,
     ) -> Path | None:
+        """``registration``: frame -> its registration (with its inspection images) or None, read one frame at a time."""
         rr, s = self.rr, self.stream
         root = log.name
         s.send_blueprint(self.blueprint(root))
@@ -143,7 +144,6 @@ class RerunRecorder:
         if ground_truth is not None:
             for name, poses in estimates.items():
                 errors[name] = heading_frame_errors(poses, ground_truth)
-        by_frame = {r.frame_index: r for r in regs}
         meas = {m.frame: m for m in measurements}
         times = log.timestamps_s
         for i in range(n):
@@ -161,8 +161,9 @@ class RerunRecorder:
                 if np.isfinite(e["lateral_m"][i]):
                     for figure in ("lateral_m", "longitudinal_m", "yaw_deg"):
                         s.log(f"{root}/errors/{figure}/{name}", rr.Scalars([float(e[figure][i])]))
-            if i in by_frame:
-                self._log_registration(root, log, satellite, geometry, by_frame[i], meas.get(i), rows, i)
+            reg = registration(i)
+            if reg is not None:
+                self._log_registration(root, log, satellite, geometry, reg, meas.get(i), rows, i)
             if progress is not None:
                 progress("rerun", i + 1, n)
         s.flush()
