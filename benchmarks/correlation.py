@@ -4,9 +4,10 @@
 
 The paper's sizes by default: 128 x 128 satellite features, a 51 x 51 overhead kernel, 64 channels, B = 8
 (64 maps). OpenCV's matchTemplate is run per channel and summed (what the tests use as the reference).
-Prints seconds per batch and the speed-up of the FFT over each. The FFT is timed twice: with glibc's default
-allocator settings (every large temporary page-faulted in afresh), then with freed memory kept for reuse
-(``localizer.allocator.keep_freed_memory``, what the ``g2s`` command applies); the other rows run after it.
+Prints seconds per batch and the speed-up of the FFT over each. The FFT is timed three times: with glibc's
+default allocator settings (every large temporary page-faulted in afresh), with blocks up to 32 MB served from
+the heap and reused (``localizer.allocator.keep_freed_memory``, what ``g2s refine`` applies), and with every
+block reused (what ``g2s train`` applies); the other rows run after the last.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ def main() -> None:
         direct = direct_weighted_ncc(sat, kernels, mask)
         t_fft_default = best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats)
         tuned = keep_freed_memory()
+        t_fft_heap32 = best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats, warm_up=True)
+        keep_freed_memory(every_block=True)
         t_fft = best_of(lambda: weighted_ncc(sat, kernels, mask), args.repeats, warm_up=True)
         t_direct = best_of(lambda: direct_weighted_ncc(sat, kernels, mask), max(1, args.repeats // 3))
     s_np, k_np, m_np = sat.numpy(), kernels.numpy(), mask.numpy()
@@ -66,7 +69,8 @@ def main() -> None:
           f"kernel {args.kernel}x{args.kernel}, torch threads {torch.get_num_threads()}")
     print(f"{'method':28} {'s per batch':>12} {'FFT speed-up':>13} {'max |diff| vs FFT':>18}")
     print(f"{'FFT, default malloc':28} {t_fft_default:12.4f} {t_fft_default / t_fft:13.1f} {0.0:18.2e}")
-    print(f"{'FFT (localizer.correlation)':28} {t_fft:12.4f} {1.0:13.1f} {0.0:18.2e}  freed memory kept: {tuned}")
+    print(f"{'FFT, blocks <= 32 MB reused':28} {t_fft_heap32:12.4f} {t_fft_heap32 / t_fft:13.1f} {0.0:18.2e}  (g2s refine; tuning took: {tuned})")
+    print(f"{'FFT, every block reused':28} {t_fft:12.4f} {1.0:13.1f} {0.0:18.2e}  (g2s train)")
     print(f"{'direct conv2d':28} {t_direct:12.4f} {t_direct / t_fft:13.1f} {float((direct - fft).abs().max()):18.2e}")
     print(f"{'OpenCV matchTemplate':28} {t_cv:12.4f} {t_cv / t_fft:13.1f} {float(np.abs(ref - fft.numpy()).max()):18.2e}")
 

@@ -24,11 +24,13 @@ class Preset(str, Enum):
 
 
 @app.callback()
-def _main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False) -> None:
+def _main(ctx: typer.Context, verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from localizer.allocator import tune_from_environment
 
-    tune_from_environment()  # freed tensor memory is reused, not faulted in again (G2S_MALLOC_TUNING=0: off)
+    # Freed tensor memory is reused, not faulted in again (G2S_MALLOC_TUNING=0: off); training's batch
+    # temporaries are larger than 32 MB, so it keeps every block.
+    tune_from_environment(every_block=ctx.invoked_subcommand == "train")
 
 
 class _ProgressBars:

@@ -3,12 +3,12 @@
 torch allocates its CPU tensors with the C library's ``malloc``. By default glibc hands freed memory back
 to the operating system and asks for it again on the next allocation, so every large temporary (an FFT
 spectrum of a batch of feature maps is some tens of MB) is page-faulted in afresh: on this project's
-machine that is about half the time of the contrastive batch's correlation (``benchmarks/correlation.py``
-shows both). Keeping a reserve at the top of the heap (``M_TOP_PAD``) lets freed memory be reused instead.
+machine that is about a third of the time of the contrastive batch's correlation (``benchmarks/correlation.py``
+shows both). Serving blocks up to 32 MB from the heap and keeping freed memory at its top lets it be reused instead.
 This is what the preloaded allocators that PyTorch's CPU tuning guides recommend (jemalloc, tcmalloc) do,
 without a dependency.
 
-The ``g2s`` command applies it at start (``G2S_MALLOC_TUNING=0`` turns it off); a library user calls
+The ``g2s`` command applies it at start, ``g2s train`` for every block (``G2S_MALLOC_TUNING=0`` turns it off); a library user calls
 :func:`keep_freed_memory` where they want it. The cost: up to ``reserve_mb`` of freed memory stays resident.
 """
 
@@ -19,12 +19,13 @@ import ctypes.util
 import os
 import sys
 
-_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX = -1, -2, -4  # glibc's mallopt parameter numbers (malloc.h)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -2, -3, -4  # glibc's mallopt parameters (malloc.h)
 ENV_SWITCH = "G2S_MALLOC_TUNING"
 
 
-def keep_freed_memory(reserve_mb: int = 1024) -> bool:
-    """Ask glibc to keep ``reserve_mb`` at the top of the heap when memory is freed. -> whether it took effect."""
+def keep_freed_memory(reserve_mb: int = 1024, every_block: bool = False) -> bool:
+    """Ask glibc to serve blocks up to 32 MB from the heap and keep up to ``reserve_mb`` of freed memory at its
+    top for reuse; ``every_block``: all blocks, however large (training: faster, more memory). -> whether it took effect."""
     if not sys.platform.startswith("linux"):
         return False
     name = ctypes.util.find_library("c")
@@ -36,14 +37,18 @@ def keep_freed_memory(reserve_mb: int = 1024) -> bool:
     except (OSError, AttributeError):  # not glibc (musl has no mallopt)
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    ok = mallopt(_M_MMAP_MAX, 0)  # large blocks from the heap too, not from mmap (returned at every free)
+    # Blocks up to 32 MB (glibc's largest threshold) from the heap, where freed ones are reused, not from mmap,
+    # which returns them at every free. Larger ones stay with mmap: taking every block from the heap
+    # (M_MMAP_MAX = 0) was 15 % faster on the contrastive batch but let a 2,000-frame refine's peak memory
+    # grow from 513 MB to 626-724 MB (fragmentation by the scans' and images' varying sizes).
+    ok = mallopt(_M_MMAP_MAX, 0) if every_block else mallopt(_M_MMAP_THRESHOLD, 32 << 20)
     ok &= mallopt(_M_TRIM_THRESHOLD, int(reserve_mb) << 20)  # hand memory back only past this much free at the top
     ok &= mallopt(_M_TOP_PAD, 64 << 20)  # grow the heap in steps of 64 MB
     return bool(ok)
 
 
-def tune_from_environment() -> bool:
+def tune_from_environment(every_block: bool = False) -> bool:
     """:func:`keep_freed_memory` unless ``G2S_MALLOC_TUNING=0``."""
     if os.environ.get(ENV_SWITCH, "1").strip() in ("0", "false", "no", "off"):
         return False
-    return keep_freed_memory()
+    return keep_freed_memory(every_block=every_block)
