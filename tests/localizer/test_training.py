@@ -124,7 +124,12 @@ def test_two_processes_under_torchrun_train_what_one_process_averaging_two_batch
     batches per step (``accumulate_batches = 2``): the same losses and the same final weights and statistics."""
     cfg = _config(3, batch=3)
     one = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, accumulate_batches=2))
-    single = train(stage, towns, tmp_path / "one", one, rotation_run if stage == "translation" else None)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as each torchrun process below: the same order of every float reduction
+    try:
+        single = train(stage, towns, tmp_path / "one", one, rotation_run if stage == "translation" else None)
+    finally:
+        torch.set_num_threads(threads)
     cfg.save(tmp_path / "config.json")
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "fusion.cli",
                "train", stage, "--data", str(towns[0]), "--data", str(towns[1]), "--out", str(tmp_path / "two"),
