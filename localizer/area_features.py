@@ -28,8 +28,6 @@ from sequences.satellite_map import SatelliteMap
 
 Extractor = Callable[[torch.Tensor], torch.Tensor]  # (1, 3, P, P) image in [0, 1] -> (1, C, P/4, P/4) features
 
-FEATURE_STRIDE = 4
-
 
 @dataclass(frozen=True)
 class TileFeatures:
@@ -60,13 +58,14 @@ class BlockFeatures:
             return self._blocks[key]
         bc, mc, f = self.block_cells, self.margin_cells, self.geometry.feature_mpp
         centre = ((bj * bc + bc / 2) * f, -(bi * bc + bc / 2) * f)
-        side_px = (bc + 2 * mc) * FEATURE_STRIDE
+        stride = round(f / self.geometry.satellite_mpp)  # satellite pixels per feature cell
+        side_px = (bc + 2 * mc) * stride
         tile = self.satellite.cut_tile(centre, side_px, self.geometry.satellite_mpp, allow_outside=True)
         image = torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0
         with torch.no_grad():
             feats = self.extractor(image)[0]
         if feats.shape[-1] != bc + 2 * mc:
-            raise ValueError(f"the extractor returned {tuple(feats.shape)} for a {side_px}-px block; expected stride {FEATURE_STRIDE}")
+            raise ValueError(f"the extractor returned {tuple(feats.shape)} for a {side_px}-px block; expected stride {stride}")
         inner = feats[:, mc : mc + bc, mc : mc + bc].contiguous()
         self._blocks[key] = inner
         self.blocks_computed += 1
