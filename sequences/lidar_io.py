@@ -10,10 +10,19 @@ from sequences.errors import DataError
 from sequences.files import atomic_write_bytes
 
 
+#: More points than any one sweep of a spinning lidar holds (an HDL-64E gives about 120,000, a 128-beam sensor
+#: some 260,000): a larger file is a concatenation or a corrupt write, refused before it is read into memory.
+MAX_SCAN_POINTS = 4_000_000
+
+
 def read_velodyne_bin(path: Path) -> np.ndarray:
     """-> (N, 4) float32 [x, y, z, reflectance] (metres, lidar frame)."""
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_SCAN_POINTS * 16:
+            raise DataError(path, f"velodyne scan of {size // 16:,} points; one sweep holds at most {MAX_SCAN_POINTS:,} "
+                                  "(a concatenation of scans, or a corrupt file?)")
         raw = np.fromfile(path, dtype=np.float32)
     except OSError as e:
         raise DataError(path, f"cannot read velodyne scan ({e.strerror})") from None

@@ -66,8 +66,9 @@ def parse_oxts_line(line: str, where: str | Path) -> np.ndarray:
             values[i] = float(token)
         except ValueError:
             raise DataError(where, f"OXTS field {i} ({OXTS_FIELDS[i]}) is not a number: {token!r}") from None
-    if not np.all(np.isfinite(values[:6])):
-        raise DataError(where, "OXTS lat/lon/alt/roll/pitch/yaw must be finite numbers")
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:  # "nan" and "inf" parse as floats; a pose or a velocity of them would poison every later step
+        raise DataError(where, f"OXTS field {bad[0]} ({OXTS_FIELDS[bad[0]]}) is not finite: {tokens[bad[0]]!r}")
     if not (-90.0 <= values[0] <= 90.0 and -180.0 <= values[1] <= 180.0):
         raise DataError(where, f"OXTS lat/lon out of range: {values[0]}, {values[1]}")
     return values

@@ -131,6 +131,17 @@ def test_non_numeric_oxts_field_names_it(kitti_raw_0001, tmp_path):
         KittiRawLog(drive)
 
 
+@pytest.mark.parametrize("field, value", [(8, "nan"), (0, "inf"), (14, "-inf")])
+def test_oxts_field_that_is_not_finite_names_it(kitti_raw_0001, tmp_path, field, value):
+    drive = _small_copy(kitti_raw_0001, tmp_path)
+    path = drive / "oxts" / "data" / "0000000002.txt"
+    tokens = path.read_text().split()
+    tokens[field] = value
+    path.write_text(" ".join(tokens))
+    with pytest.raises(DataError, match=rf"0000000002\.txt: OXTS field {field} \(\w+\) is not finite"):
+        KittiRawLog(drive)
+
+
 def test_image_that_does_not_decode_names_it(kitti_raw_0001, tmp_path):
     drive = _small_copy(kitti_raw_0001, tmp_path)
     path = drive / "image_00" / "data" / "0000000001.png"

@@ -27,3 +27,11 @@ def test_round_trip_and_bad_sizes(tmp_path):
         read_velodyne_bin(tmp_path / "b.bin")
     (tmp_path / "empty.bin").write_bytes(b"")
     assert read_velodyne_bin(tmp_path / "empty.bin").shape == (0, 4)
+
+
+def test_a_huge_scan_is_refused_before_it_is_read(tmp_path):
+    path = tmp_path / "huge.bin"
+    with open(path, "wb") as f:  # a sparse file: 80 million points' worth of bytes, none written
+        f.truncate(80_000_000 * 16)
+    with pytest.raises(DataError, match=r"huge\.bin: velodyne scan of 80,000,000 points"):
+        read_velodyne_bin(path)
