@@ -19,7 +19,6 @@ from sequences.geometry import (
     matrix_to_quaternion_xyzw,
     planar_to_matrix,
     quaternion_xyzw_to_matrix,
-    yaw_to_quaternion_xyzw,
 )
 
 

@@ -5,7 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 from fusion.viz import entity_paths
 from sequences.synthetic.synth import synthesize
