@@ -82,7 +82,7 @@ class RefineConfig:
     # map and shared by the frames whose tiles overlap it (each tile centre snapped to the feature lattice,
     # <= half a cell): 54-56 % of the per-pair cost (benchmarks/registration.py), but the shipped weights
     # learnt their satellite features on single tiles with zero padding, and features with the real context
-    # around them register worse (per-frame lateral within 3 m 75.8 -> 66.2 % on town 203, 62.3 -> 48.7 % on
+    # around them register worse (per-frame lateral within 3 m 75.8 -> 64.6 % on town 203, 62.3 -> 48.7 % on
     # town 204). Tile-folder maps (cross-view tiles, one per frame) are always per-frame.
     satellite_features: str = "per-frame"
 
