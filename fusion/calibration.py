@@ -3,7 +3,7 @@ validation frames so that the normalised estimation error squared (NEES) of the 
 the number of dimensions (2 for the position, 1 for the heading, 3 together).
 
 Table of contents:
-1. ``measurement_nees``: one frame's NEES split into its position and heading parts.
+1. ``measurement_nees``: one frame's NEES, its position and heading parts and the joint one.
 2. ``fit_calibration``: robustly, on the core of the distribution, because many registrations that pass the
    inlier rule are still gross failures (on validation town 202 more than half: the peak on the wrong stretch
    of road, position NEES in the thousands; the factor graph's robust kernel is what handles those, and it can
@@ -13,7 +13,9 @@ Table of contents:
    softmax and widens the covariance); where no temperature reaches it (the dominant mode is narrower than the
    errors, and a temperature only reweights the mode's cells), the position covariance is scaled by the factor
    that does (``covariance_scale``). The heading sigma is median |heading error| / 0.6745 over the inliers
-   (the median of a chi-square with 1 DoF is then matched). Reported:
+   (the median of a chi-square with 1 DoF is then matched). The heading lever (how far the peak moves across
+   the road per radian of heading, ``fusion.measurement.with_heading_coupling``) is the median of the right
+   registrations' own, each measured by re-projecting at +-2 deg (``fit_heading_lever``). Reported:
    the mean and median 3-DoF NEES before and after, and the mean after without the gross failures (NEES
    above the chi-square 99.9 % bound, counted), which for a calibrated Gaussian is about 3.
 3. ``save_calibration`` / ``load_calibration``: ``calibration.json`` beside the checkpoint it belongs to.
@@ -40,6 +42,7 @@ CALIBRATION_NAME = "calibration.json"
 CHI2_MEDIAN = {1: 0.4549, 2: 1.3863, 3: 2.3660}  # medians of chi-square with 1, 2, 3 DoF
 GROSS_NEES_3DOF = 16.27  # 99.9 % quantile of chi-square with 3 DoF
 GROSS_NEES_2DOF = 13.82  # and with 2 DoF
+HEADING_STEP_DEG = 2.0  # the heading lever is measured by re-projecting the ground features at +-this
 
 
 @dataclass(frozen=True)
@@ -57,38 +60,45 @@ class Calibration:
     gross_after: int  # how many those are
     source: str = ""  # what it was fitted on
     covariance_scale: float = 1.0  # the position covariance's factor (1: the temperature alone calibrates it)
+    heading_lever_m: float = 0.0  # lateral peak shift per radian of heading (0: position and heading independent)
 
     def rules(self, base: MeasurementRules = MeasurementRules()) -> MeasurementRules:
         return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad, mode_delta_ncc=self.mode_delta_ncc,
-                       covariance_scale=self.covariance_scale)
+                       covariance_scale=self.covariance_scale, heading_lever_m=self.heading_lever_m)
 
 
-def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float, float]:
-    """(position NEES, heading NEES) of one measurement against the true pose (x, y, yaw)."""
-    e = np.array([m.x_m - truth_xyyaw[0], m.y_m - truth_xyyaw[1]])
-    pos = float(e @ np.linalg.solve(m.cov[:2, :2], e))
-    dyaw = float(wrap_angle_rad(m.yaw_rad - truth_xyyaw[2]))
-    return pos, dyaw * dyaw / float(m.cov[2, 2])
+def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float, float, float]:
+    """(position NEES, heading NEES, joint 3-DoF NEES) of one measurement against the true pose (x, y, yaw).
+
+    The position part uses the position's marginal covariance; the joint one the full covariance (which
+    correlates position and heading through the heading lever).
+    """
+    e = np.array([m.x_m - truth_xyyaw[0], m.y_m - truth_xyyaw[1], float(wrap_angle_rad(m.yaw_rad - truth_xyyaw[2]))])
+    pos = float(e[:2] @ np.linalg.solve(m.cov[:2, :2], e[:2]))
+    joint = float(e @ np.linalg.solve(m.cov, e))
+    return pos, e[2] * e[2] / float(m.cov[2, 2]), joint
 
 
-def _inlier_nees(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per frame: inlier flag, position NEES, heading error (rad) under ``rules``."""
-    flags, pos, yaw_err = [], [], []
+def _inlier_nees(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame: inlier flag, position NEES, heading error (rad) and joint 3-DoF NEES under ``rules``."""
+    flags, pos, yaw_err, joint = [], [], [], []
     for reg, truth in zip(registrations, truths):
         m = measurement_from_registration(reg, 0.0, rules)
-        p, _ = measurement_nees(m, truth)
+        p, _, j = measurement_nees(m, truth)
         flags.append(m.inlier)
         pos.append(p)
+        joint.append(j)
         yaw_err.append(float(wrap_angle_rad(m.yaw_rad - truth[2])))
-    return np.array(flags, bool), np.array(pos), np.array(yaw_err)
+    return np.array(flags, bool), np.array(pos), np.array(yaw_err), np.array(joint)
 
 
 def nees_summary(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> dict[str, float]:
     """3-DoF NEES of the inlier frames under ``rules``: mean, median, mean without gross failures, their count."""
-    flags, pos, yaw_err = _inlier_nees(registrations, truths, rules)
+    flags, _, _, joint = _inlier_nees(registrations, truths, rules)
     if not flags.any():
         return {"mean": math.nan, "median": math.nan, "mean_without_gross": math.nan, "gross": 0, "inliers": 0}
-    total = pos[flags] + yaw_err[flags] ** 2 / rules.yaw_sigma_rad**2
+    total = joint[flags]
     ok = total <= GROSS_NEES_3DOF
     return {"mean": float(total.mean()), "median": float(np.median(total)),
             "mean_without_gross": float(total[ok].mean()) if ok.any() else math.nan, "gross": int((~ok).sum()),
@@ -142,9 +152,15 @@ def fit_calibration(
     if len(registrations) != len(truths) or not registrations:
         raise ValueError(f"calibration needs one true pose per registration; got {len(registrations)} and {len(truths)}")
     before = nees_summary(registrations, truths, base)
+    # The heading sigma and the heading lever first: neither depends on the temperature (the inlier rule's
+    # quality figures have their own, fixed one), and the position covariance includes the lever's share.
+    flags, _, yaw_err, _ = _inlier_nees(registrations, truths, base)
+    chosen = np.abs(yaw_err[flags] if flags.any() else yaw_err)
+    yaw_sigma = max(float(np.median(chosen)) / math.sqrt(CHI2_MEDIAN[1]), math.radians(0.05))
+    rules = replace(base, yaw_sigma_rad=yaw_sigma, heading_lever_m=fit_heading_lever(registrations, truths, base))
 
     def position_nees(log_t: float) -> float:
-        flags, pos, _ = _inlier_nees(registrations, truths, replace(base, temperature=math.exp(log_t)))
+        flags, pos, _, _ = _inlier_nees(registrations, truths, replace(rules, temperature=math.exp(log_t)))
         return core_median(pos[flags])
 
     target = CHI2_MEDIAN[2]
@@ -163,21 +179,37 @@ def fit_calibration(
             mid = 0.5 * (a + b)
             a, b = (mid, b) if position_nees(mid) >= target else (a, mid)
         log_t = 0.5 * (a + b)
-    rules = replace(base, temperature=math.exp(log_t))
-    flags, pos, yaw_err = _inlier_nees(registrations, truths, rules)
+    rules = replace(rules, temperature=math.exp(log_t))
+    flags, pos, _, _ = _inlier_nees(registrations, truths, rules)
     # Where the temperature cannot reach the target (the mode is narrower than the errors), scale the
     # covariance: a position NEES scales as 1 / scale.
     if scale_covariance and flags.any():
         scale = core_scale(pos[flags])
         if abs(scale - 1.0) > 0.05:
             rules = replace(rules, covariance_scale=base.covariance_scale * scale)
-            flags, _, yaw_err = _inlier_nees(registrations, truths, rules)
-    chosen = np.abs(yaw_err[flags] if flags.any() else yaw_err)
-    yaw_sigma = max(float(np.median(chosen)) / math.sqrt(CHI2_MEDIAN[1]), math.radians(0.05))
-    rules = replace(rules, yaw_sigma_rad=yaw_sigma)
     after = nees_summary(registrations, truths, rules)
     return Calibration(rules.temperature, yaw_sigma, rules.mode_delta_ncc, len(registrations), after["inliers"], before["mean"], after["mean"],
-                       before["median"], after["median"], after["mean_without_gross"], after["gross"], source, rules.covariance_scale)
+                       before["median"], after["median"], after["mean_without_gross"], after["gross"], source, rules.covariance_scale,
+                       rules.heading_lever_m)
+
+
+def fit_heading_lever(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> float:
+    """The median heading lever (``Registration.heading_lever_m``) of the right registrations: the inliers
+    whose peak lies within 3 m across and 5 m along the true heading (one on another stretch of road moves
+    with the heading in its own way). 0 where no registration measured its lever.
+
+    (The registrations' remaining lateral bias at the true heading was measured too: +0.55 m on validation
+    town 202, +0.23 m on 204; subtracting 202's made town 204's fused lateral error worse, 84.0 -> 58.3 %
+    within 1 m, so no offset is fitted.)"""
+    levers = []
+    for reg, truth in zip(registrations, truths):
+        if reg.heading_lever_m is None or not measurement_from_registration(reg, 0.0, rules).inlier:
+            continue
+        dx, dy = reg.pose.x_m - truth[0], reg.pose.y_m - truth[1]
+        c, s = math.cos(truth[2]), math.sin(truth[2])
+        if abs(-s * dx + c * dy) <= 3.0 and abs(c * dx + s * dy) <= 5.0:
+            levers.append(reg.heading_lever_m)
+    return float(np.median(levers)) if levers else 0.0
 
 
 def _run_folder(run: Path) -> Path:
@@ -217,7 +249,7 @@ def calibrate_checkpoint(
     regs, truths = [], []
     for _, frame, tile in frames_with_tiles(data, localizer.config.geometry, every, prior, prior_seed, max_frames,
                                             progress, label="calibrate"):
-        regs.append(localizer.register(frame, tile))
+        regs.append(localizer.register(frame, tile, heading_step_deg=HEADING_STEP_DEG))
         truths.append(frame.ground_truth.as_array())
     if not regs:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")

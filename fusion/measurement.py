@@ -7,7 +7,8 @@ straight road that region is the ridge along it, so the mode's mean and 2x2 cova
 the road as far as the map is ambiguous (a fixed disc around the peak would cut the ridge short and claim
 a longitudinal accuracy the map does not have; measured on validation drives, that bias is what held the
 fused longitudinal error back); a calibrated ``covariance_scale`` multiplies it where the mode is narrower than
-the errors. The heading's variance is a constant of the calibration. Quality: the peak
+the errors. The heading's variance is a constant of the calibration, and so is the heading lever that
+correlates the position with the heading (:func:`with_heading_coupling`). Quality: the peak
 ratio (the peak's probability over the best one outside the mode), the normalised entropy of the
 distribution, and the mode's probability mass, all at a fixed ``quality_temperature`` so the inlier rule
 does not move when the covariance's ``temperature`` and the heading variance are fitted on validation frames
@@ -35,6 +36,10 @@ class MeasurementRules:
     # The position covariance is the mode's, times this (calibrated): where the mode is narrower than the
     # errors (the temperature cannot widen a mode beyond its own cells), the calibration scales it up.
     covariance_scale: float = 1.0
+    # The map was computed at the estimated heading, and its peak moves across the road by this many metres
+    # per radian of heading error, the other way (the ground features turn about the camera; what it sees lies
+    # about this far ahead). Calibrated (``fusion.calibration``); 0 treats position and heading as independent.
+    heading_lever_m: float = 0.0
     min_peak_ratio: float = 1.05  # the peak at least this many times as probable as any cell outside the mode
     max_entropy: float = 0.98  # a map flatter than this (normalised entropy) localises nothing
 
@@ -51,6 +56,26 @@ class PoseMeasurement:
     entropy: float  # 0 (one cell) to 1 (flat)
     mode_mass: float
     inlier: bool
+
+
+def with_heading_coupling(cov: np.ndarray, yaw_rad: float, lever_m: float) -> np.ndarray:
+    """A (3, 3) world covariance (x, y, yaw) with the heading error's effect on the position added.
+
+    The position is measured at the estimated heading; a heading error e moves it by J e with
+    J = -lever * (-sin yaw, cos yaw) (across the heading). So position and heading errors are correlated:
+    cov_xy += J J^T var_yaw, cov_(xy, yaw) = J var_yaw. Given the heading the factor graph settles on, the
+    position's conditional covariance is the map's own again, and its conditional mean is corrected by
+    J (yaw_fused - yaw_measured): a heading bias (the compass's, which the measurement's heading inherits)
+    no longer shifts the positions across the road.
+    """
+    if lever_m == 0.0:
+        return cov
+    J = -lever_m * np.array([-np.sin(yaw_rad), np.cos(yaw_rad)])
+    var = float(cov[2, 2])
+    out = cov.copy()
+    out[:2, :2] += var * np.outer(J, J)
+    out[:2, 2] = out[2, :2] = var * J
+    return out
 
 
 def dominant_mode(sim: np.ndarray, peak: tuple[int, int], delta: float) -> np.ndarray:
@@ -93,6 +118,7 @@ def measurement_from_registration(reg: Registration, t_s: float, rules: Measurem
     cov = np.zeros((3, 3))
     cov[:2, :2] = cov_xy
     cov[2, 2] = rules.yaw_sigma_rad**2
+    cov = with_heading_coupling(cov, float(reg.yaw_rad), rules.heading_lever_m)
     inlier = peak_ratio >= rules.min_peak_ratio and entropy <= rules.max_entropy
     return PoseMeasurement(reg.frame_index, float(t_s), float(mean[0]), float(mean[1]), float(reg.yaw_rad), cov,
                            peak_ratio, entropy, mass, bool(inlier))

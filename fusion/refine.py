@@ -74,9 +74,11 @@ class RefineConfig:
     use_gps: bool = False
     # Heading measurements are the prior's compass heading corrected by the rotation stage, so they carry the
     # compass's slowly wandering bias, which a per-frame calibration cannot see: their sigma is at least this.
-    # Chosen on validation town 204 (sum of lateral, longitudinal and yaw within-1 recalls: 1.23 deg 1.49,
-    # 3 deg 2.20, 10 deg 1.73, 30 deg 1.66).
-    min_heading_sigma_deg: float = 3.0
+    # With the heading lever in the calibration (a heading the graph moves also moves the position across the
+    # road), chosen on validation town 204 (fused lateral / longitudinal / yaw within 1: 3 deg 74.7 / 66.7 /
+    # 100 %, 4 deg 84.0 / 64.7 / 100 %, 5 deg 84.3 / 63.7 / 100 %, 7 deg 76.7 / 63.0 / 78.0 %; without the
+    # lever 3 deg was best, 53.7 / 66.0 / 100 %).
+    min_heading_sigma_deg: float = 4.0
     # per-frame: every keyframe's tile through the extractors, as the paper does per pair (and as the shipped
     # weights were trained). per-area: the satellite features of a GeoTIFF map computed once per block of the
     # map and shared by the frames whose tiles overlap it (each tile centre snapped to the feature lattice,

@@ -7,6 +7,7 @@ map implies.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +38,9 @@ class Registration:
     regressor_pose: PlanarPose  # the rotation stage's own (coarse) translation and heading
     pose: PlanarPose  # the similarity map's peak (sub-cell) with the estimated heading
     views: "RegistrationViews | None" = None  # what the network saw, for inspection (rerun); kept on request
+    # -d(lateral peak)/d(heading) in metres per radian, measured on request (Localizer.register(heading_step_deg=)):
+    # the similarity map is conditional on the heading it was computed at.
+    heading_lever_m: float | None = None
 
     def cell_to_en(self, row: np.ndarray, col: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Output cells -> local (east, north) of the body."""
@@ -48,6 +52,16 @@ class Registration:
         h, w = self.similarity.shape
         rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
         return self.cell_to_en(rows, cols)
+
+
+@dataclass(frozen=True)
+class _Camera:
+    """A frame's camera at the model's image size, as tensors of a batch of one."""
+
+    K: torch.Tensor  # (1, 3, 3)
+    T_cam_body: torch.Tensor  # (1, 4, 4)
+    height_m: torch.Tensor  # (1,) body origin above the ground plane
+    image_hw: tuple[int, int]
 
 
 @dataclass(frozen=True)
@@ -92,12 +106,16 @@ class Localizer:
 
     @torch.no_grad()
     def register(self, frame: Frame, tile: SatelliteTile | None, prior: PlanarPose | None = None, keep_views: bool = False,
-                 features: TileFeatures | None = None) -> Registration:
+                 features: TileFeatures | None = None, yaw_rad: float | None = None,
+                 heading_step_deg: float | None = None) -> Registration:
         """Register one frame against a north-up tile centred on its prior (at the configured size and m/px).
 
         ``features``: the tile's satellite features computed beforehand (:meth:`area_features`); then the
         tile is not run through the extractors (and may be None), and its centre is the features' lattice point.
         ``keep_views`` keeps the confidence map and the projected overhead features in ``Registration.views``.
+        ``yaw_rad``: register at this heading instead of the rotation stage's (the regressor still runs for
+        ``regressor_pose``). ``heading_step_deg``: also measure how far the peak moves across the road per radian
+        of heading (``Registration.heading_lever_m``), re-projecting at +-this step (two more correlations).
         """
         geometry = self.config.geometry
         prior = prior or frame.prior
@@ -126,25 +144,26 @@ class Localizer:
         image, K = ground_at_model_size(frame, geometry)
         ground = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
         sat = None if tile is None else torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0
-        K_t = torch.from_numpy(K)[None].float()
-        T = torch.from_numpy(frame.T_cam_body)[None].float()
-        h = torch.tensor([body_height_m(frame)])
+        camera = _Camera(torch.from_numpy(K)[None].float(), torch.from_numpy(frame.T_cam_body)[None].float(),
+                         torch.tensor([body_height_m(frame)]), ground.shape[-2:])
         yaw0 = torch.tensor([prior.yaw_rad], dtype=torch.float32)
 
-        units = self.rotation.forward_ground(ground, K_t, T, h, yaw0, sat, None if features is None else features.rotation)
+        units = self.rotation.forward_ground(ground, camera.K, camera.T_cam_body, camera.height_m, yaw0, sat,
+                                             None if features is None else features.rotation)
         shift, dyaw = self.rotation.to_metric(units)
-        yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
+        regressor_yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
+        yaw = regressor_yaw if yaw_rad is None else float(wrap_angle_rad(yaw_rad))
         feats, conf = self.translation.ground_extractor(ground)
-        kernels, mask, proj_conf, projected = self.translation.kernels_from_features(
-            feats, conf, ground.shape[-2:], K_t, T, h, torch.tensor([yaw], dtype=torch.float32)
-        )
+        sat_feats = self.translation.satellite_features(sat) if features is None else features.translation
+        sim, proj_conf, projected = self._similarity_at(feats, conf, camera, yaw, sat_feats)
         views = None
         if keep_views:
             weighted = (proj_conf * projected)[0].norm(dim=0)
             views = RegistrationViews(conf[0, 0].numpy().astype(np.float32), weighted.numpy().astype(np.float32),
                                       (proj_conf[0, 0] > 0).numpy())
-        sat_feats = self.translation.satellite_features(sat) if features is None else features.translation
-        sim = self.translation.similarity(kernels, mask, sat_feats)[0, 0]
+        lever = None
+        if heading_step_deg is not None:
+            lever = self._heading_lever(feats, conf, camera, yaw, sat_feats, math.radians(heading_step_deg))
         row, col, _ = subpixel_peak(sim)
         grid = self.translation.grid
         de, dn = grid.cell_to_offset_m(float(row), float(col))
@@ -155,7 +174,34 @@ class Localizer:
             tile_centre_en=(cx, cy),
             prior=prior,
             yaw_rad=yaw,
-            regressor_pose=PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), yaw),
+            regressor_pose=PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), regressor_yaw),
             pose=PlanarPose(cx + de, cy + dn, yaw),
             views=views,
+            heading_lever_m=lever,
         )
+
+    def _similarity_at(
+        self, feats: torch.Tensor, conf: torch.Tensor, camera: "_Camera", yaw_rad: float, sat_feats: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Ground features projected at ``yaw_rad`` against the satellite features: the (h, w) similarity map,
+        the projected confidence (1, 1, n, n) and the projected features (1, C, n, n)."""
+        kernels, mask, proj_conf, projected = self.translation.kernels_from_features(
+            feats, conf, camera.image_hw, camera.K, camera.T_cam_body, camera.height_m, torch.tensor([yaw_rad], dtype=torch.float32)
+        )
+        return self.translation.similarity(kernels, mask, sat_feats)[0, 0], proj_conf, projected
+
+    def _heading_lever(
+        self, feats: torch.Tensor, conf: torch.Tensor, camera: "_Camera", yaw_rad: float, sat_feats: torch.Tensor, step_rad: float
+    ) -> float:
+        """-d(lateral peak offset)/d(heading), metres per radian, by central differences at +-``step_rad``.
+
+        Lateral is across the heading ``yaw_rad`` (+ left). The kernel turns about the camera, so the peak moves
+        across the road by about the distance of what the camera sees times the heading change, the other way.
+        """
+        lateral = []
+        for sign in (1.0, -1.0):
+            sim, _, _ = self._similarity_at(feats, conf, camera, yaw_rad + sign * step_rad, sat_feats)
+            row, col, _ = subpixel_peak(sim)
+            de, dn = self.translation.grid.cell_to_offset_m(float(row), float(col))
+            lateral.append(-math.sin(yaw_rad) * de + math.cos(yaw_rad) * dn)
+        return -(lateral[0] - lateral[1]) / (2.0 * step_rad)

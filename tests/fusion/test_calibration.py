@@ -82,3 +82,26 @@ def test_calibration_is_stored_beside_the_checkpoint_and_a_missing_one_is_named(
     (tmp_path / CALIBRATION_NAME).write_text("{not json")
     with pytest.raises(ValueError, match="not a calibration file"):
         load_calibration(tmp_path)
+
+
+def test_the_heading_lever_is_the_median_of_the_right_registrations_own():
+    import dataclasses
+
+    regs, truths = _frames(30, sigma_m=1.0, yaw_sigma_deg=0.5)
+    assert fit_calibration(regs, truths).heading_lever_m == 0.0  # none measured: position and heading stay independent
+    levers = 12.0 + np.linspace(-2, 2, 30)
+    regs = [dataclasses.replace(r, heading_lever_m=float(v)) for r, v in zip(regs, levers)]
+    for k in range(0, 30, 5):  # wrong registrations (20 m off along the road) with wild levers do not count
+        regs[k] = dataclasses.replace(regs[k], heading_lever_m=500.0, pose=PlanarPose(truths[k, 0] + 20.0, truths[k, 1], 0.0))
+    cal = fit_calibration(regs, truths)
+    right = [v for k, v in enumerate(levers) if k % 5]
+    assert cal.heading_lever_m == pytest.approx(float(np.median(right)))
+    assert cal.rules().heading_lever_m == cal.heading_lever_m
+
+
+def test_a_calibration_file_from_before_the_heading_lever_loads_with_none(tmp_path):
+    regs, truths = _frames(20, sigma_m=1.0, yaw_sigma_deg=0.5)
+    data = json.loads(save_calibration(tmp_path, fit_calibration(regs, truths)).read_text())
+    del data["heading_lever_m"]
+    (tmp_path / CALIBRATION_NAME).write_text(json.dumps(data))
+    assert load_calibration(tmp_path).heading_lever_m == 0.0

@@ -44,3 +44,36 @@ def test_two_equal_peaks_make_an_outlier_and_one_sharp_peak_an_inlier():
     assert not bad.inlier and bad.peak_ratio == pytest.approx(1.0, rel=0.05)
     flat = measurement_from_registration(_registration(np.full((61, 61), 0.4)), 0, rules)
     assert not flat.inlier and flat.entropy > 0.99
+
+
+def test_the_heading_lever_couples_position_and_heading_so_the_graph_corrects_the_position():
+    import gtsam  # noqa: F401  (the graph below is GTSAM's)
+
+    from fusion.graph import GraphConfig, fuse
+    from fusion.measurement import with_heading_coupling
+
+    sim = 0.3 + 0.6 * _ridge(61, 61, 0.0, 0.8, 0.8, centre=(1.0, -2.0))
+    yaw_sigma, lever = np.deg2rad(2.0), 15.0
+    plain = measurement_from_registration(_registration(sim), 0, MeasurementRules(yaw_sigma_rad=yaw_sigma))
+    coupled = measurement_from_registration(_registration(sim), 0, MeasurementRules(yaw_sigma_rad=yaw_sigma, heading_lever_m=lever))
+    assert (coupled.x_m, coupled.y_m, coupled.yaw_rad) == (plain.x_m, plain.y_m, plain.yaw_rad)
+    # Given the heading, the position's covariance is the map's own again (the Schur complement).
+    c = coupled.cov
+    conditional = c[:2, :2] - np.outer(c[:2, 2], c[2, :2]) / c[2, 2]
+    np.testing.assert_allclose(conditional, plain.cov[:2, :2], atol=1e-12)
+    # The coupling lies across the heading (0.3 rad): a heading error moves the position sideways only.
+    across = np.array([-np.sin(0.3), np.cos(0.3)])
+    np.testing.assert_allclose(c[:2, 2], -lever * across * yaw_sigma**2, atol=1e-15)
+    np.testing.assert_allclose(with_heading_coupling(plain.cov, 0.3, 0.0), plain.cov)
+    # A factor graph that settles on a heading 1 deg off the measured one (a strong compass factor) moves the
+    # position by -lever * 1 deg across the heading; without the coupling it leaves it where the map put it.
+    delta = np.deg2rad(1.0)
+    compass = (0, np.array([plain.x_m, plain.y_m, 0.3 + delta]), np.diag([1e6, 1e6, 1e-10]))
+    fused = {}
+    for name, m in (("plain", plain), ("coupled", coupled)):
+        measured = {0: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov)}
+        fused[name] = fuse(np.zeros((0, 3)), measured, GraphConfig(robust_kernel="none"), extra=[compass]).poses[0]
+    np.testing.assert_allclose(fused["plain"][:2], [plain.x_m, plain.y_m], atol=1e-3)
+    expected = np.array([plain.x_m, plain.y_m]) - lever * delta * across
+    np.testing.assert_allclose(fused["coupled"][:2], expected, atol=5e-3)
+    assert fused["coupled"][2] == pytest.approx(0.3 + delta, abs=1e-6)

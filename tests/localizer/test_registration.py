@@ -84,3 +84,36 @@ def test_a_checkpoint_of_another_version_is_refused(tmp_path):
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable checkpoint"):
         Localizer.from_checkpoint(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def tiny_town(tmp_path_factory):
+    from sequences.synthetic.synth import synthesize
+
+    return synthesize(tmp_path_factory.mktemp("lever") / "town", seed=77, frames=24, drives=1, town_size_m=400)
+
+
+def test_registering_at_a_given_heading_and_the_peak_moving_across_the_road_with_it(tiny_town):
+    """The shipped model on a synthetic drive: the map is computed at the heading asked for, and turning that
+    heading moves the peak the other way across the road by about the distance of what the camera sees."""
+    from fusion.refine import open_map
+    from localizer.checkpoint import SHIPPED_WEIGHTS
+    from sequences.kitti_raw import KittiRawLog, KittiRawOptions
+
+    localizer = Localizer.from_checkpoint(SHIPPED_WEIGHTS)
+    g = localizer.config.geometry
+    log = KittiRawLog(tiny_town.drives[0], KittiRawOptions(image_size_wh=tuple(g.ground_size_wh)))
+    satellite = open_map(tiny_town.out / "map" / "orthophoto.tif", log)
+    levers = []
+    for i in range(0, 24, 3):
+        frame = log[i]
+        truth = frame.ground_truth
+        tile = satellite.cut_tile((truth.x_m, truth.y_m), g.satellite_px, g.satellite_mpp)
+        own = localizer.register(frame, tile, prior=truth)
+        asked = localizer.register(frame, tile, prior=truth, yaw_rad=truth.yaw_rad + 0.05, heading_step_deg=2.0)
+        assert asked.yaw_rad == pytest.approx(truth.yaw_rad + 0.05, abs=1e-9)
+        assert asked.regressor_pose == own.regressor_pose and own.heading_lever_m is None  # measured on request only
+        levers.append(asked.heading_lever_m)
+    # The camera sees the ground from about 6 m to the kernel's 20 m half-width ahead and beyond: a lever of
+    # roughly 10-20 m (about 15 m on the validation towns), positive (the peak moves against the turn).
+    assert 5.0 < float(np.median(levers)) < 30.0
