@@ -7,7 +7,9 @@ The paper's sizes by default: 128 x 128 satellite features, a 51 x 51 overhead k
 Prints seconds per batch and the speed-up of the FFT over each. The FFT is timed three times: with glibc's
 default allocator settings (every large temporary page-faulted in afresh), with blocks up to 32 MB served from
 the heap and reused (``localizer.allocator.keep_freed_memory``, what ``g2s refine`` applies), and with every
-block reused (what ``g2s train`` applies); the other rows run after the last.
+block reused (what ``g2s train`` applies); the other rows run after the last. A second table breaks the FFT
+path's time into its operations (torch's profiler, self time per call): the transforms and the batched product
+are the floor of this method; the layout copies between them are what keeps it from that floor.
 """
 
 from __future__ import annotations
@@ -39,6 +41,28 @@ def opencv_ncc(sat: np.ndarray, kernels: np.ndarray, masks: np.ndarray) -> np.nd
                 out = np.empty((b, b) + num.shape, np.float32)
             out[g, s] = num / den
     return out
+
+
+OPERATION_GROUPS = {
+    "aten::_fft_r2c": "forward FFTs (satellite, kernels, energy, masks)",
+    "aten::_fft_c2r": "inverse FFTs",
+    "aten::bmm": "batched product over channels",
+    "aten::copy_": "layout copies (spectra to frequency-major, padding)",
+    "aten::fill_": "layout copies (spectra to frequency-major, padding)",
+}
+
+
+def operation_breakdown(fn, repeats: int) -> list[tuple[str, float]]:
+    """(group, seconds per call) of ``fn``'s operations, by torch's profiler (self CPU time)."""
+    fn()
+    with torch.profiler.profile() as prof:
+        for _ in range(repeats):
+            fn()
+    totals: dict[str, float] = {}
+    for event in prof.key_averages():
+        group = OPERATION_GROUPS.get(event.key, "elementwise and the rest (energy, norms, division)")
+        totals[group] = totals.get(group, 0.0) + event.self_cpu_time_total / 1e6 / repeats
+    return sorted(totals.items(), key=lambda kv: -kv[1])
 
 
 def main() -> None:
@@ -73,6 +97,15 @@ def main() -> None:
     print(f"{'FFT, every block reused':28} {t_fft:12.4f} {1.0:13.1f} {0.0:18.2e}  (g2s train)")
     print(f"{'direct conv2d':28} {t_direct:12.4f} {t_direct / t_fft:13.1f} {float((direct - fft).abs().max()):18.2e}")
     print(f"{'OpenCV matchTemplate':28} {t_cv:12.4f} {t_cv / t_fft:13.1f} {float(np.abs(ref - fft.numpy()).max()):18.2e}")
+    with torch.no_grad():
+        parts = operation_breakdown(lambda: weighted_ncc(sat, kernels, mask), args.repeats)
+    total = sum(t for _, t in parts)
+    print(f"\nFFT path by operation (profiled, every block reused; the profiler adds its own overhead: {total:.4f} s in all)")
+    print(f"{'operation':54} {'s per batch':>12} {'share':>7} {'direct / this':>14}")
+    for name, t in parts:
+        print(f"{name:54} {t:12.4f} {100 * t / total:6.1f}% {t_direct / t:14.1f}")
+    floor = sum(t for name, t in parts if not name.startswith(("layout", "elementwise")))
+    print(f"{'transforms and product alone (the floor)':54} {floor:12.4f} {100 * floor / total:6.1f}% {t_direct / floor:14.1f}")
 
 
 if __name__ == "__main__":

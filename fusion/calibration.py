@@ -15,7 +15,9 @@ Table of contents:
    that does (``covariance_scale``). The heading sigma is median |heading error| / 0.6745 over the inliers
    (the median of a chi-square with 1 DoF is then matched). The heading lever (how far the peak moves across
    the road per radian of heading, ``fusion.measurement.with_heading_coupling``) is the median of the right
-   registrations' own, each measured by re-projecting at +-2 deg (``fit_heading_lever``). Reported:
+   registrations' own, each measured by re-projecting at +-2 deg (``fit_heading_lever``), and the maps' world
+   offset the median error of the right registrations with the heading's share removed (``fit_map_offset``);
+   both are fitted before the temperature, which then calibrates what they leave. Reported:
    the mean and median 3-DoF NEES before and after, and the mean after without the gross failures (NEES
    above the chi-square 99.9 % bound, counted), which for a calibrated Gaussian is about 3.
 3. ``save_calibration`` / ``load_calibration``: ``calibration.json`` beside the checkpoint it belongs to.
@@ -61,10 +63,15 @@ class Calibration:
     source: str = ""  # what it was fitted on
     covariance_scale: float = 1.0  # the position covariance's factor (1: the temperature alone calibrates it)
     heading_lever_m: float = 0.0  # lateral peak shift per radian of heading (0: position and heading independent)
+    map_offset_en_m: tuple[float, float] = (0.0, 0.0)  # the maps' world offset at the true heading, subtracted
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "map_offset_en_m", tuple(float(v) for v in self.map_offset_en_m))  # JSON gives a list
 
     def rules(self, base: MeasurementRules = MeasurementRules()) -> MeasurementRules:
         return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad, mode_delta_ncc=self.mode_delta_ncc,
-                       covariance_scale=self.covariance_scale, heading_lever_m=self.heading_lever_m)
+                       covariance_scale=self.covariance_scale, heading_lever_m=self.heading_lever_m,
+                       map_offset_en_m=self.map_offset_en_m)
 
 
 def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float, float, float]:
@@ -157,7 +164,9 @@ def fit_calibration(
     flags, _, yaw_err, _ = _inlier_nees(registrations, truths, base)
     chosen = np.abs(yaw_err[flags] if flags.any() else yaw_err)
     yaw_sigma = max(float(np.median(chosen)) / math.sqrt(CHI2_MEDIAN[1]), math.radians(0.05))
-    rules = replace(base, yaw_sigma_rad=yaw_sigma, heading_lever_m=fit_heading_lever(registrations, truths, base))
+    lever = fit_heading_lever(registrations, truths, base)
+    rules = replace(base, yaw_sigma_rad=yaw_sigma, heading_lever_m=lever,
+                    map_offset_en_m=fit_map_offset(registrations, truths, base, lever))
 
     def position_nees(log_t: float) -> float:
         flags, pos, _, _ = _inlier_nees(registrations, truths, replace(rules, temperature=math.exp(log_t)))
@@ -190,26 +199,55 @@ def fit_calibration(
     after = nees_summary(registrations, truths, rules)
     return Calibration(rules.temperature, yaw_sigma, rules.mode_delta_ncc, len(registrations), after["inliers"], before["mean"], after["mean"],
                        before["median"], after["median"], after["mean_without_gross"], after["gross"], source, rules.covariance_scale,
-                       rules.heading_lever_m)
+                       rules.heading_lever_m, rules.map_offset_en_m)
 
 
 def fit_heading_lever(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> float:
     """The median heading lever (``Registration.heading_lever_m``) of the right registrations: the inliers
     whose peak lies within 3 m across and 5 m along the true heading (one on another stretch of road moves
-    with the heading in its own way). 0 where no registration measured its lever.
+    with the heading in its own way). 0 where no registration measured its lever."""
+    levers = [reg.heading_lever_m for reg, _, _, _ in _right_registrations(registrations, truths, rules)
+              if reg.heading_lever_m is not None]
+    return float(np.median(levers)) if levers else 0.0
 
-    (The registrations' remaining lateral bias at the true heading was measured too: +0.55 m on validation
-    town 202, +0.23 m on 204; subtracting 202's made town 204's fused lateral error worse, 84.0 -> 58.3 %
-    within 1 m, so no offset is fitted.)"""
-    levers = []
+
+def _right_registrations(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules
+                         ) -> list[tuple[Registration, np.ndarray, float, float]]:
+    """(registration, truth, lateral error m, longitudinal error m) of the inliers whose peak lies within 3 m
+    across and 5 m along the true heading: the ones on the right stretch of road."""
+    right = []
     for reg, truth in zip(registrations, truths):
-        if reg.heading_lever_m is None or not measurement_from_registration(reg, 0.0, rules).inlier:
+        if not measurement_from_registration(reg, 0.0, rules).inlier:
             continue
         dx, dy = reg.pose.x_m - truth[0], reg.pose.y_m - truth[1]
         c, s = math.cos(truth[2]), math.sin(truth[2])
-        if abs(-s * dx + c * dy) <= 3.0 and abs(c * dx + s * dy) <= 5.0:
-            levers.append(reg.heading_lever_m)
-    return float(np.median(levers)) if levers else 0.0
+        lateral, longitudinal = -s * dx + c * dy, c * dx + s * dy
+        if abs(lateral) <= 3.0 and abs(longitudinal) <= 5.0:
+            right.append((reg, truth, lateral, longitudinal))
+    return right
+
+
+def fit_map_offset(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules, lever_m: float
+                   ) -> tuple[float, float]:
+    """Where the maps put the body, off the truth, in the world: the shipped network's peaks sit about 0.6 m east
+    and 0.6 m south of the truth on every test town (about 1.5 satellite pixels right and down: its features
+    lie that far off the tile's pixel grid), while raw pixels correlated the same way are unbiased (median
+    offset 0.00 m east, -0.05 m north on town 203). (A bias across the heading instead varied from town to town.)
+
+    The world (east, north) offset of the right registrations' peaks from the truth, with each one's heading
+    error's share removed from its lateral part (``lever_m`` times the error): the median east and the median
+    north error of the registrations within 3 m across and along the true heading. (0, 0) with fewer than 10."""
+    errors = []
+    for reg, truth, lateral, longitudinal in _right_registrations(registrations, truths, rules):
+        if abs(longitudinal) > 3.0:
+            continue
+        lateral += lever_m * float(wrap_angle_rad(reg.yaw_rad - truth[2]))
+        c, s = math.cos(truth[2]), math.sin(truth[2])
+        errors.append((c * longitudinal - s * lateral, s * longitudinal + c * lateral))
+    if len(errors) < 10:
+        return 0.0, 0.0
+    east, north = np.median(np.asarray(errors), axis=0)
+    return float(east), float(north)
 
 
 def _run_folder(run: Path) -> Path:

@@ -40,6 +40,10 @@ class MeasurementRules:
     # per radian of heading error, the other way (the ground features turn about the camera; what it sees lies
     # about this far ahead). Calibrated (``fusion.calibration``); 0 treats position and heading as independent.
     heading_lever_m: float = 0.0
+    # Where the map puts the body relative to where it is, in the world (east, north metres), at the true heading:
+    # the satellite features sit a fraction of a cell off the tile's pixel grid (strided convolutions pad on
+    # one side), the same on every town. Calibrated; subtracted from the mean.
+    map_offset_en_m: tuple[float, float] = (0.0, 0.0)
     min_peak_ratio: float = 1.05  # the peak at least this many times as probable as any cell outside the mode
     max_entropy: float = 0.98  # a map flatter than this (normalised entropy) localises nothing
 
@@ -115,6 +119,7 @@ def measurement_from_registration(reg: Registration, t_s: float, rules: Measurem
     quantisation = cell * cell / 12.0  # a cell's own extent
     cov_xy = np.array([[np.sum(w * de * de), np.sum(w * de * dn)], [np.sum(w * de * dn), np.sum(w * dn * dn)]])
     cov_xy = rules.covariance_scale * (cov_xy + quantisation * np.eye(2))
+    mean -= np.asarray(rules.map_offset_en_m, float)
     cov = np.zeros((3, 3))
     cov[:2, :2] = cov_xy
     cov[2, 2] = rules.yaw_sigma_rad**2

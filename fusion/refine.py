@@ -74,11 +74,9 @@ class RefineConfig:
     use_gps: bool = False
     # Heading measurements are the prior's compass heading corrected by the rotation stage, so they carry the
     # compass's slowly wandering bias, which a per-frame calibration cannot see: their sigma is at least this.
-    # With the heading lever in the calibration (a heading the graph moves also moves the position across the
-    # road), chosen on validation town 204 (fused lateral / longitudinal / yaw within 1: 3 deg 74.7 / 66.7 /
-    # 100 %, 4 deg 84.0 / 64.7 / 100 %, 5 deg 84.3 / 63.7 / 100 %, 7 deg 76.7 / 63.0 / 78.0 %; without the
-    # lever 3 deg was best, 53.7 / 66.0 / 100 %).
-    min_heading_sigma_deg: float = 4.0
+    # Chosen on validation town 204 with the shipped calibration (heading lever and map offset; fused lateral /
+    # longitudinal within 1 m: 3 deg 90.0 / 93.3 %, 4 deg 89.7 / 92.3 %, 5 deg 83.0 / 90.0 %).
+    min_heading_sigma_deg: float = 3.0
     # per-frame: every keyframe's tile through the extractors, as the paper does per pair (and as the shipped
     # weights were trained). per-area: the satellite features of a GeoTIFF map computed once per block of the
     # map and shared by the frames whose tiles overlap it (each tile centre snapped to the feature lattice,

@@ -102,6 +102,50 @@ def test_the_heading_lever_is_the_median_of_the_right_registrations_own():
 def test_a_calibration_file_from_before_the_heading_lever_loads_with_none(tmp_path):
     regs, truths = _frames(20, sigma_m=1.0, yaw_sigma_deg=0.5)
     data = json.loads(save_calibration(tmp_path, fit_calibration(regs, truths)).read_text())
-    del data["heading_lever_m"]
+    del data["heading_lever_m"], data["map_offset_en_m"]
     (tmp_path / CALIBRATION_NAME).write_text(json.dumps(data))
-    assert load_calibration(tmp_path).heading_lever_m == 0.0
+    old = load_calibration(tmp_path)
+    assert old.heading_lever_m == 0.0 and old.map_offset_en_m == (0.0, 0.0)
+
+
+def _offset_frames(n: int, offset_en: tuple[float, float], lever_m: float, seed: int = 0):
+    """Registrations whose peaks sit ``offset_en`` off the truth in the world, plus the heading error's share
+    across the heading (-lever * error), plus 0.2-m noise; headings all round, each with its lever measured."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.meshgrid(np.arange(61), np.arange(61), indexing="ij")
+    grid = CorrelationGrid((61, 61), 30, 30, MPP)
+    east, north = grid.cell_to_offset_m(cols, rows)
+    regs, truths = [], []
+    for k in range(n):
+        yaw_true = 2 * math.pi * k / n
+        truth = np.array([10.0 * k, 5.0, yaw_true])
+        yaw_err = math.radians(rng.normal(0, 1.0))
+        across = np.array([-math.sin(yaw_true), math.cos(yaw_true)])
+        peak = np.asarray(offset_en) - lever_m * yaw_err * across + rng.normal(0, 0.2, 2)
+        sim = 0.3 * np.exp(-0.5 * ((east - peak[0]) ** 2 + (north - peak[1]) ** 2) / 1.5**2)
+        yaw = yaw_true + yaw_err
+        prior = PlanarPose(truth[0], truth[1], yaw)
+        pose = PlanarPose(truth[0] + peak[0], truth[1] + peak[1], yaw)
+        regs.append(Registration(k, sim.astype(np.float32), grid, (truth[0], truth[1]), prior, yaw, prior, pose,
+                                 heading_lever_m=lever_m))
+        truths.append(truth)
+    return regs, np.array(truths)
+
+
+def test_the_maps_world_offset_is_fitted_with_the_heading_share_removed_and_subtracted():
+    import dataclasses
+
+    regs, truths = _offset_frames(80, (0.6, -0.7), lever_m=15.0)
+    cal = fit_calibration(regs, truths)
+    assert cal.heading_lever_m == pytest.approx(15.0)
+    assert cal.map_offset_en_m == (pytest.approx(0.6, abs=0.1), pytest.approx(-0.7, abs=0.1))
+    # The calibrated rules move every measurement by exactly the offset, which centres them on the truth.
+    without = dataclasses.replace(cal.rules(), map_offset_en_m=(0.0, 0.0))
+    errors = {}
+    for name, rules in (("without", without), ("with", cal.rules())):
+        ms = [measurement_from_registration(reg, 0.0, rules) for reg in regs]
+        errors[name] = np.array([(m.x_m - t[0], m.y_m - t[1]) for m, t in zip(ms, truths)])
+    np.testing.assert_allclose(errors["without"] - errors["with"], np.tile(cal.map_offset_en_m, (len(regs), 1)), atol=1e-9)
+    assert np.abs(np.median(errors["with"], axis=0)).max() < 0.2 < 0.4 < np.abs(np.median(errors["without"], axis=0)).min()
+    # Without headings' errors and offsets to see, nothing is fitted.
+    assert fit_calibration(*_frames(30, sigma_m=1.0, yaw_sigma_deg=0.5)).map_offset_en_m == (pytest.approx(0.0, abs=0.3),) * 2
