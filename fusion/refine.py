@@ -74,9 +74,12 @@ class RefineConfig:
     use_gps: bool = False
     # Heading measurements are the prior's compass heading corrected by the rotation stage, so they carry the
     # compass's slowly wandering bias, which a per-frame calibration cannot see: their sigma is at least this.
-    # Chosen on validation town 204 with the shipped calibration (heading lever and map offset; fused lateral /
-    # longitudinal within 1 m: 3 deg 90.0 / 93.3 %, 4 deg 89.7 / 92.3 %, 5 deg 83.0 / 90.0 %).
-    min_heading_sigma_deg: float = 3.0
+    # Chosen on validation towns 204, 206 and 207 with the shipped weights and calibration (fused lateral /
+    # longitudinal / yaw within 1, town 204 | 206; 207 is 100 / 100 / 100 % at all of them): 3 deg 65.0 / 68.0 /
+    # 44.7 | 47.0 / 58.0 / 0.0 %, 4 deg 65.3 / 68.3 / 58.0 | 48.5 / 61.5 / 9.0 %, 5 deg 66.0 / 68.3 / 64.7 |
+    # 49.5 / 55.0 / 31.5 %, 7 deg 66.7 / 68.3 / 69.7 | 50.5 / 56.0 / 37.0 %, 10 deg: town 206 breaks (ATE 18 m, the
+    # headings left to the positions alone). 7 deg scored a little higher, 5 keeps a margin from the breakdown.
+    min_heading_sigma_deg: float = 5.0
     # per-frame: every keyframe's tile through the extractors, as the paper does per pair (and as the shipped
     # weights were trained). per-area: the satellite features of a GeoTIFF map computed once per block of the
     # map and shared by the frames whose tiles overlap it (each tile centre snapped to the feature lattice,
