@@ -85,8 +85,9 @@ class RefineConfig:
     # map and shared by the frames whose tiles overlap it (each tile centre snapped to the feature lattice,
     # <= half a cell): 54-56 % of the per-pair cost (benchmarks/registration.py), but the shipped weights
     # learnt their satellite features on single tiles with zero padding, and features with the real context
-    # around them register worse (per-frame lateral within 3 m 75.8 -> 64.6 % on town 203, 62.3 -> 48.7 % on
-    # town 204). Tile-folder maps (cross-view tiles, one per frame) are always per-frame.
+    # around them register worse (town 203, 500 frames, per-frame -> per-area: single-frame lateral within
+    # 1 / 3 m 55.4 / 90.4 -> 39.4 / 75.6 %, fused lateral / longitudinal within 1 m 100 / 99.4 -> 80.6 / 83.2 %).
+    # Tile-folder maps (cross-view tiles, one per frame) are always per-frame.
     satellite_features: str = "per-frame"
 
     def graph(self) -> GraphConfig:
