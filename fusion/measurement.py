@@ -8,7 +8,8 @@ the road as far as the map is ambiguous (a fixed disc around the peak would cut 
 a longitudinal accuracy the map does not have; measured on validation drives, that bias is what held the
 fused longitudinal error back); a calibrated ``covariance_scale`` multiplies it where the mode is narrower than
 the errors. The heading's variance is a constant of the calibration, and so is the heading lever that
-correlates the position with the heading (:func:`with_heading_coupling`). Quality: the peak
+correlates the position with the heading (:func:`with_heading_coupling`), and so is the maps' world offset,
+subtracted from the mean. Quality: the peak
 ratio (the peak's probability over the best one outside the mode), the normalised entropy of the
 distribution, and the mode's probability mass, all at a fixed ``quality_temperature`` so the inlier rule
 does not move when the covariance's ``temperature`` and the heading variance are fitted on validation frames
