@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
+from localizer.metrics import heading_frame_errors
 from localizer.registration import Registration
 from sequences.files import atomic_write_text
 from sequences.geometry import wrap_angle_rad
@@ -215,24 +216,21 @@ def _right_registrations(registrations: list[Registration], truths: np.ndarray, 
                          ) -> list[tuple[Registration, np.ndarray, float, float]]:
     """(registration, truth, lateral error m, longitudinal error m) of the inliers whose peak lies within 3 m
     across and 5 m along the true heading: the ones on the right stretch of road."""
+    errors = heading_frame_errors(np.array([r.pose.as_array() for r in registrations]), truths)
     right = []
-    for reg, truth in zip(registrations, truths):
-        if not measurement_from_registration(reg, 0.0, rules).inlier:
-            continue
-        dx, dy = reg.pose.x_m - truth[0], reg.pose.y_m - truth[1]
-        c, s = math.cos(truth[2]), math.sin(truth[2])
-        lateral, longitudinal = -s * dx + c * dy, c * dx + s * dy
-        if abs(lateral) <= 3.0 and abs(longitudinal) <= 5.0:
-            right.append((reg, truth, lateral, longitudinal))
+    for reg, truth, lateral, longitudinal in zip(registrations, truths, errors["lateral_m"], errors["longitudinal_m"]):
+        if abs(lateral) <= 3.0 and abs(longitudinal) <= 5.0 and measurement_from_registration(reg, 0.0, rules).inlier:
+            right.append((reg, truth, float(lateral), float(longitudinal)))
     return right
 
 
 def fit_map_offset(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules, lever_m: float
                    ) -> tuple[float, float]:
-    """Where the maps put the body, off the truth, in the world: the shipped network's peaks sit about 0.6 m east
-    and 0.6 m south of the truth on every test town (about 1.5 satellite pixels right and down: its features
-    lie that far off the tile's pixel grid), while raw pixels correlated the same way are unbiased (median
-    offset 0.00 m east, -0.05 m north on town 203). (A bias across the heading instead varied from town to town.)
+    """Where the maps put the body, off the truth, in the world: the second session's network put its peaks
+    0.6-0.9 m east and 0.5-1.0 m south of the truth on every town but one (about 1.5 satellite pixels right and
+    down: its features lie off the tile's pixel grid), the fourth session's fits (0.39, -0.76) m on the
+    validation towns, while raw pixels correlated the same way are unbiased (median offset 0.00 m east, -0.05 m
+    north on town 203). (A bias across the heading instead varied from town to town.)
 
     The world (east, north) offset of the right registrations' peaks from the truth, with each one's heading
     error's share removed from its lateral part (``lever_m`` times the error): the median east and the median

@@ -42,8 +42,8 @@ class MeasurementRules:
     # about this far ahead). Calibrated (``fusion.calibration``); 0 treats position and heading as independent.
     heading_lever_m: float = 0.0
     # Where the map puts the body relative to where it is, in the world (east, north metres), at the true heading:
-    # the satellite features sit a fraction of a cell off the tile's pixel grid (strided convolutions pad on
-    # one side), the same on every town. Calibrated; subtracted from the mean.
+    # the network's features sit a fraction of a cell off the tile's pixel grid (raw pixels correlated the same
+    # way do not), much the same on every town. Calibrated; subtracted from the mean.
     map_offset_en_m: tuple[float, float] = (0.0, 0.0)
     min_peak_ratio: float = 1.05  # the peak at least this many times as probable as any cell outside the mode
     max_entropy: float = 0.98  # a map flatter than this (normalised entropy) localises nothing
