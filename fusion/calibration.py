@@ -17,9 +17,14 @@ Table of contents:
    the road per radian of heading, ``fusion.measurement.with_heading_coupling``) is the median of the right
    registrations' own, each measured by re-projecting at +-2 deg (``fit_heading_lever``), and the maps' world
    offset the median error of the right registrations with the heading's share removed (``fit_map_offset``);
-   both are fitted before the temperature, which then calibrates what they leave. Reported:
-   the mean and median 3-DoF NEES before and after, and the mean after without the gross failures (NEES
-   above the chi-square 99.9 % bound, counted), which for a calibrated Gaussian is about 3.
+   both are fitted before the temperature, which then calibrates what they leave. Last, the heavy tail
+   (``fit_heading_frame_tails``): per bin of the peak ratio, the variance added along and across the heading
+   that makes the mean NEES of each axis 1, so the calibrated covariance covers the registrations on another
+   stretch of road too (the core covariance, without it, stays what a right registration scatters by, and is
+   what the factor graph's robust factor takes by default). Reported: the mean and median 3-DoF NEES before
+   and after, and the mean after without the gross failures (NEES above the chi-square 99.9 % bound, counted).
+   The errors are a mixture (right registrations and ones on another stretch of road), so with the tail the
+   mean NEES is 3 while the median stays below a Gaussian's 2.37.
 3. ``save_calibration`` / ``load_calibration``: ``calibration.json`` beside the checkpoint it belongs to.
 
 NEES is averaged over the frames the rules accept as inliers: the rejected ones get no factor (or a
@@ -46,6 +51,7 @@ CHI2_MEDIAN = {1: 0.4549, 2: 1.3863, 3: 2.3660}  # medians of chi-square with 1,
 GROSS_NEES_3DOF = 16.27  # 99.9 % quantile of chi-square with 3 DoF
 GROSS_NEES_2DOF = 13.82  # and with 2 DoF
 HEADING_STEP_DEG = 2.0  # the heading lever is measured by re-projecting the ground features at +-this
+TAIL_BINS = 4  # peak-ratio bins of the heading-frame tail variances (chosen on validation towns 204, 206, 207)
 
 
 @dataclass(frozen=True)
@@ -65,14 +71,21 @@ class Calibration:
     covariance_scale: float = 1.0  # the position covariance's factor (1: the temperature alone calibrates it)
     heading_lever_m: float = 0.0  # lateral peak shift per radian of heading (0: position and heading independent)
     map_offset_en_m: tuple[float, float] = (0.0, 0.0)  # the maps' world offset at the true heading, subtracted
+    # Variance added along and across the heading per bin of the peak ratio (fusion.measurement.MeasurementRules):
+    # the heavy tail of the errors (mostly along the road) that the mode's covariance does not cover.
+    tail_peak_ratio_edges: tuple[float, ...] = ()
+    along_heading_var_m2: tuple[float, ...] = (0.0,)
+    across_heading_var_m2: tuple[float, ...] = (0.0,)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "map_offset_en_m", tuple(float(v) for v in self.map_offset_en_m))  # JSON gives a list
+        for name in ("map_offset_en_m", "tail_peak_ratio_edges", "along_heading_var_m2", "across_heading_var_m2"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))  # JSON gives lists
 
     def rules(self, base: MeasurementRules = MeasurementRules()) -> MeasurementRules:
         return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad, mode_delta_ncc=self.mode_delta_ncc,
                        covariance_scale=self.covariance_scale, heading_lever_m=self.heading_lever_m,
-                       map_offset_en_m=self.map_offset_en_m)
+                       map_offset_en_m=self.map_offset_en_m, tail_peak_ratio_edges=self.tail_peak_ratio_edges,
+                       along_heading_var_m2=self.along_heading_var_m2, across_heading_var_m2=self.across_heading_var_m2)
 
 
 def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float, float, float]:
@@ -148,6 +161,7 @@ def core_scale(position_nees: np.ndarray, iterations: int = 50) -> float:
 def fit_calibration(
     registrations: list[Registration], truths: np.ndarray, base: MeasurementRules = MeasurementRules(),
     temperature_range: tuple[float, float] = (1e-3, 10.0), source: str = "", scale_covariance: bool = False,
+    tail_bins: int = TAIL_BINS,
 ) -> Calibration:
     """Fit temperature and heading sigma on registered validation frames with their true poses (N, 3).
 
@@ -155,6 +169,8 @@ def fit_calibration(
     default: on the shipped weights it calibrates the right registrations' NEES (factor 3.1 on town 202) but
     the fused trajectory got worse with it (validation town 204: lateral within 1 m 53.7 -> 28.7 %,
     docs/localizer-status.md), the wider covariances letting the robust kernel accept more wrong ones.
+    ``tail_bins``: the number of peak-ratio bins of the heading-frame tail variances (:func:`fit_heading_frame_tails`);
+    0 fits none (the covariance is the mode's alone).
     """
     truths = np.asarray(truths, float)
     if len(registrations) != len(truths) or not registrations:
@@ -197,10 +213,72 @@ def fit_calibration(
         scale = core_scale(pos[flags])
         if abs(scale - 1.0) > 0.05:
             rules = replace(rules, covariance_scale=base.covariance_scale * scale)
+    if tail_bins > 0:
+        rules = fit_heading_frame_tails(registrations, truths, rules, tail_bins)
     after = nees_summary(registrations, truths, rules)
     return Calibration(rules.temperature, yaw_sigma, rules.mode_delta_ncc, len(registrations), after["inliers"], before["mean"], after["mean"],
                        before["median"], after["median"], after["mean_without_gross"], after["gross"], source, rules.covariance_scale,
-                       rules.heading_lever_m, rules.map_offset_en_m)
+                       rules.heading_lever_m, rules.map_offset_en_m, rules.tail_peak_ratio_edges, rules.along_heading_var_m2,
+                       rules.across_heading_var_m2)
+
+
+def _added_variance(residual_m: np.ndarray, own_var_m2: np.ndarray) -> float:
+    """The variance v >= 0 with mean(residual^2 / (own + v)) = 1 (0 where the own variances already cover the
+    residuals): bisection, the mean falls as v grows."""
+    def excess(v: float) -> float:
+        return float(np.mean(residual_m**2 / (own_var_m2 + v))) - 1.0
+
+    if residual_m.size == 0 or excess(0.0) <= 0.0:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    while excess(hi) > 0.0:
+        hi *= 4.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if excess(mid) > 0.0 else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def fit_heading_frame_tails(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules,
+                            bins: int = 4, min_per_bin: int = 20) -> MeasurementRules:
+    """``rules`` with the variances added along and across the heading fitted, one pair per bin of the peak ratio.
+
+    The right registrations' errors are about their mode's width, but a single frame's peak lands on another
+    stretch of similar road often (on the validation towns a quarter of the inliers more than 15 m along the
+    road, with the fourth session's weights), and more often the less the peak stands out. So the inliers are
+    split into ``bins`` equal shares by their peak ratio (fewer bins where a bin would hold fewer than
+    ``min_per_bin``), and in each the variance along the heading and the one across it are the ones that make
+    the mean squared error over the variance 1 on each axis: the error is the position's given the measured
+    heading (the heading lever's share removed, as the factor graph sees it once it has the heading), the own
+    variance the mode's covariance (conditional on the heading) along that axis.
+    """
+    rules = replace(rules, tail_peak_ratio_edges=(), along_heading_var_m2=(0.0,), across_heading_var_m2=(0.0,))
+    ratios, along, across, own_along, own_across = [], [], [], [], []
+    for reg, truth in zip(registrations, truths):
+        m = measurement_from_registration(reg, 0.0, rules)
+        if not m.inlier or not math.isfinite(m.peak_ratio):
+            continue
+        e = np.array([m.x_m - truth[0], m.y_m - truth[1]])
+        gain = m.cov[:2, 2] / m.cov[2, 2]  # the position's conditional mean moves by this per radian of heading
+        e = e - gain * float(wrap_angle_rad(m.yaw_rad - truth[2]))
+        own = m.cov[:2, :2] - np.outer(m.cov[:2, 2], m.cov[:2, 2]) / m.cov[2, 2]
+        u_along = np.array([math.cos(m.yaw_rad), math.sin(m.yaw_rad)])
+        u_across = np.array([-u_along[1], u_along[0]])
+        ratios.append(m.peak_ratio)
+        along.append(e @ u_along)
+        across.append(e @ u_across)
+        own_along.append(u_along @ own @ u_along)
+        own_across.append(u_across @ own @ u_across)
+    if not ratios:
+        return rules
+    ratios, along, across = np.array(ratios), np.array(along), np.array(across)
+    own_along, own_across = np.array(own_along), np.array(own_across)
+    bins = max(1, min(bins, len(ratios) // min_per_bin))
+    edges = tuple(float(q) for q in np.quantile(ratios, np.arange(1, bins) / bins))
+    which = np.searchsorted(np.array(edges), ratios, side="right")  # the bin MeasurementRules.tail_variance_m2 picks
+    v_along = tuple(_added_variance(along[which == b], own_along[which == b]) for b in range(bins))
+    v_across = tuple(_added_variance(across[which == b], own_across[which == b]) for b in range(bins))
+    return replace(rules, tail_peak_ratio_edges=edges, along_heading_var_m2=v_along, across_heading_var_m2=v_across)
 
 
 def fit_heading_lever(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> float:
@@ -276,6 +354,7 @@ def load_calibration(run: Path) -> Calibration:
 def calibrate_checkpoint(
     checkpoint: Path, data: list[Path], every: int = 1, prior: str = "uniform", prior_seed: int = 0,
     max_frames: int | None = None, base: MeasurementRules = MeasurementRules(), progress=None, scale_covariance: bool = False,
+    tail_bins: int = TAIL_BINS,
 ) -> Calibration:
     """Register validation frames of ``data`` (towns not trained on) and fit the calibration of ``checkpoint``."""
     from localizer.evaluate import frames_with_tiles
@@ -290,4 +369,5 @@ def calibrate_checkpoint(
     if not regs:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")
     source = f"{', '.join(str(d) for d in data)}; every {every}; prior {prior} (seed {prior_seed})"
-    return fit_calibration(regs, np.stack(truths), base, source=source, scale_covariance=scale_covariance)
+    return fit_calibration(regs, np.stack(truths), base, source=source, scale_covariance=scale_covariance,
+                           tail_bins=tail_bins)

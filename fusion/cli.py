@@ -184,20 +184,26 @@ def calibrate(
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
     scale_covariance: Annotated[bool, typer.Option(help="Also scale the position covariance where no temperature "
                                                          "calibrates it (calibrates the NEES; measured to hurt the fused accuracy).")] = False,
+    tail_bins: Annotated[int, typer.Option(min=0, help="Peak-ratio bins of the variances added along and across the heading "
+                                                       "(the errors' heavy tail); 0: none.")] = 4,
 ) -> None:
     """Fit the measurement temperature and heading variance so the measurements' NEES averages 3."""
     from fusion.calibration import calibrate_checkpoint, save_calibration
 
     try:
         cal = calibrate_checkpoint(checkpoint, data, every, prior, prior_seed, max_frames, progress=_ProgressBars().update,
-                                   scale_covariance=scale_covariance)
+                                   scale_covariance=scale_covariance, tail_bins=tail_bins)
     except (ValueError, FileNotFoundError) as e:
         _fail(e)
+    tails = ", ".join(f"{math.sqrt(a):.2f} / {math.sqrt(c):.2f}" for a, c in zip(cal.along_heading_var_m2, cal.across_heading_var_m2))
+    edges = ", ".join(f"{e:.3g}" for e in cal.tail_peak_ratio_edges) or "none"
+    typer.echo(f"heading lever {cal.heading_lever_m:.2f} m, map offset ({cal.map_offset_en_m[0]:.2f}, {cal.map_offset_en_m[1]:.2f}) m; "
+               f"added sigma along / across the heading per peak-ratio bin (edges {edges}): {tails} m")
     typer.echo(f"temperature {cal.temperature:.4g}, covariance scale {cal.covariance_scale:.3g}, mode depth {cal.mode_delta_ncc:g} NCC, "
                f"heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg "
                f"({cal.inliers} inliers of {cal.frames} frames)")
     typer.echo(f"3-DoF NEES of the inliers: mean {cal.nees_before:.2f} -> {cal.nees_after:.2f}, median "
-               f"{cal.nees_median_before:.2f} -> {cal.nees_median_after:.2f} (calibrated: 2.37); without the {cal.gross_after} "
+               f"{cal.nees_median_before:.2f} -> {cal.nees_median_after:.2f} (a calibrated Gaussian: mean 3, median 2.37); without the {cal.gross_after} "
                f"gross failures (NEES > 16.3) the mean after is {cal.nees_after_without_gross:.2f} (calibrated: about 3)")
     typer.echo(f"wrote {save_calibration(checkpoint, cal)}")
 
@@ -212,6 +218,8 @@ def fuse_command(
     seed: Annotated[int, typer.Option(help="Seed of the simulated GPS for the gps_odometry row.")] = 0,
     times: Annotated[list[Path] | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry); one per sequence.")] = None,
     solver: Annotated[str, typer.Option(help="lm: batch Levenberg-Marquardt; isam2: incremental, one pose per update.")] = "lm",
+    factor_covariance: Annotated[str, typer.Option(help="core: a measurement line's cov_core where it has one (under the robust "
+                                                        "kernel), else its cov; calibrated: always cov.")] = "core",
 ) -> None:
     """Fuse odometry with per-frame measurements in a GTSAM factor graph (several sequences in one call)."""
     from fusion.fuse import SequenceFiles, format_table, fuse_sequence_files
@@ -229,7 +237,7 @@ def fuse_command(
         names = [f"{i:02d}_{n}" for i, n in enumerate(names)]
     outs = [out] if k == 1 else [out / n for n in names]
     try:
-        results = fuse_sequence_files(seqs, outs, GraphConfig(robust_kernel=robust), seed, solver)
+        results = fuse_sequence_files(seqs, outs, GraphConfig(robust_kernel=robust, factor_covariance=factor_covariance), seed, solver)
     except (DataError, ValueError) as e:
         _fail(e)
     for name, result in zip(names, results):
@@ -261,6 +269,9 @@ def _print_refine_result(result) -> None:
     if fused is not None:
         typer.echo(f"({int(fused['frames'])} frames; {int(fused['measurements_inlier'])} of {int(fused['measurements'])} "
                    "registrations accepted; recalls in %)")
+        if "measurement_nees_mean" in fused:
+            typer.echo(f"measurement NEES of the accepted registrations (calibrated covariance, 3 DoF): mean "
+                       f"{fused['measurement_nees_mean']:.2f}, median {fused['measurement_nees_median']:.2f} (a calibrated Gaussian: 3, 2.37)")
     typer.echo(f"registered {result.registered_now} frames now, {len(result.measurements) - result.registered_now} from the cache")
     typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy, frames.csv, measurements.jsonl, similarity_maps.npz, "
                f"trajectories.png{', metrics.json, table.txt, errors.png' if fused else ''} to {result.out}")
@@ -283,6 +294,8 @@ def refine(
     satellite_features: Annotated[str, typer.Option(help="per-frame: each tile through the extractors (the paper's per pair); "
                                                          "per-area: satellite features once per map block, shared by the frames "
                                                          "(faster; less accurate with the shipped weights).")] = "per-frame",
+    factor_covariance: Annotated[str, typer.Option(help="core: the measurement factors take a right registration's covariance "
+                                                        "under the robust kernel; calibrated: the tail-widened one (NEES 3).")] = "core",
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
@@ -293,7 +306,7 @@ def refine(
     from sequences.errors import DataError
 
     config = RefineConfig(odometry=odometry, keyframe_every=every, robust_kernel=robust, prior=prior, max_frames=max_frames, use_gps=gps,
-                          satellite_features=satellite_features)
+                          satellite_features=satellite_features, factor_covariance=factor_covariance)
     try:
         result = run_refine(log, map, out, checkpoint, config, progress=_ProgressBars().update, recorder=_recorder(rrd, spawn, serve))
     except (DataError, ValueError, OSError) as e:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.graph import FusionResult, GraphConfig, fuse, fuse_incremental, fuse_sequences
-from fusion.measurement_io import read_measurements
+from fusion.measurement_io import FACTOR_COVARIANCES, factor_covariance, read_measurements
 from fusion.metrics import trajectory_metrics
 from localizer.metrics import RECALL_HEADER, recall_cells
 from fusion.odometry import compose_relative, read_odometry_file, relative_poses
@@ -112,7 +112,7 @@ class _Sequence:
     gt: np.ndarray | None
 
 
-def _read_sequence(files: SequenceFiles) -> _Sequence:
+def _read_sequence(files: SequenceFiles, factor_cov: str = "core") -> _Sequence:
     """Read and check one sequence before anything is solved or written."""
     odo = read_odometry_file(files.odometry, timestamps=files.times)
     records, _ = read_measurements(files.measurements)
@@ -127,7 +127,7 @@ def _read_sequence(files: SequenceFiles) -> _Sequence:
         raise DataError(files.measurements, f"{len(off)} measurements disagree with the odometry's timestamps by more than "
                                             f"{TIME_TOLERANCE_S} s (first: frame {f} at t = {t:.3f} s, odometry pose {f} at "
                                             f"{t_odo:.3f} s); frames are matched by index, so both files must describe the same poses")
-    accepted = {r.frame: (r.pose, r.cov) for r in records if r.quality.get("inlier", True)}
+    accepted = {r.frame: (r.pose, factor_covariance(r.cov, r.cov_core, factor_cov)) for r in records if r.quality.get("inlier", True)}
     gt = None
     if files.ground_truth is not None:
         gt = read_odometry_file(files.ground_truth).poses
@@ -180,9 +180,11 @@ def fuse_sequence_files(
     iSAM2: one after another), then each is written into its own folder of ``outs``."""
     if solver not in ("lm", "isam2"):
         raise ValueError(f"unknown solver {solver!r}; expected lm or isam2")
+    if config.factor_covariance not in FACTOR_COVARIANCES:
+        raise ValueError(f"factor_covariance must be one of {FACTOR_COVARIANCES}, got {config.factor_covariance!r}")
     if len(outs) != len(sequences):
         raise ValueError(f"{len(sequences)} sequences for {len(outs)} output folders")
-    read = [_read_sequence(f) for f in sequences]
+    read = [_read_sequence(f, config.factor_covariance) for f in sequences]
     if solver == "lm":
         results = fuse_sequences([(r.relative, r.accepted) for r in read], config)
     else:

@@ -21,6 +21,10 @@ class GraphConfig:
     robust_kernel: str = "cauchy"  # cauchy | huber | none | gnc (graduated non-convexity, batch only)
     robust_k: float = 2.5  # in standard deviations of the whitened error
     odometry_noise: OdometryNoise = OdometryNoise()
+    # Which covariance a measurement's pose factor takes: core (the right registrations' scatter, where the
+    # measurement has it; the robust kernel stands for the wrong ones) or calibrated (the single Gaussian whose
+    # NEES averages 3, the heavy tail included). fusion.measurement_io.factor_covariance.
+    factor_covariance: str = "core"
 
 
 @dataclass(frozen=True)

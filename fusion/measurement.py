@@ -7,10 +7,13 @@ straight road that region is the ridge along it, so the mode's mean and 2x2 cova
 the road as far as the map is ambiguous (a fixed disc around the peak would cut the ridge short and claim
 a longitudinal accuracy the map does not have; measured on validation drives, that bias is what held the
 fused longitudinal error back); a calibrated ``covariance_scale`` multiplies it where the mode is narrower than
-the errors. The heading's variance is a constant of the calibration, and so is the heading lever that
-correlates the position with the heading (:func:`with_heading_coupling`), and so is the maps' world offset,
-subtracted from the mean. Quality: the peak
-ratio (the peak's probability over the best one outside the mode), the normalised entropy of the
+the errors. That is the core covariance (``PoseMeasurement.core_cov``): how a right registration scatters.
+The calibrated covariance (``PoseMeasurement.cov``) adds the heavy tail, a variance along and across the
+heading per bin of the peak ratio: a single frame's peak lands on another stretch of similar road often
+enough that the errors are a mixture, and a single Gaussian with NEES 3 has to be long along the road.
+The heading's variance is a constant of the calibration, and so is the heading lever that correlates the
+position with the heading (:func:`with_heading_coupling`), and so is the maps' world offset, subtracted from
+the mean. Quality: the peak ratio (the peak's probability over the best one outside the mode), the normalised entropy of the
 distribution, and the mode's probability mass, all at a fixed ``quality_temperature`` so the inlier rule
 does not move when the covariance's ``temperature`` and the heading variance are fitted on validation frames
 (``fusion.calibration``). A flat map, or one with a second peak as high as the first, is flagged an outlier
@@ -19,11 +22,13 @@ does not move when the covariance's ``temperature`` and the heading variance are
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from fusion.measurement_io import factor_covariance
 from localizer.registration import Registration
 
 
@@ -45,8 +50,30 @@ class MeasurementRules:
     # the network's features sit a fraction of a cell off the tile's pixel grid (raw pixels correlated the same
     # way do not), much the same on every town. Calibrated; subtracted from the mean.
     map_offset_en_m: tuple[float, float] = (0.0, 0.0)
+    # Variance added along and across the estimated heading (m^2): the registration's error beyond its map's
+    # dominant mode. A single frame's peak lands on another stretch of similar road ahead or behind often
+    # enough (a heavy tail of longitudinal errors, 10-25 m on validation towns) that no mode width covers it,
+    # and more often the less the peak stands out: one (along, across) pair per bin of the peak ratio, the
+    # bins split at ``tail_peak_ratio_edges`` (ascending; no edges: one pair for every frame). Calibrated so
+    # that the mean NEES along and across the heading is 1 in every bin (``fusion.calibration``).
+    tail_peak_ratio_edges: tuple[float, ...] = ()
+    along_heading_var_m2: tuple[float, ...] = (0.0,)
+    across_heading_var_m2: tuple[float, ...] = (0.0,)
     min_peak_ratio: float = 1.05  # the peak at least this many times as probable as any cell outside the mode
     max_entropy: float = 0.98  # a map flatter than this (normalised entropy) localises nothing
+
+    def __post_init__(self) -> None:
+        n = len(self.tail_peak_ratio_edges) + 1
+        if len(self.along_heading_var_m2) != n or len(self.across_heading_var_m2) != n:
+            raise ValueError(f"MeasurementRules: {n - 1} peak-ratio edges need {n} along- and across-heading variances, "
+                             f"got {len(self.along_heading_var_m2)} and {len(self.across_heading_var_m2)}")
+        if list(self.tail_peak_ratio_edges) != sorted(self.tail_peak_ratio_edges):
+            raise ValueError(f"MeasurementRules: tail_peak_ratio_edges must ascend, got {self.tail_peak_ratio_edges}")
+
+    def tail_variance_m2(self, peak_ratio: float) -> tuple[float, float]:
+        """(along, across) heading-frame variance of a registration with this peak ratio."""
+        b = bisect.bisect_right(self.tail_peak_ratio_edges, peak_ratio)
+        return self.along_heading_var_m2[b], self.across_heading_var_m2[b]
 
 
 @dataclass(frozen=True)
@@ -56,11 +83,19 @@ class PoseMeasurement:
     x_m: float
     y_m: float
     yaw_rad: float
-    cov: np.ndarray  # (3, 3) world frame, order x, y, yaw
+    cov: np.ndarray  # (3, 3) world frame, order x, y, yaw: calibrated, the heavy tail included (NEES about 3)
     peak_ratio: float
     entropy: float  # 0 (one cell) to 1 (flat)
     mode_mass: float
     inlier: bool
+    # (3, 3) the same without the tail: how a right registration scatters (its map's mode). The factor graph's
+    # robust factor uses this one by default (``fusion.refine.RefineConfig.factor_covariance``), its robust
+    # kernel standing for the tail; None where it is not known (a measurement file without it).
+    core_cov: np.ndarray | None = None
+
+    def factor_cov(self, which: str) -> np.ndarray:
+        """The covariance of this measurement's pose factor: ``core`` (where known, else ``cov``) or ``calibrated``."""
+        return factor_covariance(self.cov, self.core_cov, which)
 
 
 def with_heading_coupling(cov: np.ndarray, yaw_rad: float, lever_m: float) -> np.ndarray:
@@ -81,6 +116,16 @@ def with_heading_coupling(cov: np.ndarray, yaw_rad: float, lever_m: float) -> np
     out[:2, :2] += var * np.outer(J, J)
     out[:2, 2] = out[2, :2] = var * J
     return out
+
+
+def with_heading_frame_variance(cov_xy: np.ndarray, yaw_rad: float, along_m2: float, across_m2: float) -> np.ndarray:
+    """A (2, 2) world position covariance with ``along_m2`` added along the heading ``yaw_rad`` and
+    ``across_m2`` across it (R diag(along, across) R^T, R the heading's rotation)."""
+    if along_m2 == 0.0 and across_m2 == 0.0:
+        return cov_xy
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    R = np.array([[c, -s], [s, c]])
+    return cov_xy + R @ np.diag([along_m2, across_m2]) @ R.T
 
 
 def dominant_mode(sim: np.ndarray, peak: tuple[int, int], delta: float) -> np.ndarray:
@@ -121,10 +166,14 @@ def measurement_from_registration(reg: Registration, t_s: float, rules: Measurem
     cov_xy = np.array([[np.sum(w * de * de), np.sum(w * de * dn)], [np.sum(w * de * dn), np.sum(w * dn * dn)]])
     cov_xy = rules.covariance_scale * (cov_xy + quantisation * np.eye(2))
     mean -= np.asarray(rules.map_offset_en_m, float)
-    cov = np.zeros((3, 3))
-    cov[:2, :2] = cov_xy
-    cov[2, 2] = rules.yaw_sigma_rad**2
-    cov = with_heading_coupling(cov, float(reg.yaw_rad), rules.heading_lever_m)
+
+    def pose_covariance(position: np.ndarray) -> np.ndarray:
+        cov = np.zeros((3, 3))
+        cov[:2, :2] = position
+        cov[2, 2] = rules.yaw_sigma_rad**2
+        return with_heading_coupling(cov, float(reg.yaw_rad), rules.heading_lever_m)
+
+    tail = with_heading_frame_variance(cov_xy, float(reg.yaw_rad), *rules.tail_variance_m2(peak_ratio))
     inlier = peak_ratio >= rules.min_peak_ratio and entropy <= rules.max_entropy
-    return PoseMeasurement(reg.frame_index, float(t_s), float(mean[0]), float(mean[1]), float(reg.yaw_rad), cov,
-                           peak_ratio, entropy, mass, bool(inlier))
+    return PoseMeasurement(reg.frame_index, float(t_s), float(mean[0]), float(mean[1]), float(reg.yaw_rad),
+                           pose_covariance(tail), peak_ratio, entropy, mass, bool(inlier), pose_covariance(cov_xy))

@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.calibration import Calibration, load_calibration
+from fusion.calibration import Calibration, load_calibration, measurement_nees
 from fusion.fuse import GPS_SIGMA_M, GPS_YAW_SIGMA_DEG, comparison_rows, format_table, gps_odometry_poses
 from fusion.graph import FusionResult, GraphConfig, fuse
 from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
-from fusion.measurement_io import MeasurementRecord, write_measurements
+from fusion.measurement_io import FACTOR_COVARIANCES, MeasurementRecord, write_measurements
 from fusion.odometry import Odometry, OdometryNoise, compose_relative, kiss_icp_odometry, oxts_dead_reckoning, read_odometry_file, relative_poses
 from fusion.plots import write_error_curves, write_trajectory_plot
 from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
@@ -89,9 +89,17 @@ class RefineConfig:
     # 1 / 3 m 55.4 / 90.4 -> 39.4 / 75.6 %, fused lateral / longitudinal within 1 m 100 / 99.4 -> 80.6 / 83.2 %).
     # Tile-folder maps (cross-view tiles, one per frame) are always per-frame.
     satellite_features: str = "per-frame"
+    # The measurement factors' covariance (fusion.graph.GraphConfig): core (a right registration's scatter; GNC
+    # rules out the wrong ones) or calibrated (the tail-widened single Gaussian whose NEES averages 3). Chosen on
+    # validation towns 204 / 206 / 207 (fused lateral / longitudinal within 1 m; shipped weights and calibration):
+    # core 66.0 / 68.3 | 49.5 / 55.0 | 100 / 100 %, calibrated 86.0 / 100 | 24.5 / 3.0 | 100 / 0.0 % (town 207's
+    # longitudinal error 1-3 m on every frame: the right registrations' tight longitudinal information is spread
+    # out with the wrong ones'). The calibrated covariance is what measurements.jsonl's `cov` holds.
+    factor_covariance: str = "core"
 
     def graph(self) -> GraphConfig:
-        return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise)
+        return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise,
+                           factor_covariance=self.factor_covariance)
 
 
 @dataclass(frozen=True)
@@ -321,7 +329,8 @@ def register_frames(inputs: RefineInputs, out: Path, keyframes: list[int], rules
 
 def measurement_records(measurements: list[PoseMeasurement]) -> list[MeasurementRecord]:
     return [MeasurementRecord(m.frame, m.t_s, np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov,
-                              {"peak_ratio": m.peak_ratio, "entropy": m.entropy, "mode_mass": m.mode_mass, "inlier": m.inlier})
+                              {"peak_ratio": m.peak_ratio, "entropy": m.entropy, "mode_mass": m.mode_mass, "inlier": m.inlier},
+                              m.core_cov)
             for m in measurements]
 
 
@@ -431,6 +440,8 @@ def refine(
         raise ValueError(f"keyframe_every must be >= 1, got {config.keyframe_every}")
     if config.satellite_features not in SATELLITE_FEATURES:
         raise ValueError(f"satellite_features must be one of {SATELLITE_FEATURES}, got {config.satellite_features!r}")
+    if config.factor_covariance not in FACTOR_COVARIANCES:
+        raise ValueError(f"factor_covariance must be one of {FACTOR_COVARIANCES}, got {config.factor_covariance!r}")
     out = Path(out)
     inputs = open_inputs(log_dir, map_path, checkpoint, config)
     prepare_output(out, _identity(log_dir, map_path, inputs.checkpoint, config))
@@ -445,10 +456,11 @@ def refine(
     write_similarity_maps(out / "similarity_maps.npz", registered.maps)
     odo = cached_odometry(out, inputs, config, progress)
     relative = relative_poses(odo.poses)
-    accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov) for m in measurements if m.inlier}
+    which = config.factor_covariance
+    accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.factor_cov(which)) for m in measurements if m.inlier}
     if not accepted:
         log.warning("no registration passed the inlier rule; the trajectory is anchored by all of them (robust kernel)")
-        accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov) for m in measurements}
+        accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.factor_cov(which)) for m in measurements}
     priors = log_.prior_poses()[:n]
     gps = [(i, priors[i], GPS_COVARIANCE) for i in range(n)] if config.use_gps else None
     fused = fuse(relative, accepted, config.graph(), extra=gps)
@@ -466,7 +478,8 @@ def refine(
     if gt is not None:
         metrics = comparison_rows(estimates, gt, fused.covariances)
         metrics["fused"].update({"measurements": float(len(measurements)), "measurements_inlier": float(len(accepted)),
-                                 "keyframes_outside_map": float(len(range(0, n, config.keyframe_every)) - len(inputs.keyframes))})
+                                 "keyframes_outside_map": float(len(range(0, n, config.keyframe_every)) - len(inputs.keyframes)),
+                                 **_measurement_nees(measurements, gt)})
         atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
         atomic_write_text(out / "table.txt", format_table(metrics) + "\n")
         write_error_curves(out / "errors.png", estimates, gt)
@@ -479,6 +492,14 @@ def refine(
                                             lambda i: load_registration(_cache_path(out, i)) if i in keyframes else None,
                                             measurements, estimates, fused.covariances, gt, progress)
     return RefineResult(out, fused.poses, fused.covariances, measurements, metrics, computed, recording)
+
+
+def _measurement_nees(measurements: list[PoseMeasurement], gt: np.ndarray) -> dict[str, float]:
+    """Mean and median 3-DoF NEES of the inlier measurements' calibrated covariances against the ground truth."""
+    nees = [measurement_nees(m, gt[m.frame])[2] for m in measurements if m.inlier]
+    if not nees:
+        return {}
+    return {"measurement_nees_mean": float(np.mean(nees)), "measurement_nees_median": float(np.median(nees))}
 
 
 def _anchored(start: np.ndarray, relative: np.ndarray) -> np.ndarray:

@@ -22,7 +22,7 @@ def _frames(n: int, sigma_m: float, yaw_sigma_deg: float, seed: int = 0, blob_m:
     for k in range(n):
         truth = np.array([10.0 * k, 5.0, 0.1 * k])
         err = rng.normal(0, sigma_m, 2)
-        east, north = grid.cell_to_offset_m(cols, rows)
+        east, north = grid.cell_to_offset_m(rows, cols)
         sim = peak_ncc * np.exp(-0.5 * ((east - err[0]) ** 2 + (north - err[1]) ** 2) / blob_m**2)
         yaw = truth[2] + math.radians(rng.normal(0, yaw_sigma_deg))
         prior = PlanarPose(truth[0], truth[1], yaw)
@@ -46,29 +46,20 @@ def test_fitted_calibration_brings_the_nees_to_the_number_of_dimensions():
     assert fresh == pytest.approx(3.0, abs=0.8)
 
 
-def test_a_few_gross_failures_do_not_move_the_fit():
+def test_a_few_gross_failures_do_not_move_the_core_fit_and_the_tail_covers_them():
     regs, truths = _frames(80, sigma_m=1.5, yaw_sigma_deg=0.8)
     clean = fit_calibration(regs, truths)
     for k in range(0, 80, 10):  # 10 % of the frames confidently wrong by 12 m
         truths[k, 0] += 12.0
     dirty = fit_calibration(regs, truths)
-    # The clean frames' covariances hardly change: compare the area of one frame's 1-sigma ellipse.
-    area = [np.sqrt(np.linalg.det(measurement_from_registration(regs[1], 0, c.rules()).cov[:2, :2])) for c in (clean, dirty)]
+    # The clean frames' core covariances hardly change: compare the area of one frame's 1-sigma ellipse.
+    area = [np.sqrt(np.linalg.det(measurement_from_registration(regs[1], 0, c.rules()).core_cov[:2, :2])) for c in (clean, dirty)]
     assert area[1] == pytest.approx(area[0], rel=0.35)
-    assert dirty.gross_after >= 6 and dirty.nees_after > 5 and dirty.nees_after_without_gross == pytest.approx(3.0, abs=0.8)
-
-
-def test_a_mode_narrower_than_the_errors_is_scaled_and_gross_failures_do_not_inflate_the_scale():
-    regs, truths = _frames(120, sigma_m=1.5, yaw_sigma_deg=0.8, blob_m=0.4, peak_ncc=0.3)  # a one-cell peak, 1.5-m errors
-    assert fit_calibration(regs, truths).covariance_scale == 1.0  # only when asked
-    clean = fit_calibration(regs, truths, scale_covariance=True)
-    assert clean.nees_median_before > 10 and clean.covariance_scale > 3  # no temperature widens a one-cell mode
-    assert clean.nees_median_after == pytest.approx(2.37, abs=0.7) and clean.nees_after_without_gross == pytest.approx(3.0, abs=0.8)
-    for k in range(0, 120, 5):  # 20 % confidently wrong by 15 m, along the road
-        truths[k, 0] += 15.0
-    dirty = fit_calibration(regs, truths, scale_covariance=True)
-    assert dirty.gross_after >= 20 and dirty.nees_after > 10
-    assert dirty.covariance_scale == pytest.approx(clean.covariance_scale, rel=0.35)  # set by the right frames
+    core_only = fit_calibration(regs, truths, tail_bins=0)
+    assert core_only.gross_after >= 6 and core_only.nees_after > 5
+    assert core_only.nees_after_without_gross == pytest.approx(3.0, abs=0.8)
+    # With the tail the calibrated covariance covers them: the mean NEES is the number of dimensions again.
+    assert dirty.nees_after == pytest.approx(3.0, abs=0.6) and dirty.gross_after < core_only.gross_after
 
 
 def test_calibration_is_stored_beside_the_checkpoint_and_a_missing_one_is_named(tmp_path):
@@ -114,7 +105,7 @@ def _offset_frames(n: int, offset_en: tuple[float, float], lever_m: float, seed:
     rng = np.random.default_rng(seed)
     rows, cols = np.meshgrid(np.arange(61), np.arange(61), indexing="ij")
     grid = CorrelationGrid((61, 61), 30, 30, MPP)
-    east, north = grid.cell_to_offset_m(cols, rows)
+    east, north = grid.cell_to_offset_m(rows, cols)
     regs, truths = [], []
     for k in range(n):
         yaw_true = 2 * math.pi * k / n
@@ -149,3 +140,63 @@ def test_the_maps_world_offset_is_fitted_with_the_heading_share_removed_and_subt
     assert np.abs(np.median(errors["with"], axis=0)).max() < 0.2 < 0.4 < np.abs(np.median(errors["without"], axis=0)).min()
     # Without headings' errors and offsets to see, nothing is fitted.
     assert fit_calibration(*_frames(30, sigma_m=1.0, yaw_sigma_deg=0.5)).map_offset_en_m == (pytest.approx(0.0, abs=0.3),) * 2
+
+
+def _tail_frames(n: int, seed: int = 0, wrong_every: int = 4):
+    """Headings all round; most registrations right (0.5-m errors, one blob), every ``wrong_every``-th one on
+    another stretch of road 15 m ahead: its map has a second, almost as high blob at the truth (a low peak ratio)."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.meshgrid(np.arange(81), np.arange(81), indexing="ij")
+    grid = CorrelationGrid((81, 81), 40, 40, MPP)
+    east, north = grid.cell_to_offset_m(rows, cols)
+    regs, truths = [], []
+    for k in range(n):
+        yaw = 2 * math.pi * k / n + 0.3
+        truth = np.array([10.0 * k, 5.0, yaw])
+        ahead = np.array([math.cos(yaw), math.sin(yaw)])
+        err = rng.normal(0, 0.5, 2)
+
+        def blob(at, height):
+            return height * np.exp(-0.5 * ((east - at[0]) ** 2 + (north - at[1]) ** 2) / 1.0**2)
+
+        sim = blob(err, 0.3)
+        if k % wrong_every == 0:
+            sim = np.maximum(blob(err + 15.0 * ahead, 0.3), blob(err, 0.29))
+        yaw_est = yaw + math.radians(rng.normal(0, 0.5))
+        prior = PlanarPose(truth[0], truth[1], yaw_est)
+        regs.append(Registration(k, sim.astype(np.float32), grid, (truth[0], truth[1]), prior, yaw_est, prior, prior))
+        truths.append(truth)
+    return regs, np.array(truths)
+
+
+def test_the_tail_is_fitted_along_the_heading_in_the_low_peak_ratio_bin_and_stays_calibrated_on_fresh_frames():
+    regs, truths = _tail_frames(120)
+    base = MeasurementRules()
+    core_only = fit_calibration(regs, truths, base, tail_bins=0)
+    assert core_only.nees_after > 15 and core_only.gross_after >= 25  # the wrong quarter, far outside the blobs
+    cal = fit_calibration(regs, truths, base, tail_bins=2)
+    assert len(cal.tail_peak_ratio_edges) == 1 and cal.nees_after == pytest.approx(3.0, abs=0.6)
+    along, across = cal.along_heading_var_m2, cal.across_heading_var_m2
+    # The low-ratio bin holds the wrong frames: 15 m ahead of the truth, so a large variance along the heading only.
+    assert along[0] > 50.0 and across[0] < 2.0
+    assert along[1] < 1.0 and across[1] < 1.0
+    rules = cal.rules(base)
+    m = measurement_from_registration(regs[0], 0.0, rules)  # a wrong one: its covariance is long along its heading
+    evals, evecs = np.linalg.eigh(m.cov[:2, :2])
+    assert abs(evecs[:, 1] @ np.array([math.cos(truths[0, 2]), math.sin(truths[0, 2])])) > 0.99
+    assert np.allclose(m.core_cov[:2, :2], measurement_from_registration(regs[0], 0.0, MeasurementRules(
+        temperature=rules.temperature, yaw_sigma_rad=rules.yaw_sigma_rad)).cov[:2, :2])  # the core has no tail
+    fresh_regs, fresh_truths = _tail_frames(120, seed=1)
+    fresh, _, _ = mean_nees(fresh_regs, fresh_truths, rules)
+    assert fresh == pytest.approx(3.0, abs=1.0)
+    assert mean_nees(fresh_regs, fresh_truths, core_only.rules(base))[0] > 15
+
+
+def test_measurement_rules_name_a_tail_that_does_not_fit_its_bins():
+    with pytest.raises(ValueError, match="1 peak-ratio edges need 2"):
+        MeasurementRules(tail_peak_ratio_edges=(2.0,), along_heading_var_m2=(1.0,), across_heading_var_m2=(1.0,))
+    with pytest.raises(ValueError, match="must ascend"):
+        MeasurementRules(tail_peak_ratio_edges=(3.0, 2.0), along_heading_var_m2=(1.0,) * 3, across_heading_var_m2=(1.0,) * 3)
+    rules = MeasurementRules(tail_peak_ratio_edges=(2.0, 5.0), along_heading_var_m2=(9.0, 4.0, 1.0), across_heading_var_m2=(3.0, 2.0, 0.5))
+    assert rules.tail_variance_m2(1.5) == (9.0, 3.0) and rules.tail_variance_m2(2.0) == (4.0, 2.0)
+    assert rules.tail_variance_m2(float("inf")) == (1.0, 0.5)

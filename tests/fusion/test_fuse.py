@@ -144,3 +144,31 @@ def test_measurements_whose_times_disagree_with_the_odometry_are_refused(kitti_o
     (tmp_path / "nan.jsonl").write_text('{"frame": 0, "t": NaN, "x": 0, "y": 0, "yaw": 0, "cov": [[1,0,0],[0,1,0],[0,0,1]]}\n')
     with pytest.raises(DataError, match="nan.jsonl, line 1: expected finite t"):
         read_measurements(tmp_path / "nan.jsonl")
+
+
+def test_a_measurement_files_core_covariance_is_read_back_and_is_what_the_robust_factor_takes(tmp_path):
+    # A short drive along x; noisy measurements, tight (core) and loose (cov): which one the factor takes decides
+    # how far the fused poses follow them.
+    n = 30
+    truth = np.stack([np.arange(n, dtype=float), np.zeros(n), np.zeros(n)], axis=1)
+    odo = tmp_path / "odo.tum"
+    odo.write_text("".join(f"{0.1 * i:.1f} {x:.3f} 0 0 0 0 0 1\n" for i, x in enumerate(truth[:, 0])))
+    tight, loose = np.diag([0.01, 0.01, 1e-4]), np.diag([25.0, 25.0, 1e-2])
+    shifted = truth + np.random.default_rng(0).normal(0.0, 0.5, (n, 3)) * np.array([1.0, 1.0, 0.01])
+    both = write_measurements(tmp_path / "both.jsonl", [MeasurementRecord(i, 0.1 * i, shifted[i], loose, {}, tight) for i in range(0, n, 3)])
+    back, _ = read_measurements(both)
+    np.testing.assert_allclose(back[0].cov_core, tight) and np.testing.assert_allclose(back[0].cov, loose)
+    only_tight = write_measurements(tmp_path / "tight.jsonl", [MeasurementRecord(i, 0.1 * i, shifted[i], tight) for i in range(0, n, 3)])
+    only_loose = write_measurements(tmp_path / "loose.jsonl", [MeasurementRecord(i, 0.1 * i, shifted[i], loose) for i in range(0, n, 3)])
+    config = GraphConfig(robust_kernel="none")
+    core = np.loadtxt(fuse_files(odo, both, tmp_path / "a", config=config).out / "fused.tum")
+    calibrated = np.loadtxt(fuse_files(odo, both, tmp_path / "b", config=GraphConfig(robust_kernel="none", factor_covariance="calibrated")).out / "fused.tum")
+    np.testing.assert_allclose(core, np.loadtxt(fuse_files(odo, only_tight, tmp_path / "c", config=config).out / "fused.tum"), atol=1e-9)
+    np.testing.assert_allclose(calibrated, np.loadtxt(fuse_files(odo, only_loose, tmp_path / "d", config=config).out / "fused.tum"), atol=1e-9)
+    assert np.abs(core[:, 1:3] - calibrated[:, 1:3]).max() > 0.1
+    with pytest.raises(ValueError, match="factor_covariance must be one of"):
+        fuse_files(odo, both, tmp_path / "e", config=GraphConfig(factor_covariance="tight"))
+    bad = tmp_path / "bad_core.jsonl"
+    bad.write_text('{"frame": 0, "t": 0, "x": 0, "y": 0, "yaw": 0, "cov": [[1,0,0],[0,1,0],[0,0,1]], "cov_core": [[1,0],[0,1]]}\n')
+    with pytest.raises(DataError, match=r"bad_core\.jsonl, line 1: expected a finite 3x3 'cov_core'"):
+        read_measurements(bad)
