@@ -10,7 +10,8 @@ and satellite features ``F_s``, the similarity of placing the kernel's top-left 
 with ``M`` the box of ones (the paper's Eq. 2) or the kernel's valid-projection mask (the satellite window
 is then normalised over the cells the ground camera actually sees). Every ground kernel is correlated
 with every satellite map of the batch (B_g x B_s maps, as the contrastive loss needs), in one product per
-frequency: about 200 times faster than the direct convolution on this machine (``benchmarks/``).
+frequency: for the paper's B = 8 batch (64 channels, 128 x 128 features, 51 x 51 kernels) about 55 times faster
+than torch's batched direct convolution on this machine (``benchmarks/correlation.py``).
 """
 
 from __future__ import annotations
@@ -52,18 +53,36 @@ def _correlate_fft(maps: torch.Tensor, kernels: torch.Tensor) -> torch.Tensor:
 
     maps (B_s, C, H, W), kernels (B_g, C, kh, kw) -> (B_g, B_s, H - kh + 1, W - kw + 1).
     """
-    _, _, h, w = maps.shape
+    _, c, h, w = maps.shape
     kh, kw = kernels.shape[-2:]
     fft_shape = (h, w)  # circular correlation; the valid part does not wrap
     maps_f = torch.fft.rfft2(maps, s=fft_shape)  # (B_s, C, H, W/2+1)
     kern_f = torch.fft.rfft2(kernels, s=fft_shape)  # (B_g, C, H, W/2+1)
-    # Correlation = convolution with the flipped kernel: multiply by the conjugate spectrum and sum over
-    # channels, one (B_g x C) @ (C x B_s) complex product per frequency (a batched matmul, frequencies leading).
-    a = kern_f.conj().permute(2, 3, 0, 1).contiguous()  # (H, W/2+1, B_g, C)
-    b = maps_f.permute(2, 3, 1, 0).contiguous()  # (H, W/2+1, C, B_s)
-    prod = (a @ b).permute(2, 3, 0, 1)  # (B_g, B_s, H, W/2+1)
+    # Correlation = convolution with the flipped kernel: multiply by the conjugate spectrum and sum over channels.
+    if c == 1:  # one channel: every kernel times every map, by broadcasting
+        prod = kern_f.conj()[:, None, 0] * maps_f[None, :, 0]  # (B_g, B_s, H, W/2+1)
+    else:
+        # One (B_g x C) @ (C x B_s) complex product per frequency (a batched matmul over the frequencies). The
+        # spectra only need the channels innermost: torch's channels-last copy does that about twice as fast as a
+        # general permutation, and the matmul reads each frequency's (B x C) matrix in place from it (rows
+        # H * (W/2+1) * C apart, frequencies C apart), the maps' side transposed.
+        fh, fw = kern_f.shape[-2:]  # the spectrum's rows and columns
+        a = kern_f.conj().contiguous(memory_format=torch.channels_last)  # memory (B_g, H, W/2+1, C)
+        b = maps_f.contiguous(memory_format=torch.channels_last)  # memory (B_s, H, W/2+1, C)
+        a = a.permute(2, 3, 0, 1).reshape(fh * fw, a.shape[0], c)  # (H * (W/2+1), B_g, C), a view
+        b = b.permute(2, 3, 0, 1).reshape(fh * fw, b.shape[0], c)  # (H * (W/2+1), B_s, C), a view
+        prod = torch.bmm(a, b.transpose(1, 2)).view(fh, fw, a.shape[1], b.shape[1]).permute(2, 3, 0, 1)  # (B_g, B_s, H, W/2+1)
     full = torch.fft.irfft2(prod, s=fft_shape)
     return full[..., : h - kh + 1, : w - kw + 1]
+
+
+def channel_energy(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) -> (B, 1, H, W): the sum over channels of x^2, one multiply-add per channel (2-3x faster
+    here than ``(x * x).sum(1)``, which reduces across the strided channel axis)."""
+    acc = x[:, :1] * x[:, :1]
+    for ch in range(1, x.shape[1]):
+        acc = acc.addcmul(x[:, ch:ch + 1], x[:, ch:ch + 1])
+    return acc
 
 
 def weighted_ncc(
@@ -83,7 +102,7 @@ def weighted_ncc(
             f"got {tuple(satellite.shape)} and {tuple(ground_kernels.shape)}"
         )
     numerator = _correlate_fft(satellite, ground_kernels)
-    energy = (satellite * satellite).sum(dim=1, keepdim=True)  # (B_s, 1, H, W)
+    energy = channel_energy(satellite)  # (B_s, 1, H, W)
     if satellite_mask is None:
         # A box sum of the energy, the same for every kernel: integral image, exact.
         kh, kw = ground_kernels.shape[-2:]
