@@ -6,7 +6,8 @@ Entities (under ``<log name>/``):
   ``satellite/positions`` (ground truth, prior, per-frame, fused, in tile pixels);
 - ``overhead/features``: the projected, confidence-weighted ground features (norm), north up;
 - ``world/trajectory/<row>`` (static line strips), ``world/pose/<row>`` (the current pose),
-  ``world/covariance/measurement`` and ``world/covariance/fused`` (flat 2-sigma ellipsoids), local metres;
+  ``world/covariance/measurement`` (calibrated), ``world/covariance/measurement_core`` (a right registration's)
+  and ``world/covariance/fused`` (flat 2-sigma ellipsoids), local metres;
 - ``map/<row>``: positions from lat/lon on a map view, with the trajectories as geo line strings;
 - ``errors/<lateral_m|longitudinal_m|yaw_deg>/<row>``: scalar plots (where the log has ground truth).
 A blueprint lays these out. ``g2s view FILE`` opens a recording.
@@ -194,10 +195,15 @@ class RerunRecorder:
                 colours.append(ROW_COLOURS.get(name, (255, 255, 255)))
         s.log(f"{root}/satellite/positions", rr.Points2D(points, colors=colours, radii=3.0, labels=names))
         if m is not None:
-            half, quat = ellipse_of(m.cov[:2, :2])
-            s.log(f"{root}/world/covariance/measurement", rr.Ellipsoids3D(
-                centers=[[m.x_m, m.y_m, 0.0]], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=quat)],
-                colors=[ROW_COLOURS["per_frame"] if m.inlier else (120, 120, 120)]))
+            # The calibrated covariance (long along the road: the chance of another stretch of it) and the core one
+            # (a right registration's scatter, what the robust factor takes).
+            colour = ROW_COLOURS["per_frame"] if m.inlier else (120, 120, 120)
+            for entity, cov in (("measurement", m.cov), ("measurement_core", m.core_cov)):
+                if cov is None:
+                    continue
+                half, quat = ellipse_of(cov[:2, :2])
+                s.log(f"{root}/world/covariance/{entity}", rr.Ellipsoids3D(
+                    centers=[[m.x_m, m.y_m, 0.0]], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=quat)], colors=[colour]))
             s.log(f"{root}/quality", rr.TextLog(f"frame {i}: peak ratio {m.peak_ratio:.3g}, entropy {m.entropy:.3f}, "
                                                 f"mode mass {m.mode_mass:.3f}, {'inlier' if m.inlier else 'rejected'}"))
 

@@ -72,7 +72,7 @@ def test_the_recording_holds_every_entity_and_a_blueprint(refined):
     root = f"/{drive.name}"
     for entity in ("camera/image", "camera/confidence", "satellite/tile", "satellite/similarity", "satellite/positions",
                    "overhead/features", "world/trajectory/ground_truth", "world/trajectory/gps_prior",
-                   "world/trajectory/per_frame", "world/trajectory/fused", "world/covariance/measurement",
+                   "world/trajectory/per_frame", "world/trajectory/fused", "world/covariance/measurement", "world/covariance/measurement_core",
                    "world/covariance/fused", "map/fused", "map/trajectory/fused", "errors/lateral_m/fused",
                    "errors/longitudinal_m/per_frame", "errors/yaw_deg/fused"):
         assert f"{root}/{entity}" in paths, entity
