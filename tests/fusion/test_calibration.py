@@ -13,16 +13,22 @@ from sequences.geometry import PlanarPose
 MPP = 0.5
 
 
+def _map_grid(cells: int) -> tuple[CorrelationGrid, np.ndarray, np.ndarray]:
+    """A square similarity-map grid of ``cells`` per side, centred, and every cell's east and north offset (m)."""
+    rows, cols = np.meshgrid(np.arange(cells), np.arange(cells), indexing="ij")
+    grid = CorrelationGrid((cells, cells), cells // 2, cells // 2, MPP)
+    east, north = grid.cell_to_offset_m(rows, cols)
+    return grid, east, north
+
+
 def _frames(n: int, sigma_m: float, yaw_sigma_deg: float, seed: int = 0, blob_m: float = 3.0, peak_ncc: float = 0.05):
     """Registrations whose peaks sit at the truth plus N(0, sigma_m^2) error, maps of a fixed blob of ``blob_m``."""
     rng = np.random.default_rng(seed)
-    rows, cols = np.meshgrid(np.arange(61), np.arange(61), indexing="ij")
-    grid = CorrelationGrid((61, 61), 30, 30, MPP)
+    grid, east, north = _map_grid(61)
     regs, truths = [], []
     for k in range(n):
         truth = np.array([10.0 * k, 5.0, 0.1 * k])
         err = rng.normal(0, sigma_m, 2)
-        east, north = grid.cell_to_offset_m(rows, cols)
         sim = peak_ncc * np.exp(-0.5 * ((east - err[0]) ** 2 + (north - err[1]) ** 2) / blob_m**2)
         yaw = truth[2] + math.radians(rng.normal(0, yaw_sigma_deg))
         prior = PlanarPose(truth[0], truth[1], yaw)
@@ -103,9 +109,7 @@ def _offset_frames(n: int, offset_en: tuple[float, float], lever_m: float, seed:
     """Registrations whose peaks sit ``offset_en`` off the truth in the world, plus the heading error's share
     across the heading (-lever * error), plus 0.2-m noise; headings all round, each with its lever measured."""
     rng = np.random.default_rng(seed)
-    rows, cols = np.meshgrid(np.arange(61), np.arange(61), indexing="ij")
-    grid = CorrelationGrid((61, 61), 30, 30, MPP)
-    east, north = grid.cell_to_offset_m(rows, cols)
+    grid, east, north = _map_grid(61)
     regs, truths = [], []
     for k in range(n):
         yaw_true = 2 * math.pi * k / n
@@ -146,9 +150,7 @@ def _tail_frames(n: int, seed: int = 0, wrong_every: int = 4):
     """Headings all round; most registrations right (0.5-m errors, one blob), every ``wrong_every``-th one on
     another stretch of road 15 m ahead: its map has a second, almost as high blob at the truth (a low peak ratio)."""
     rng = np.random.default_rng(seed)
-    rows, cols = np.meshgrid(np.arange(81), np.arange(81), indexing="ij")
-    grid = CorrelationGrid((81, 81), 40, 40, MPP)
-    east, north = grid.cell_to_offset_m(rows, cols)
+    grid, east, north = _map_grid(81)
     regs, truths = [], []
     for k in range(n):
         yaw = 2 * math.pi * k / n + 0.3
