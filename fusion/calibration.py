@@ -51,7 +51,10 @@ CHI2_MEDIAN = {1: 0.4549, 2: 1.3863, 3: 2.3660}  # medians of chi-square with 1,
 GROSS_NEES_3DOF = 16.27  # 99.9 % quantile of chi-square with 3 DoF
 GROSS_NEES_2DOF = 13.82  # and with 2 DoF
 HEADING_STEP_DEG = 2.0  # the heading lever is measured by re-projecting the ground features at +-this
-TAIL_BINS = 4  # peak-ratio bins of the heading-frame tail variances (chosen on validation towns 204, 206, 207)
+# Peak-ratio bins of the heading-frame tail variances. On the shipped weights' validation frames 1, 2, 4 and 8
+# bins all calibrate the mean NEES (2.94-2.95); with four the most confident quarter keeps a tight tail (added
+# sigma 7.1 m along, 0.39 m across, against 15-17 m and 3.5-4.2 m for the other three).
+TAIL_BINS = 4
 
 
 @dataclass(frozen=True)
