@@ -138,15 +138,20 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
         drive.append(Frame(k, 0.1 * k, rng.integers(0, 255, (h, w, 3), dtype=np.uint8), K, T, 1.65,
                            PlanarPose(k - frames / 2, 10 * math.sin(k / 40), yaw), None))
     localizer.register(drive[0], satellite.cut_tile((drive[0].prior.x_m, drive[0].prior.y_m), g.satellite_px, g.satellite_mpp))
-    start = time.perf_counter()
-    for f in drive:
-        localizer.register(f, satellite.cut_tile((f.prior.x_m, f.prior.y_m), g.satellite_px, g.satellite_mpp))
-    per_pair = (time.perf_counter() - start) / frames
+    # The two modes frame by frame in turn, so that the machine's drift during the run falls on both alike; the
+    # per-area mode's blocks are computed as the drive reaches them, inside its own timings.
+    per_pair = per_area = 0.0
     start = time.perf_counter()
     area = localizer.area_features(satellite)
+    per_area += time.perf_counter() - start
     for f in drive:
+        start = time.perf_counter()
+        localizer.register(f, satellite.cut_tile((f.prior.x_m, f.prior.y_m), g.satellite_px, g.satellite_mpp))
+        middle = time.perf_counter()
         localizer.register(f, None, features=area.tile((f.prior.x_m, f.prior.y_m)))
-    per_area = (time.perf_counter() - start) / frames
+        per_pair += middle - start
+        per_area += time.perf_counter() - middle
+    per_pair, per_area = per_pair / frames, per_area / frames
     print(f"\n== {name}: a drive log of {frames} frames a metre apart (satellite features once per map area: "
           f"{area.blocks_computed} blocks of {area.block_side_m:.0f} m)")
     print(f"{'mode':52} {'ms per frame':>12} {'of per pair':>12}")
