@@ -10,7 +10,7 @@ and satellite features ``F_s``, the similarity of placing the kernel's top-left 
 with ``M`` the box of ones (the paper's Eq. 2) or the kernel's valid-projection mask (the satellite window
 is then normalised over the cells the ground camera actually sees). Every ground kernel is correlated
 with every satellite map of the batch (B_g x B_s maps, as the contrastive loss needs), in one product per
-frequency: for the paper's B = 8 batch (64 channels, 128 x 128 features, 51 x 51 kernels) about 55 times faster
+frequency: for the paper's B = 8 batch (64 channels, 128 x 128 features, 51 x 51 kernels) 52-55 times faster
 than torch's batched direct convolution on this machine (``benchmarks/correlation.py``).
 """
 
