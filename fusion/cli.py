@@ -156,6 +156,8 @@ def evaluate(
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
     prior: Annotated[str, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")] = "uniform",
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
+    heading: Annotated[str | None, typer.Option(help="The method's heading: regressor (the paper's rotation stage) or "
+                                                "structure (edge orientations, not the paper's); default: the checkpoint's.")] = None,
 ) -> None:
     """The paper's table (prior, raw-pixel baseline, regressor, method) on held-out frames."""
     from localizer.evaluate import evaluate as run_evaluation
@@ -166,7 +168,7 @@ def evaluate(
     try:
         rows = run_evaluation(
             data, default_checkpoint(checkpoint), max_frames=max_frames, every=every, prior=prior, prior_seed=prior_seed,
-            progress=_ProgressBars().update,
+            progress=_ProgressBars().update, heading=heading,
         )
     except (ValueError, FileNotFoundError) as e:
         _fail(e)
@@ -296,6 +298,8 @@ def refine(
                                                          "(faster; less accurate with the shipped weights).")] = "per-frame",
     factor_covariance: Annotated[str, typer.Option(help="core: the measurement factors take a right registration's covariance "
                                                         "under the robust kernel; calibrated: the tail-widened one (NEES 3).")] = "core",
+    heading: Annotated[str | None, typer.Option(help="The registrations' heading: regressor (the paper's rotation stage) or "
+                                                "structure (edge orientations, not the paper's); default: the checkpoint's.")] = None,
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
@@ -306,7 +310,7 @@ def refine(
     from sequences.errors import DataError
 
     config = RefineConfig(odometry=odometry, keyframe_every=every, robust_kernel=robust, prior=prior, max_frames=max_frames, use_gps=gps,
-                          satellite_features=satellite_features, factor_covariance=factor_covariance)
+                          satellite_features=satellite_features, factor_covariance=factor_covariance, heading=heading)
     try:
         result = run_refine(log, map, out, checkpoint, config, progress=_ProgressBars().update, recorder=_recorder(rrd, spawn, serve))
     except (DataError, ValueError, OSError) as e:

@@ -96,6 +96,9 @@ class RefineConfig:
     # longitudinal error 1-3 m on every frame: the right registrations' tight longitudinal information is spread
     # out with the wrong ones'). The calibrated covariance is what measurements.jsonl's `cov` holds.
     factor_covariance: str = "core"
+    # The registrations' heading: None (the checkpoint's LocalizerConfig.heading), "regressor" (the paper's
+    # rotation stage) or "structure" (edge orientations, localizer.structure_heading).
+    heading: str | None = None
 
     def graph(self) -> GraphConfig:
         return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise,
@@ -175,7 +178,7 @@ def prepare_output(out: Path, identity: dict) -> None:
 
 def open_inputs(log_dir: Path, map_path: Path, checkpoint: Path | None, config: RefineConfig) -> RefineInputs:
     checkpoint = default_checkpoint(checkpoint)
-    localizer = Localizer.from_checkpoint(checkpoint)
+    localizer = Localizer.from_checkpoint(checkpoint, heading=config.heading)
     calibration = load_calibration(checkpoint)
     g = localizer.config.geometry
     prior = config.prior
@@ -297,7 +300,11 @@ def registrations(inputs: RefineInputs, out: Path, keyframes: list[int], progres
                 tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
                 reg = inputs.localizer.register(frame, tile, keep_views=True)
             else:
-                reg = inputs.localizer.register(frame, None, keep_views=True, features=area.tile((p.x_m, p.y_m)))
+                features = area.tile((p.x_m, p.y_m))
+                tile = None  # the structure heading reads the tile's pixels: cut at the features' lattice point
+                if inputs.localizer.config.heading == "structure":
+                    tile = inputs.satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
+                reg = inputs.localizer.register(frame, tile, keep_views=True, features=features)
             save_registration(path, reg)
             reg = replace(reg, views=None)
         yield reg, computed

@@ -15,6 +15,7 @@ from typing import Any
 from localizer.feature_extractor import FeatureExtractorConfig
 from localizer.pose_regressor import PoseRegressorConfig
 from localizer.rotation_pairs import PriorRange
+from localizer.structure_heading import StructureHeadingConfig
 from sequences.files import atomic_write_text
 
 
@@ -58,6 +59,9 @@ class TrainingConfig:
     accumulate_batches: int = 1  # k: a step's gradient is the mean over k batches (per process under torchrun)
 
 
+HEADINGS = ("regressor", "structure")
+
+
 @dataclass(frozen=True)
 class LocalizerConfig:
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
@@ -68,6 +72,15 @@ class LocalizerConfig:
     prior: PriorRange = field(default_factory=PriorRange)
     satellite_norm: str = "masked"  # "box" (Eq. 2 as printed) or "masked" (normalise over the camera's view)
     training: TrainingConfig = field(default_factory=TrainingConfig)
+    # Where the translation stage's heading comes from: "regressor" (the paper's rotation stage) or
+    # "structure" (edge orientations of the ground view against the tile, localizer.structure_heading; not
+    # the paper's). Checkpoints written before this field existed read as "regressor".
+    heading: str = "regressor"
+    structure_heading: StructureHeadingConfig = field(default_factory=StructureHeadingConfig)
+
+    def __post_init__(self) -> None:
+        if self.heading not in HEADINGS:
+            raise ValueError(f"LocalizerConfig.heading: {self.heading!r}; expected one of {', '.join(HEADINGS)}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -3,8 +3,8 @@ rotation stage's regressor and the full method.
 
 Rows (names as in ``metrics.json``): ``prior`` (the coarse pose itself), ``baseline_raw_ncc`` (raw
 pixels projected by the same homography at the prior heading and correlated the same way, no learning),
-``regressor`` (the rotation stage's own translation and heading), ``method`` (the estimated heading and
-the similarity map's peak).
+``regressor`` (the rotation stage's own translation and heading), ``method`` (the estimated heading -- the
+rotation stage's, or the edge-orientation estimate with ``heading="structure"`` -- and the similarity map's peak).
 """
 
 from __future__ import annotations
@@ -88,10 +88,11 @@ def frames_with_tiles(
 
 def evaluate(
     data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, prior: str = "uniform",
-    prior_seed: int = 0, progress: Progress | None = None,
+    prior_seed: int = 0, progress: Progress | None = None, heading: str | None = None,
 ) -> dict[str, dict[str, float]]:
-    """The paper's table over :func:`frames_with_tiles` of ``data``."""
-    localizer = Localizer.from_checkpoint(checkpoint)
+    """The paper's table over :func:`frames_with_tiles` of ``data``; ``heading`` overrides the checkpoint's
+    ``LocalizerConfig.heading`` (the ``method`` row's heading)."""
+    localizer = Localizer.from_checkpoint(checkpoint, heading=heading)
     g = localizer.config.geometry
     estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
     truths: list[np.ndarray] = []

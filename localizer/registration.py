@@ -7,6 +7,7 @@ map implies.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ from localizer.config import LocalizerConfig
 from localizer.correlation import CorrelationGrid, subpixel_peak
 from localizer.data import body_height_m, ground_at_model_size
 from localizer.model import RotationEstimator, TranslationEstimator
+from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose, wrap_angle_rad
 from sequences.satellite_map import SatelliteMap, SatelliteTile
@@ -82,10 +84,16 @@ class Localizer:
         self.translation = translation.eval()
 
     @classmethod
-    def from_checkpoint(cls, path: Path) -> "Localizer":
-        """A translation-stage run folder (or its checkpoint file), which records its rotation stage."""
+    def from_checkpoint(cls, path: Path, heading: str | None = None) -> "Localizer":
+        """A translation-stage run folder (or its checkpoint file), which records its rotation stage.
+
+        ``heading``: where the translation stage's heading comes from ("regressor" or "structure",
+        ``LocalizerConfig.heading``), instead of what the checkpoint's config says.
+        """
         ckpt = load_checkpoint(Path(path))
         config = LocalizerConfig.from_dict(ckpt["config"])
+        if heading is not None:
+            config = dataclasses.replace(config, heading=heading)
         if ckpt.get("stage") != "translation" or "rotation" not in ckpt:
             raise ValueError(f"{path}: a {ckpt.get('stage')!r}-stage checkpoint; registration needs a translation-stage run "
                              "(it holds both stages)")
@@ -113,8 +121,9 @@ class Localizer:
         ``features``: the tile's satellite features computed beforehand (:meth:`area_features`); then the
         tile is not run through the extractors (and may be None), and its centre is the features' lattice point.
         ``keep_views`` keeps the confidence map and the projected overhead features in ``Registration.views``.
-        ``yaw_rad``: register at this heading instead of the rotation stage's (the regressor still runs for
-        ``regressor_pose``). ``heading_step_deg``: also measure how far the peak moves across the road per radian
+        ``yaw_rad``: register at this heading instead of the estimated one (the regressor still runs for
+        ``regressor_pose``). The estimated heading is the rotation stage's, or with ``config.heading ==
+        "structure"`` the edge-orientation estimate (``localizer.structure_heading``; it needs ``tile``). ``heading_step_deg``: also measure how far the peak moves across the road per radian
         of heading (``Registration.heading_lever_m``), re-projecting at +-this step (two more correlations).
         """
         geometry = self.config.geometry
@@ -123,6 +132,9 @@ class Localizer:
             raise ValueError(f"frame {frame.index}: no prior pose to refine")
         if tile is None and features is None:
             raise ValueError(f"frame {frame.index}: register needs a satellite tile or its features")
+        if tile is None and yaw_rad is None and self.config.heading == "structure":
+            raise ValueError(f"frame {frame.index}: the 'structure' heading reads the satellite tile's pixels; pass the tile "
+                             "with its features (cut at the features' centre)")
         if tile is not None and (
             tile.grid.size_hw != (geometry.satellite_px,) * 2 or abs(tile.grid.metres_per_pixel - geometry.satellite_mpp) > 1e-9
         ):
@@ -152,7 +164,14 @@ class Localizer:
                                              None if features is None else features.rotation)
         shift, dyaw = self.rotation.to_metric(units)
         regressor_yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
-        yaw = regressor_yaw if yaw_rad is None else float(wrap_angle_rad(yaw_rad))
+        if yaw_rad is not None:
+            yaw = float(wrap_angle_rad(yaw_rad))
+        elif self.config.heading == "structure":
+            yaw = float(wrap_angle_rad(structure_heading_rad(
+                image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, tile.image, tile.grid.metres_per_pixel,
+                self.config.prior.max_yaw_deg, self.config.structure_heading)))
+        else:
+            yaw = regressor_yaw
         feats, conf = self.translation.ground_extractor(ground)
         sat_feats = self.translation.satellite_features(sat) if features is None else features.translation
         sim, proj_conf, projected = self._similarity_at(feats, conf, camera, yaw, sat_feats)

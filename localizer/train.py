@@ -37,6 +37,7 @@ from localizer.data import FrameIndex, collate, draw_separated_batches, open_dat
 from localizer.losses import rotation_l1_loss, translation_loss
 from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.rotation_pairs import make_pseudo_pairs
+from localizer.structure_heading import structure_heading_batch
 from localizer.projection import OverheadGrid
 from sequences.files import atomic_write_text
 
@@ -279,10 +280,14 @@ def _translation_step(model: torch.nn.Module, rotation: RotationEstimator, grid_
                       batch: list[int], config: LocalizerConfig) -> torch.Tensor:
     g, t = config.geometry, config.training
     s = collate([index.sample(j, g) for j in batch])
-    with torch.no_grad():
-        units = rotation.forward_ground(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite)
-        _, dyaw = rotation.to_metric(units)
-    yaw = s.prior[:, 2] + dyaw
+    if config.heading == "structure":  # the edge-orientation heading instead of the rotation stage's
+        yaw = structure_heading_batch(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite,
+                                      g.satellite_mpp, config.prior.max_yaw_deg, config.structure_heading)
+    else:
+        with torch.no_grad():
+            units = rotation.forward_ground(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite)
+            _, dyaw = rotation.to_metric(units)
+        yaw = s.prior[:, 2] + dyaw
     sim = model(s.ground, s.K, s.T_cam_body, s.body_height_m, yaw, s.satellite)
     # The noisy label is the prior, the tile's centre: the zero-offset cell.
     label = torch.full((len(batch), 2), float(grid_crop))

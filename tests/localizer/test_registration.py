@@ -86,13 +86,6 @@ def test_a_checkpoint_of_another_version_is_refused(tmp_path):
         Localizer.from_checkpoint(tmp_path)
 
 
-@pytest.fixture(scope="module")
-def tiny_town(tmp_path_factory):
-    from sequences.synthetic.synth import synthesize
-
-    return synthesize(tmp_path_factory.mktemp("lever") / "town", seed=77, frames=24, drives=1, town_size_m=400)
-
-
 def test_registering_at_a_given_heading_and_the_peak_moving_across_the_road_with_it(tiny_town):
     """The shipped model on a synthetic drive: the map is computed at the heading asked for, and turning that
     heading moves the peak the other way across the road by about the distance of what the camera sees."""

@@ -1,0 +1,173 @@
+"""Heading from the orientation of the scene's edges: a no-learning alternative to the rotation stage.
+
+Not the paper's method (the paper regresses the rotation with the self-supervised network of
+``localizer.model.RotationEstimator``); offered because, trained on a CPU, that regressor barely moves the
+prior (``docs/localizer-status.md``). The orientation of edges -- road borders, lane markings, kerbs,
+building outlines -- does not change when the view is moved, only when it is turned. So:
+
+1. the ground image is projected to the overhead view at the prior heading (the same ground-plane
+   homography as the method's) on a fine grid, and the cells within ``query_range_m`` of the camera are
+   kept (further out the road is a few pixels wide). Whatever stands above the road -- walls, trees, cars --
+   is smeared along the camera's rays by the projection, so edges that run along a ray are down-weighted;
+2. a histogram of edge orientation (modulo 180 deg, weighted by the gradient magnitude) is taken of that
+   view and of the satellite tile around the prior;
+3. the circular cross-correlation of the two histograms over the prior's yaw range peaks at the heading
+   error: a direction ``a`` of the world appears at ``a - delta`` in a view laid out at the prior heading
+   when the true heading is the prior's plus ``delta``.
+
+The peak is refined below one bin by a parabola. The estimate does not depend on the translation, so it
+works with a +-20 m prior; its precision is what the overhead view of a 128-px-high image allows (about
+0.7 deg median, 61 % within 1 deg, on the synthetic validation towns under the +-10 deg prior).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from localizer.projection import OverheadGrid, project_to_overhead
+
+
+@dataclass(frozen=True)
+class StructureHeadingConfig:
+    """Constants of the edge-orientation heading (chosen on validation towns 204, 206, 207)."""
+
+    grid_mpp: float = 0.1  # metres per cell of the projected ground view (0.2: 47 % within 1 deg instead of 60 %)
+    query_range_m: float = 20.0  # ground-view cells used: within this distance of the camera
+    reference_radius_m: float = 50.0  # satellite pixels used: within this distance of the tile centre
+    bin_deg: float = 0.25
+    smooth_deg: float = 1.0  # sigma of the circular Gaussian smoothing of each histogram
+    mask_margin_m: float = 1.0  # cells this close to the edge of the camera's view are dropped (the view's border is an edge)
+    # Ground-view edges within about this angle of the camera's ray through them are down-weighted (weight
+    # 1 - exp(-a^2 / 2 sigma^2)): the streaks of things above the road. 0 keeps them. Validation towns 204/206/207,
+    # within 1 / 3 deg: 0 -> 57.7 / 81.2 %, 2 -> 62.6 / 86.7, 3 -> 61.2 / 87.5, 4 -> 60.9 / 87.5.
+    radial_sigma_deg: float = 3.0
+
+
+def edge_normals(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gray image (H, W) float32, north up -> (direction of each pixel's gradient in radians CCW from east,
+    its magnitude), both (H, W)."""
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    return np.arctan2(-gy, gx), np.hypot(gx, gy)  # rows grow southwards: -gy points north
+
+
+def orientation_histogram(gray: np.ndarray, weight: np.ndarray, bin_deg: float, smooth_deg: float) -> np.ndarray:
+    """Gray image (H, W) float32, north up, and per-pixel weights (H, W) -> (180 / bin_deg,) histogram.
+
+    Bin ``i`` holds the gradient magnitude of the pixels whose edge normal points ``i * bin_deg`` degrees
+    counter-clockwise from east, modulo 180; smoothed circularly, zero mean.
+    """
+    if gray.shape != weight.shape:
+        raise ValueError(f"orientation_histogram: image {gray.shape} and weights {weight.shape} differ in shape")
+    normal_rad, magnitude = edge_normals(gray)
+    angle_deg = np.degrees(normal_rad) % 180.0
+    n_bins = int(round(180.0 / bin_deg))
+    hist, _ = np.histogram(angle_deg.ravel(), bins=n_bins, range=(0.0, 180.0), weights=(magnitude * weight).ravel())
+    half = int(math.ceil(3 * smooth_deg / bin_deg))
+    kernel = np.exp(-0.5 * (np.arange(-half, half + 1) * bin_deg / smooth_deg) ** 2)
+    padded = np.concatenate([hist[-half:], hist, hist[:half]]) if half else hist
+    smoothed = np.convolve(padded, kernel / kernel.sum(), mode="valid")
+    return smoothed - smoothed.mean()
+
+
+def histogram_rotation_deg(query: np.ndarray, reference: np.ndarray, max_deg: float, bin_deg: float) -> float:
+    """The rotation ``s`` (deg, within +-``max_deg``) maximising sum_a query(a) * reference(a + s), below one bin."""
+    if query.shape != reference.shape:
+        raise ValueError(f"histogram_rotation_deg: histograms of {query.shape} and {reference.shape} bins")
+    shifts = np.arange(-int(max_deg / bin_deg), int(max_deg / bin_deg) + 1)
+    scores = np.array([float(np.dot(query, np.roll(reference, -int(s)))) for s in shifts])
+    k = int(np.argmax(scores))
+    offset = 0.0
+    if 0 < k < len(scores) - 1:
+        left, mid, right = scores[k - 1], scores[k], scores[k + 1]
+        curvature = left - 2 * mid + right
+        if curvature < 0:
+            offset = 0.5 * (left - right) / curvature
+    return float((shifts[k] + offset) * bin_deg)
+
+
+def _gray(image_rgb: np.ndarray) -> np.ndarray:
+    return image_rgb.astype(np.float32).mean(axis=2) / 255.0
+
+
+def ground_view_histogram(
+    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaw_rad: float,
+    config: StructureHeadingConfig,
+) -> np.ndarray:
+    """The ground image (H, W, 3) uint8 with its (3, 3) intrinsics, projected at ``yaw_rad`` -> its histogram."""
+    n = 2 * int(math.ceil(config.query_range_m / config.grid_mpp))
+    grid = OverheadGrid((n, n), config.grid_mpp)
+    gray = torch.from_numpy(_gray(image_rgb))[None, None]
+    view, mask = project_to_overhead(
+        gray, grid, torch.from_numpy(np.asarray(K, np.float32))[None], torch.from_numpy(np.asarray(T_cam_body, np.float32))[None],
+        torch.tensor([body_height_m], dtype=torch.float32), torch.tensor([yaw_rad], dtype=torch.float32),
+    )
+    margin = max(1, int(round(2 * config.mask_margin_m / config.grid_mpp)) + 1)
+    inside = cv2.erode(mask[0, 0].numpy(), np.ones((margin, margin), np.uint8))
+    offsets = grid.cell_offsets_en().numpy()
+    weight = inside * (np.hypot(offsets[..., 0], offsets[..., 1]) < config.query_range_m)
+    gray_view = view[0, 0].numpy()
+    if config.radial_sigma_deg > 0:
+        T = np.asarray(T_cam_body, np.float64)
+        camera_body = -T[:3, :3].T @ T[:3, 3]  # the camera's position in the body frame (x forward, y left)
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        camera_en = np.array([c * camera_body[0] - s * camera_body[1], s * camera_body[0] + c * camera_body[1]])
+        weight = weight * along_ray_suppression(gray_view, offsets - camera_en, config.radial_sigma_deg)
+    return orientation_histogram(gray_view, weight.astype(np.float32), config.bin_deg, config.smooth_deg)
+
+
+def along_ray_suppression(gray_view: np.ndarray, offsets_en_m: np.ndarray, sigma_deg: float) -> np.ndarray:
+    """(H, W) weights in [0, 1): near 0 where a pixel's edge runs along the camera's ray through it (its
+    normal is perpendicular to the bearing), 1 - exp(-a^2 / 2 sigma^2) for an edge ``a`` degrees off the ray.
+
+    ``offsets_en_m`` (H, W, 2): each cell's east/north offset from the camera.
+    """
+    normal_rad, _ = edge_normals(gray_view)
+    bearing_rad = np.arctan2(offsets_en_m[..., 1], offsets_en_m[..., 0])
+    off_ray_deg = np.degrees(np.abs(np.remainder(normal_rad - bearing_rad, np.pi) - np.pi / 2))
+    return 1.0 - np.exp(-0.5 * (off_ray_deg / sigma_deg) ** 2)
+
+
+def satellite_histogram(tile_rgb: np.ndarray, metres_per_pixel: float, config: StructureHeadingConfig) -> np.ndarray:
+    """A north-up tile (S, S, 3) uint8 centred on the prior -> its histogram (pixels off the map, black, left out)."""
+    h, w = tile_rgb.shape[:2]
+    rows, cols = np.mgrid[0:h, 0:w]
+    radius_m = np.hypot(cols - w / 2 + 0.5, rows - h / 2 + 0.5) * metres_per_pixel
+    on_map = cv2.erode((tile_rgb.max(axis=2) > 0).astype(np.uint8), np.ones((5, 5), np.uint8))
+    weight = (radius_m < config.reference_radius_m) * on_map
+    return orientation_histogram(_gray(tile_rgb), weight.astype(np.float32), config.bin_deg, config.smooth_deg)
+
+
+def structure_heading_batch(
+    ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor, prior_yaw_rad: torch.Tensor,
+    satellite: torch.Tensor, satellite_mpp: float, max_yaw_deg: float, config: StructureHeadingConfig | None = None,
+) -> torch.Tensor:
+    """:func:`structure_heading_rad` for a training batch: ground (B, 3, H, W) and satellite (B, 3, S, S)
+    floats in [0, 1], K (B, 3, 3) at the ground images' size, T_cam_body (B, 4, 4), body_height_m and
+    prior_yaw_rad (B,) -> headings (B,) radians."""
+    def rgb(images: torch.Tensor, b: int) -> np.ndarray:
+        return (images[b].permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+
+    yaws = [
+        structure_heading_rad(rgb(ground, b), K[b].numpy(), T_cam_body[b].numpy(), float(body_height_m[b]),
+                              float(prior_yaw_rad[b]), rgb(satellite, b), satellite_mpp, max_yaw_deg, config)
+        for b in range(ground.shape[0])
+    ]
+    return torch.tensor(yaws, dtype=prior_yaw_rad.dtype)
+
+
+def structure_heading_rad(
+    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, prior_yaw_rad: float,
+    tile_rgb: np.ndarray, tile_mpp: float, max_yaw_deg: float, config: StructureHeadingConfig | None = None,
+) -> float:
+    """The heading (rad, CCW from east) within +-``max_yaw_deg`` of the prior that aligns the edges of the
+    ground view with those of the satellite tile around the prior."""
+    config = config or StructureHeadingConfig()
+    query = ground_view_histogram(image_rgb, K, T_cam_body, body_height_m, prior_yaw_rad, config)
+    reference = satellite_histogram(tile_rgb, tile_mpp, config)
+    return prior_yaw_rad + math.radians(histogram_rotation_deg(query, reference, max_yaw_deg, config.bin_deg))
