@@ -79,6 +79,7 @@ class Calibration:
     tail_peak_ratio_edges: tuple[float, ...] = ()
     along_heading_var_m2: tuple[float, ...] = (0.0,)
     across_heading_var_m2: tuple[float, ...] = (0.0,)
+    heading_tail_var_rad2: float = 0.0  # variance added to the heading's in the calibrated covariance
 
     def __post_init__(self) -> None:
         for name in ("map_offset_en_m", "tail_peak_ratio_edges", "along_heading_var_m2", "across_heading_var_m2"):
@@ -88,7 +89,8 @@ class Calibration:
         return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad, mode_delta_ncc=self.mode_delta_ncc,
                        covariance_scale=self.covariance_scale, heading_lever_m=self.heading_lever_m,
                        map_offset_en_m=self.map_offset_en_m, tail_peak_ratio_edges=self.tail_peak_ratio_edges,
-                       along_heading_var_m2=self.along_heading_var_m2, across_heading_var_m2=self.across_heading_var_m2)
+                       along_heading_var_m2=self.along_heading_var_m2, across_heading_var_m2=self.across_heading_var_m2,
+                       heading_tail_var_rad2=self.heading_tail_var_rad2)
 
 
 def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float, float, float]:
@@ -218,11 +220,12 @@ def fit_calibration(
             rules = replace(rules, covariance_scale=base.covariance_scale * scale)
     if tail_bins > 0:
         rules = fit_heading_frame_tails(registrations, truths, rules, tail_bins)
+        rules = fit_heading_tail(registrations, truths, rules)
     after = nees_summary(registrations, truths, rules)
     return Calibration(rules.temperature, yaw_sigma, rules.mode_delta_ncc, len(registrations), after["inliers"], before["mean"], after["mean"],
                        before["median"], after["median"], after["mean_without_gross"], after["gross"], source, rules.covariance_scale,
                        rules.heading_lever_m, rules.map_offset_en_m, rules.tail_peak_ratio_edges, rules.along_heading_var_m2,
-                       rules.across_heading_var_m2)
+                       rules.across_heading_var_m2, rules.heading_tail_var_rad2)
 
 
 def _added_variance(residual_m: np.ndarray, own_var_m2: np.ndarray) -> float:
@@ -282,6 +285,16 @@ def fit_heading_frame_tails(registrations: list[Registration], truths: np.ndarra
     v_along = tuple(_added_variance(along[which == b], own_along[which == b]) for b in range(bins))
     v_across = tuple(_added_variance(across[which == b], own_across[which == b]) for b in range(bins))
     return replace(rules, tail_peak_ratio_edges=edges, along_heading_var_m2=v_along, across_heading_var_m2=v_across)
+
+
+def fit_heading_tail(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> MeasurementRules:
+    """``rules`` with the variance added to the heading's fitted: the one that makes the inliers' mean
+    heading NEES 1 (0 where the heading sigma already covers the errors). The heading sigma itself is fitted
+    on the median and stays what a right heading scatters by (the core covariance)."""
+    rules = replace(rules, heading_tail_var_rad2=0.0)
+    flags, _, yaw_err, _ = _inlier_nees(registrations, truths, rules)
+    errors = yaw_err[flags]
+    return replace(rules, heading_tail_var_rad2=_added_variance(errors, np.full(errors.shape, rules.yaw_sigma_rad**2)))
 
 
 def fit_heading_lever(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> float:
@@ -371,6 +384,7 @@ def calibrate_checkpoint(
         truths.append(frame.ground_truth.as_array())
     if not regs:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")
-    source = f"{', '.join(str(d) for d in data)}; every {every}; prior {prior} (seed {prior_seed})"
+    source = (f"{', '.join(str(d) for d in data)}; every {every}; prior {prior} (seed {prior_seed}); "
+              f"heading {localizer.config.heading}")
     return fit_calibration(regs, np.stack(truths), base, source=source, scale_covariance=scale_covariance,
                            tail_bins=tail_bins)

@@ -202,8 +202,8 @@ def calibrate(
     typer.echo(f"heading lever {cal.heading_lever_m:.2f} m, map offset ({cal.map_offset_en_m[0]:.2f}, {cal.map_offset_en_m[1]:.2f}) m; "
                f"added sigma along / across the heading per peak-ratio bin (edges {edges}): {tails} m")
     typer.echo(f"temperature {cal.temperature:.4g}, covariance scale {cal.covariance_scale:.3g}, mode depth {cal.mode_delta_ncc:g} NCC, "
-               f"heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg "
-               f"({cal.inliers} inliers of {cal.frames} frames)")
+               f"heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg (+ {math.degrees(math.sqrt(cal.heading_tail_var_rad2)):.2f} deg "
+               f"added in the calibrated covariance; {cal.inliers} inliers of {cal.frames} frames)")
     typer.echo(f"3-DoF NEES of the inliers: mean {cal.nees_before:.2f} -> {cal.nees_after:.2f}, median "
                f"{cal.nees_median_before:.2f} -> {cal.nees_median_after:.2f} (a calibrated Gaussian: mean 3, median 2.37); without the {cal.gross_after} "
                f"gross failures (NEES > 16.3) the mean after is {cal.nees_after_without_gross:.2f} (calibrated: about 3)")

@@ -59,6 +59,11 @@ class MeasurementRules:
     tail_peak_ratio_edges: tuple[float, ...] = ()
     along_heading_var_m2: tuple[float, ...] = (0.0,)
     across_heading_var_m2: tuple[float, ...] = (0.0,)
+    # Variance added to the heading's (rad^2) in the calibrated covariance: the heading estimate's own heavy
+    # tail (the edge-orientation heading, localizer.structure_heading, is off by several degrees on about one
+    # frame in ten). Calibrated so that the inliers' mean heading NEES is 1; the core covariance keeps
+    # ``yaw_sigma_rad`` alone.
+    heading_tail_var_rad2: float = 0.0
     min_peak_ratio: float = 1.05  # the peak at least this many times as probable as any cell outside the mode
     max_entropy: float = 0.98  # a map flatter than this (normalised entropy) localises nothing
 
@@ -67,6 +72,8 @@ class MeasurementRules:
         if len(self.along_heading_var_m2) != n or len(self.across_heading_var_m2) != n:
             raise ValueError(f"MeasurementRules: {n - 1} peak-ratio edges need {n} along- and across-heading variances, "
                              f"got {len(self.along_heading_var_m2)} and {len(self.across_heading_var_m2)}")
+        if not self.heading_tail_var_rad2 >= 0.0:
+            raise ValueError(f"MeasurementRules: heading_tail_var_rad2 must be >= 0, got {self.heading_tail_var_rad2}")
         if list(self.tail_peak_ratio_edges) != sorted(self.tail_peak_ratio_edges):
             raise ValueError(f"MeasurementRules: tail_peak_ratio_edges must ascend, got {self.tail_peak_ratio_edges}")
 
@@ -167,13 +174,14 @@ def measurement_from_registration(reg: Registration, t_s: float, rules: Measurem
     cov_xy = rules.covariance_scale * (cov_xy + quantisation * np.eye(2))
     mean -= np.asarray(rules.map_offset_en_m, float)
 
-    def pose_covariance(position: np.ndarray) -> np.ndarray:
+    def pose_covariance(position: np.ndarray, heading_tail_rad2: float) -> np.ndarray:
         cov = np.zeros((3, 3))
         cov[:2, :2] = position
-        cov[2, 2] = rules.yaw_sigma_rad**2
+        cov[2, 2] = rules.yaw_sigma_rad**2 + heading_tail_rad2
         return with_heading_coupling(cov, float(reg.yaw_rad), rules.heading_lever_m)
 
     tail = with_heading_frame_variance(cov_xy, float(reg.yaw_rad), *rules.tail_variance_m2(peak_ratio))
     inlier = peak_ratio >= rules.min_peak_ratio and entropy <= rules.max_entropy
     return PoseMeasurement(reg.frame_index, float(t_s), float(mean[0]), float(mean[1]), float(reg.yaw_rad),
-                           pose_covariance(tail), peak_ratio, entropy, mass, bool(inlier), pose_covariance(cov_xy))
+                           pose_covariance(tail, rules.heading_tail_var_rad2), peak_ratio, entropy, mass, bool(inlier),
+                           pose_covariance(cov_xy, 0.0))

@@ -202,3 +202,32 @@ def test_measurement_rules_name_a_tail_that_does_not_fit_its_bins():
     rules = MeasurementRules(tail_peak_ratio_edges=(2.0, 5.0), along_heading_var_m2=(9.0, 4.0, 1.0), across_heading_var_m2=(3.0, 2.0, 0.5))
     assert rules.tail_variance_m2(1.5) == (9.0, 3.0) and rules.tail_variance_m2(2.0) == (4.0, 2.0)
     assert rules.tail_variance_m2(float("inf")) == (1.0, 0.5)
+
+
+def test_a_heading_with_a_heavy_tail_gets_its_added_variance_in_the_calibrated_covariance_only(tmp_path):
+    """Headings right to 0.8 deg on nine frames in ten and 6 deg off on the tenth (what the edge-orientation
+    heading does): the heading sigma stays the right ones' (the core covariance), the calibrated covariance adds
+    the variance that makes the mean heading NEES 1, and the fit is stored and read back."""
+    from fusion.calibration import fit_heading_tail, _inlier_nees
+
+    regs, truths = _frames(100, sigma_m=1.5, yaw_sigma_deg=0.8)
+    for k in range(0, 100, 10):
+        reg = regs[k]
+        wrong = reg.yaw_rad + math.radians(6.0 if k % 20 else -6.0)
+        regs[k] = Registration(reg.frame_index, reg.similarity, reg.grid, reg.tile_centre_en, reg.prior, wrong,
+                               reg.regressor_pose, reg.pose)
+    cal = fit_calibration(regs, truths)
+    assert math.degrees(cal.yaw_sigma_rad) == pytest.approx(0.8, rel=0.3)
+    rules = cal.rules()
+    assert rules.heading_tail_var_rad2 == cal.heading_tail_var_rad2 > 0
+    flags, _, yaw_err, _ = _inlier_nees(regs, truths, rules)
+    m = measurement_from_registration(regs[3], 0.0, rules)
+    assert m.cov[2, 2] == pytest.approx(rules.yaw_sigma_rad**2 + rules.heading_tail_var_rad2)
+    assert m.core_cov[2, 2] == pytest.approx(rules.yaw_sigma_rad**2)
+    assert float(np.mean(yaw_err[flags] ** 2 / m.cov[2, 2])) == pytest.approx(1.0, abs=1e-6)
+    # Without the tail the heading alone would be over-confident by far.
+    assert float(np.mean(yaw_err[flags] ** 2)) / rules.yaw_sigma_rad**2 > 4.0
+    assert fit_heading_tail(regs, truths, rules).heading_tail_var_rad2 == pytest.approx(rules.heading_tail_var_rad2)
+    assert load_calibration(save_calibration(tmp_path, cal).parent).heading_tail_var_rad2 == cal.heading_tail_var_rad2
+    with pytest.raises(ValueError, match="heading_tail_var_rad2 must be >= 0"):
+        MeasurementRules(heading_tail_var_rad2=-1.0)

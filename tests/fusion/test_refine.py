@@ -192,11 +192,12 @@ def test_a_full_disk_and_a_read_only_folder_leave_the_earlier_results_whole(refi
     out = small_disk / "out"
     shutil.copytree(result.out, out)
     before = _digests(out)
-    with open(small_disk / "filler", "wb") as f:  # fill the disk to the last byte
+    # Fill the disk to the last byte, unbuffered: a buffered file would flush its unwritten rest on close and
+    # raise there (how much is left over depends on how full the copy left the disk).
+    with open(small_disk / "filler", "wb", buffering=0) as f:
         try:
             while True:
                 f.write(b"\0" * 65536)
-                f.flush()
         except OSError as e:
             assert e.errno == errno.ENOSPC
     with pytest.raises(OSError, match="could not write") as full:

@@ -137,16 +137,17 @@ def test_the_batch_form_gives_each_frame_its_own_heading(town_frames):
 
 
 def test_the_localizer_registers_at_the_structure_heading_when_asked(town_frames):
-    """The shipped weights with ``heading="structure"``: the registration's heading is the edge estimate (the
-    regressor still reports its own), and per-area features without their tile are refused, saying why."""
+    """The shipped weights (``heading="structure"`` in their config): the registration's heading is the edge
+    estimate (the regressor still reports its own, which ``heading="regressor"`` registers at), and per-area
+    features without their tile are refused, saying why."""
     from localizer.checkpoint import SHIPPED_WEIGHTS
     from localizer.data import body_height_m
     from localizer.registration import Localizer
     from sequences.geometry import PlanarPose
 
     frames, satellite = town_frames
-    regressor = Localizer.from_checkpoint(SHIPPED_WEIGHTS)
-    structure = Localizer.from_checkpoint(SHIPPED_WEIGHTS, heading="structure")
+    regressor = Localizer.from_checkpoint(SHIPPED_WEIGHTS, heading="regressor")
+    structure = Localizer.from_checkpoint(SHIPPED_WEIGHTS)  # the shipped weights' config asks for it
     assert regressor.config.heading == "regressor" and structure.config.heading == "structure"
     g = structure.config.geometry
     frame = frames[2]
