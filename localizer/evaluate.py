@@ -2,7 +2,8 @@
 rotation stage's regressor and the full method.
 
 Rows (names as in ``metrics.json``): ``prior`` (the coarse pose itself), ``baseline_raw_ncc`` (raw
-pixels projected by the same homography at the prior heading and correlated the same way, no learning),
+pixels projected by the same homography and correlated the same way, no learning: at the prior heading, or
+at the edge-orientation heading where the method takes that one, since it learns nothing either),
 ``regressor`` (the rotation stage's own translation and heading), ``method`` (the estimated heading -- the
 rotation stage's, or the edge-orientation estimate with ``heading="structure"`` -- and the similarity map's peak).
 """
@@ -99,9 +100,10 @@ def evaluate(
     for _, frame, tile in frames_with_tiles(data, g, every, prior, prior_seed, max_frames, progress):
         p = frame.prior
         reg = localizer.register(frame, tile)
-        de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), p.yaw_rad, tile, g)
+        baseline_yaw = reg.yaw_rad if localizer.config.heading == "structure" else p.yaw_rad
+        de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), baseline_yaw, tile, g)
         estimates["prior"].append(p.as_array())
-        estimates["baseline_raw_ncc"].append(np.array([p.x_m + de, p.y_m + dn, p.yaw_rad]))
+        estimates["baseline_raw_ncc"].append(np.array([p.x_m + de, p.y_m + dn, baseline_yaw]))
         estimates["regressor"].append(reg.regressor_pose.as_array())
         estimates["method"].append(reg.pose.as_array())
         truths.append(frame.ground_truth.as_array())
