@@ -34,6 +34,7 @@ from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.config import LocalizerConfig, cpu_config, paper_config
 from localizer.correlation import subpixel_peak
 from localizer.model import RotationEstimator, TranslationEstimator
+from localizer.structure_heading import structure_heading_rad
 from localizer.registration import Localizer, Registration
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose
@@ -91,8 +92,9 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     hb, yaw = torch.tensor([0.93]), torch.tensor([0.3])
     rows: list[tuple[str, float, float | None]] = []
     with torch.no_grad():
-        rows.append(("rotation stage (extractor x2 + regressor)", best_of(lambda: rot.forward_ground(ground, K, T, hb, yaw, sat), repeats, warm_up=True),
-                     conv_flops(rot.extractor, ground) + conv_flops(rot.extractor, sat)))
+        if config.heading == "regressor":  # otherwise a registration does not run the rotation stage
+            rows.append(("rotation stage (extractor x2 + regressor)", best_of(lambda: rot.forward_ground(ground, K, T, hb, yaw, sat), repeats, warm_up=True),
+                         conv_flops(rot.extractor, ground) + conv_flops(rot.extractor, sat)))
         feats, conf = tr.ground_extractor(ground)
         rows.append(("ground features", best_of(lambda: tr.ground_extractor(ground), repeats, warm_up=True), conv_flops(tr.ground_extractor, ground)))
         rows.append(("satellite features", best_of(lambda: tr.satellite_features(sat), repeats, warm_up=True), conv_flops(tr.satellite_extractor, sat)))
@@ -102,6 +104,12 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
         rows.append(("correlation (FFT weighted NCC)", best_of(lambda: tr.similarity(kernels, mask, sat_feats), repeats, warm_up=True), None))
         sim = tr.similarity(kernels, mask, sat_feats)[0, 0]
         rows.append(("sub-cell peak", best_of(lambda: subpixel_peak(sim), repeats, warm_up=True), None))
+    if config.heading == "structure":  # the edge-orientation heading replaces the regressor's (numpy and OpenCV)
+        image_u8 = (ground[0].permute(1, 2, 0) * 255).to(torch.uint8).numpy()
+        tile_u8 = (sat[0].permute(1, 2, 0) * 255).to(torch.uint8).numpy()
+        rows.append(("structure heading (edge orientations)", best_of(lambda: structure_heading_rad(
+            image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, tile_u8, g.satellite_mpp, config.prior.max_yaw_deg,
+            config.structure_heading), repeats, warm_up=True), None))
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
     rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True), None))
@@ -148,7 +156,11 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
         start = time.perf_counter()
         localizer.register(f, satellite.cut_tile((f.prior.x_m, f.prior.y_m), g.satellite_px, g.satellite_mpp))
         middle = time.perf_counter()
-        localizer.register(f, None, features=area.tile((f.prior.x_m, f.prior.y_m)))
+        features = area.tile((f.prior.x_m, f.prior.y_m), rotation=localizer.config.heading == "regressor")
+        # The structure heading reads the tile's pixels: cut at the features' lattice point, as g2s refine does.
+        tile = (satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
+                if localizer.config.heading == "structure" else None)
+        localizer.register(f, tile, features=features)
         per_pair += middle - start
         per_area += time.perf_counter() - middle
     per_pair, per_area = per_pair / frames, per_area / frames

@@ -216,7 +216,8 @@ def save_registration(path: Path, reg: Registration) -> None:
         "frame": np.array(reg.frame_index), "similarity": reg.similarity,
         "grid": np.array([g.size_hw[0], g.size_hw[1], g.crop_row, g.crop_col, g.metres_per_cell], dtype=np.float64),
         "tile_centre_en": np.array(reg.tile_centre_en), "prior": reg.prior.as_array(), "yaw": np.array(reg.yaw_rad),
-        "regressor_pose": reg.regressor_pose.as_array(), "pose": reg.pose.as_array(),
+        "regressor_pose": np.full(3, np.nan) if reg.regressor_pose is None else reg.regressor_pose.as_array(),
+        "pose": reg.pose.as_array(),
     }
     if reg.views is not None:
         arrays.update(confidence=reg.views.confidence.astype(np.float16), overhead=reg.views.overhead.astype(np.float16),
@@ -242,7 +243,8 @@ def load_registration(path: Path, views: bool = True) -> Registration:
             frame_index=int(z["frame"]), similarity=z["similarity"], grid=CorrelationGrid((int(h), int(w)), int(r), int(c), float(mpc)),
             tile_centre_en=(float(z["tile_centre_en"][0]), float(z["tile_centre_en"][1])),
             prior=PlanarPose.from_array(z["prior"]), yaw_rad=float(z["yaw"]),
-            regressor_pose=PlanarPose.from_array(z["regressor_pose"]), pose=PlanarPose.from_array(z["pose"]),
+            regressor_pose=None if np.isnan(z["regressor_pose"]).any() else PlanarPose.from_array(z["regressor_pose"]),
+            pose=PlanarPose.from_array(z["pose"]),
             views=load_views(path) if views else None,
         )
 
@@ -300,7 +302,7 @@ def registrations(inputs: RefineInputs, out: Path, keyframes: list[int], progres
                 tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
                 reg = inputs.localizer.register(frame, tile, keep_views=True)
             else:
-                features = area.tile((p.x_m, p.y_m))
+                features = area.tile((p.x_m, p.y_m), rotation=inputs.localizer.config.heading == "regressor")
                 tile = None  # the structure heading reads the tile's pixels: cut at the features' lattice point
                 if inputs.localizer.config.heading == "structure":
                     tile = inputs.satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)

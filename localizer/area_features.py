@@ -34,7 +34,7 @@ class TileFeatures:
     """The satellite features of one tile, as the two stages see them."""
 
     centre_en: tuple[float, float]  # the tile's (snapped) centre, local east/north metres
-    rotation: torch.Tensor  # (1, Cr, n, n) the rotation stage's features
+    rotation: torch.Tensor | None  # (1, Cr, n, n) the rotation stage's features (None: left out)
     translation: torch.Tensor  # (1, Ct, n, n) the translation stage's features
 
 
@@ -116,9 +116,11 @@ class AreaFeatures:
         f = self.geometry.feature_mpp
         return (round(centre_en[0] / f) * f, round(centre_en[1] / f) * f)
 
-    def tile(self, centre_en: tuple[float, float]) -> TileFeatures:
-        """Features of the tile at the lattice point nearest ``centre_en``."""
+    def tile(self, centre_en: tuple[float, float], rotation: bool = True) -> TileFeatures:
+        """Features of the tile at the lattice point nearest ``centre_en``; ``rotation=False`` leaves out the
+        rotation stage's (where the heading does not come from it), and computes none of its blocks."""
         f, n = self.geometry.feature_mpp, self.geometry.feature_cells
         a, b = round(centre_en[0] / f), round(centre_en[1] / f)
         row0, col0 = -b - n // 2, a - n // 2  # a tile centred on lattice point (a, b) spans n cells around it
-        return TileFeatures((a * f, b * f), self._rotation.cells(row0, col0, n), self._translation.cells(row0, col0, n))
+        return TileFeatures((a * f, b * f), self._rotation.cells(row0, col0, n) if rotation else None,
+                            self._translation.cells(row0, col0, n))

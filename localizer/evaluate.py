@@ -99,7 +99,7 @@ def evaluate(
     truths: list[np.ndarray] = []
     for _, frame, tile in frames_with_tiles(data, g, every, prior, prior_seed, max_frames, progress):
         p = frame.prior
-        reg = localizer.register(frame, tile)
+        reg = localizer.register(frame, tile, regressor=True)
         baseline_yaw = reg.yaw_rad if localizer.config.heading == "structure" else p.yaw_rad
         de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), baseline_yaw, tile, g)
         estimates["prior"].append(p.as_array())

@@ -23,12 +23,13 @@ class OverheadGrid:
 
     size_hw: tuple[int, int]
     metres_per_cell: float
+    centre_en_m: tuple[float, float] = (0.0, 0.0)  # the grid centre's east/north offset from the body's ground point
 
     def cell_offsets_en(self, device: torch.device | None = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """(H, W, 2) east, north offsets in metres of every cell centre from the grid centre."""
+        """(H, W, 2) east, north offsets in metres of every cell centre from the body's ground point."""
         h, w = self.size_hw
-        cols = (torch.arange(w, device=device, dtype=dtype) - w / 2 + 0.5) * self.metres_per_cell
-        rows = -(torch.arange(h, device=device, dtype=dtype) - h / 2 + 0.5) * self.metres_per_cell
+        cols = (torch.arange(w, device=device, dtype=dtype) - w / 2 + 0.5) * self.metres_per_cell + self.centre_en_m[0]
+        rows = -(torch.arange(h, device=device, dtype=dtype) - h / 2 + 0.5) * self.metres_per_cell + self.centre_en_m[1]
         north, east = torch.meshgrid(rows, cols, indexing="ij")
         return torch.stack([east, north], dim=-1)
 

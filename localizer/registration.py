@@ -37,7 +37,7 @@ class Registration:
     tile_centre_en: tuple[float, float]  # local east/north of the tile centre (the prior, or the lattice point nearest it)
     prior: PlanarPose
     yaw_rad: float  # estimated heading
-    regressor_pose: PlanarPose  # the rotation stage's own (coarse) translation and heading
+    regressor_pose: PlanarPose | None  # the rotation stage's own (coarse) translation and heading; None: not run
     pose: PlanarPose  # the similarity map's peak (sub-cell) with the estimated heading
     views: "RegistrationViews | None" = None  # what the network saw, for inspection (rerun); kept on request
     # -d(lateral peak)/d(heading) in metres per radian, measured on request (Localizer.register(heading_step_deg=)):
@@ -115,15 +115,16 @@ class Localizer:
     @torch.no_grad()
     def register(self, frame: Frame, tile: SatelliteTile | None, prior: PlanarPose | None = None, keep_views: bool = False,
                  features: TileFeatures | None = None, yaw_rad: float | None = None,
-                 heading_step_deg: float | None = None) -> Registration:
+                 heading_step_deg: float | None = None, regressor: bool | None = None) -> Registration:
         """Register one frame against a north-up tile centred on its prior (at the configured size and m/px).
 
         ``features``: the tile's satellite features computed beforehand (:meth:`area_features`); then the
         tile is not run through the extractors (and may be None), and its centre is the features' lattice point.
         ``keep_views`` keeps the confidence map and the projected overhead features in ``Registration.views``.
-        ``yaw_rad``: register at this heading instead of the estimated one (the regressor still runs for
-        ``regressor_pose``). The estimated heading is the rotation stage's, or with ``config.heading ==
-        "structure"`` the edge-orientation estimate (``localizer.structure_heading``; it needs ``tile``). ``heading_step_deg``: also measure how far the peak moves across the road per radian
+        ``yaw_rad``: register at this heading instead of the estimated one. The estimated heading is the
+        rotation stage's, or with ``config.heading == "structure"`` the edge-orientation estimate
+        (``localizer.structure_heading``; it needs ``tile``). ``regressor``: run the rotation stage for
+        ``regressor_pose`` (default: where the heading comes from it; otherwise ``regressor_pose`` is None). ``heading_step_deg``: also measure how far the peak moves across the road per radian
         of heading (``Registration.heading_lever_m``), re-projecting at +-this step (two more correlations).
         """
         geometry = self.config.geometry
@@ -160,10 +161,16 @@ class Localizer:
                          torch.tensor([body_height_m(frame)]), ground.shape[-2:])
         yaw0 = torch.tensor([prior.yaw_rad], dtype=torch.float32)
 
-        units = self.rotation.forward_ground(ground, camera.K, camera.T_cam_body, camera.height_m, yaw0, sat,
-                                             None if features is None else features.rotation)
-        shift, dyaw = self.rotation.to_metric(units)
-        regressor_yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
+        regressor_pose = None
+        from_regressor = self.config.heading == "regressor"
+        if (from_regressor and yaw_rad is None) or (from_regressor if regressor is None else regressor):
+            if features is not None and features.rotation is None:
+                raise ValueError(f"frame {frame.index}: the rotation stage runs, but the satellite features given hold none of its own")
+            units = self.rotation.forward_ground(ground, camera.K, camera.T_cam_body, camera.height_m, yaw0, sat,
+                                                 None if features is None else features.rotation)
+            shift, dyaw = self.rotation.to_metric(units)
+            regressor_yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
+            regressor_pose = PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), regressor_yaw)
         if yaw_rad is not None:
             yaw = float(wrap_angle_rad(yaw_rad))
         elif self.config.heading == "structure":
@@ -171,7 +178,7 @@ class Localizer:
                 image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, tile.image, tile.grid.metres_per_pixel,
                 self.config.prior.max_yaw_deg, self.config.structure_heading)))
         else:
-            yaw = regressor_yaw
+            yaw = regressor_pose.yaw_rad
         feats, conf = self.translation.ground_extractor(ground)
         sat_feats = self.translation.satellite_features(sat) if features is None else features.translation
         sim, proj_conf, projected = self._similarity_at(feats, conf, camera, yaw, sat_feats)
@@ -193,7 +200,7 @@ class Localizer:
             tile_centre_en=(cx, cy),
             prior=prior,
             yaw_rad=yaw,
-            regressor_pose=PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), regressor_yaw),
+            regressor_pose=regressor_pose,
             pose=PlanarPose(cx + de, cy + dn, yaw),
             views=views,
             heading_lever_m=lever,

@@ -22,6 +22,7 @@ works with a +-20 m prior; its precision is what the overhead view of a 128-px-h
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -48,12 +49,28 @@ class StructureHeadingConfig:
     radial_sigma_deg: float = 3.0
 
 
-def edge_normals(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def edge_normals(gray: np.ndarray, used: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Gray image (H, W) float32, north up -> (direction of each pixel's gradient in radians CCW from east,
-    its magnitude), both (H, W)."""
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+    its magnitude), both (H, W), or both (N,) for the pixels of the boolean mask ``used`` (H, W) only.
+    Scharr's derivative: of the 3x3 ones, the one whose direction depends least on the pixel grid."""
+    gx = cv2.Scharr(gray, cv2.CV_32F, 1, 0)
+    gy = cv2.Scharr(gray, cv2.CV_32F, 0, 1)
+    if used is not None:
+        gx, gy = gx[used], gy[used]
     return np.arctan2(-gy, gx), np.hypot(gx, gy)  # rows grow southwards: -gy points north
+
+
+def angle_histogram(angles_deg: np.ndarray, weights: np.ndarray, bin_deg: float, smooth_deg: float) -> np.ndarray:
+    """Edge-normal directions (N,) in degrees CCW from east with their weights (N,) -> the (180 / bin_deg,)
+    histogram modulo 180 deg, smoothed circularly by a Gaussian of ``smooth_deg``, zero mean."""
+    n_bins = int(round(180.0 / bin_deg))
+    index = np.floor(np.remainder(angles_deg, 180.0) / bin_deg).astype(np.int64) % n_bins
+    hist = np.bincount(index, weights=weights, minlength=n_bins).astype(np.float64)
+    half = int(math.ceil(3 * smooth_deg / bin_deg))
+    kernel = np.exp(-0.5 * (np.arange(-half, half + 1) * bin_deg / smooth_deg) ** 2)
+    padded = np.concatenate([hist[-half:], hist, hist[:half]]) if half else hist
+    smoothed = np.convolve(padded, kernel / kernel.sum(), mode="valid")
+    return smoothed - smoothed.mean()
 
 
 def orientation_histogram(gray: np.ndarray, weight: np.ndarray, bin_deg: float, smooth_deg: float) -> np.ndarray:
@@ -64,15 +81,9 @@ def orientation_histogram(gray: np.ndarray, weight: np.ndarray, bin_deg: float, 
     """
     if gray.shape != weight.shape:
         raise ValueError(f"orientation_histogram: image {gray.shape} and weights {weight.shape} differ in shape")
-    normal_rad, magnitude = edge_normals(gray)
-    angle_deg = np.degrees(normal_rad) % 180.0
-    n_bins = int(round(180.0 / bin_deg))
-    hist, _ = np.histogram(angle_deg.ravel(), bins=n_bins, range=(0.0, 180.0), weights=(magnitude * weight).ravel())
-    half = int(math.ceil(3 * smooth_deg / bin_deg))
-    kernel = np.exp(-0.5 * (np.arange(-half, half + 1) * bin_deg / smooth_deg) ** 2)
-    padded = np.concatenate([hist[-half:], hist, hist[:half]]) if half else hist
-    smoothed = np.convolve(padded, kernel / kernel.sum(), mode="valid")
-    return smoothed - smoothed.mean()
+    used = weight > 0
+    normal_rad, magnitude = edge_normals(gray, used)
+    return angle_histogram(np.degrees(normal_rad), magnitude * weight[used], bin_deg, smooth_deg)
 
 
 def histogram_rotation_deg(query: np.ndarray, reference: np.ndarray, max_deg: float, bin_deg: float) -> float:
@@ -95,52 +106,65 @@ def _gray(image_rgb: np.ndarray) -> np.ndarray:
     return image_rgb.astype(np.float32).mean(axis=2) / 255.0
 
 
+@functools.lru_cache(maxsize=8)
+def _forward_view(range_m: float, mpp: float) -> tuple[OverheadGrid, np.ndarray, np.ndarray]:
+    """The grid of the ground view, laid out forward-up (the body's x axis as the grid's north, its right as
+    east; the camera's field of view lies ahead), with each cell's (east, north) offset (H, W, 2) from the
+    body and whether it lies within ``range_m`` of the body (H, W)."""
+    rows, cols = int(math.ceil(range_m / mpp)), 2 * int(math.ceil(range_m / mpp))
+    grid = OverheadGrid((rows, cols), mpp, centre_en_m=(0.0, rows * mpp / 2))
+    offsets = grid.cell_offsets_en().numpy()
+    return grid, offsets, np.hypot(offsets[..., 0], offsets[..., 1]) < range_m
+
+
 def ground_view_histogram(
     image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaw_rad: float,
     config: StructureHeadingConfig,
 ) -> np.ndarray:
-    """The ground image (H, W, 3) uint8 with its (3, 3) intrinsics, projected at ``yaw_rad`` -> its histogram."""
-    n = 2 * int(math.ceil(config.query_range_m / config.grid_mpp))
-    grid = OverheadGrid((n, n), config.grid_mpp)
+    """The ground image (H, W, 3) uint8 with its (3, 3) intrinsics, projected at ``yaw_rad`` -> its histogram.
+
+    The view is projected forward-up (only the half-plane ahead of the body is sampled) and its edge
+    directions turned into the world by ``yaw_rad - 90 deg``.
+    """
+    grid, offsets, near = _forward_view(config.query_range_m, config.grid_mpp)
     gray = torch.from_numpy(_gray(image_rgb))[None, None]
-    view, mask = project_to_overhead(
+    view, mask = project_to_overhead(  # heading 90 deg: the body's x axis along the grid's north
         gray, grid, torch.from_numpy(np.asarray(K, np.float32))[None], torch.from_numpy(np.asarray(T_cam_body, np.float32))[None],
-        torch.tensor([body_height_m], dtype=torch.float32), torch.tensor([yaw_rad], dtype=torch.float32),
+        torch.tensor([body_height_m], dtype=torch.float32), torch.tensor([math.pi / 2], dtype=torch.float32),
     )
     margin = max(1, int(round(2 * config.mask_margin_m / config.grid_mpp)) + 1)
-    inside = cv2.erode(mask[0, 0].numpy(), np.ones((margin, margin), np.uint8))
-    offsets = grid.cell_offsets_en().numpy()
-    weight = inside * (np.hypot(offsets[..., 0], offsets[..., 1]) < config.query_range_m)
-    gray_view = view[0, 0].numpy()
+    used = (cv2.erode(mask[0, 0].numpy(), np.ones((margin, margin), np.uint8)) > 0) & near
+    normal_rad, weight = edge_normals(view[0, 0].numpy(), used)
     if config.radial_sigma_deg > 0:
         T = np.asarray(T_cam_body, np.float64)
-        camera_body = -T[:3, :3].T @ T[:3, 3]  # the camera's position in the body frame (x forward, y left)
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        camera_en = np.array([c * camera_body[0] - s * camera_body[1], s * camera_body[0] + c * camera_body[1]])
-        weight = weight * along_ray_suppression(gray_view, offsets - camera_en, config.radial_sigma_deg)
-    return orientation_histogram(gray_view, weight.astype(np.float32), config.bin_deg, config.smooth_deg)
+        camera_body = -T[:3, :3].T @ T[:3, 3]  # the camera in the body frame (x forward, y left): east -y, north x
+        rays = offsets[used] - np.array([-camera_body[1], camera_body[0]])
+        weight = weight * along_ray_suppression(normal_rad, np.arctan2(rays[:, 1], rays[:, 0]), config.radial_sigma_deg)
+    return angle_histogram(np.degrees(normal_rad + yaw_rad - math.pi / 2), weight, config.bin_deg, config.smooth_deg)
 
 
-def along_ray_suppression(gray_view: np.ndarray, offsets_en_m: np.ndarray, sigma_deg: float) -> np.ndarray:
-    """(H, W) weights in [0, 1): near 0 where a pixel's edge runs along the camera's ray through it (its
-    normal is perpendicular to the bearing), 1 - exp(-a^2 / 2 sigma^2) for an edge ``a`` degrees off the ray.
-
-    ``offsets_en_m`` (H, W, 2): each cell's east/north offset from the camera.
-    """
-    normal_rad, _ = edge_normals(gray_view)
-    bearing_rad = np.arctan2(offsets_en_m[..., 1], offsets_en_m[..., 0])
+def along_ray_suppression(normal_rad: np.ndarray, bearing_rad: np.ndarray, sigma_deg: float) -> np.ndarray:
+    """Weights in [0, 1) of edges with these normals (N,) seen along these bearings from the camera (N,): near 0
+    where the edge runs along the ray (its normal perpendicular to the bearing), 1 - exp(-a^2 / 2 sigma^2) for an
+    edge ``a`` degrees off the ray."""
     off_ray_deg = np.degrees(np.abs(np.remainder(normal_rad - bearing_rad, np.pi) - np.pi / 2))
     return 1.0 - np.exp(-0.5 * (off_ray_deg / sigma_deg) ** 2)
+
+
+@functools.lru_cache(maxsize=8)
+def _disc(h: int, w: int, radius_px: float) -> np.ndarray:
+    rows, cols = np.mgrid[0:h, 0:w]
+    return np.hypot(cols - w / 2 + 0.5, rows - h / 2 + 0.5) < radius_px
 
 
 def satellite_histogram(tile_rgb: np.ndarray, metres_per_pixel: float, config: StructureHeadingConfig) -> np.ndarray:
     """A north-up tile (S, S, 3) uint8 centred on the prior -> its histogram (pixels off the map, black, left out)."""
     h, w = tile_rgb.shape[:2]
-    rows, cols = np.mgrid[0:h, 0:w]
-    radius_m = np.hypot(cols - w / 2 + 0.5, rows - h / 2 + 0.5) * metres_per_pixel
-    on_map = cv2.erode((tile_rgb.max(axis=2) > 0).astype(np.uint8), np.ones((5, 5), np.uint8))
-    weight = (radius_m < config.reference_radius_m) * on_map
-    return orientation_histogram(_gray(tile_rgb), weight.astype(np.float32), config.bin_deg, config.smooth_deg)
+    used = _disc(h, w, config.reference_radius_m / metres_per_pixel)
+    if not tile_rgb.all():  # a tile reaching off its map: leave out the black and a border around it
+        used = used & (cv2.erode((tile_rgb.max(axis=2) > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
+    normal_rad, magnitude = edge_normals(_gray(tile_rgb), used)
+    return angle_histogram(np.degrees(normal_rad), magnitude, config.bin_deg, config.smooth_deg)
 
 
 def structure_heading_batch(

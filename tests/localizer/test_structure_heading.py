@@ -159,8 +159,17 @@ def test_the_localizer_registers_at_the_structure_heading_when_asked(town_frames
     expected = structure_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad,
                                      tile.image, g.satellite_mpp, 10.0)
     assert by_structure.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
-    assert by_structure.regressor_pose == by_regressor.regressor_pose
     assert by_regressor.yaw_rad == pytest.approx(by_regressor.regressor_pose.yaw_rad, abs=1e-9)
+    # The rotation stage runs only where asked (g2s evaluate's regressor row) when the heading is not its own.
+    assert by_structure.regressor_pose is None
+    asked = structure.register(frame, tile, prior=prior, regressor=True)
+    assert asked.regressor_pose == by_regressor.regressor_pose and asked.yaw_rad == by_structure.yaw_rad
     area = structure.area_features(satellite)
     with pytest.raises(ValueError, match="'structure' heading reads the satellite tile's pixels"):
         structure.register(frame, None, prior=prior, features=area.tile((prior.x_m, prior.y_m)))
+    # Per-area features without the rotation stage's: enough for the structure heading, refused for the regressor.
+    features = area.tile((prior.x_m, prior.y_m), rotation=False)
+    snapped = satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
+    assert features.rotation is None and structure.register(frame, snapped, prior=prior, features=features).regressor_pose is None
+    with pytest.raises(ValueError, match="holds none of its own|hold none of its own"):
+        regressor.register(frame, None, prior=prior, features=features)
