@@ -173,3 +173,21 @@ def test_the_localizer_registers_at_the_structure_heading_when_asked(town_frames
     assert features.rotation is None and structure.register(frame, snapped, prior=prior, features=features).regressor_pose is None
     with pytest.raises(ValueError, match="holds none of its own|hold none of its own"):
         regressor.register(frame, None, prior=prior, features=features)
+
+
+def test_the_papers_table_takes_the_baseline_at_the_methods_heading_only_where_that_learns_nothing(tiny_town):
+    """``g2s evaluate``'s rows: with the structure heading the raw-pixel baseline registers at it (its yaw figures
+    are the method's); with the rotation stage's, at the prior heading (its yaw figures are the prior's)."""
+    from localizer.checkpoint import SHIPPED_WEIGHTS
+    from localizer.evaluate import evaluate
+
+    yaw_keys = ("yaw_within_1deg", "yaw_within_3deg", "yaw_median_deg")
+    structure = evaluate([tiny_town.out], SHIPPED_WEIGHTS, every=4, heading="structure")
+    regressor = evaluate([tiny_town.out], SHIPPED_WEIGHTS, every=4, heading="regressor")
+    assert structure["prior"]["frames"] == regressor["prior"]["frames"] >= 5
+    for key in yaw_keys:
+        assert structure["baseline_raw_ncc"][key] == structure["method"][key]
+        assert regressor["baseline_raw_ncc"][key] == regressor["prior"][key]
+        assert regressor["method"][key] == regressor["regressor"][key]
+    # The structure heading is closer to the truth than the prior under the paper's +-10 deg protocol.
+    assert structure["method"]["yaw_median_deg"] < structure["prior"]["yaw_median_deg"]
