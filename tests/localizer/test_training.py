@@ -148,3 +148,31 @@ def test_two_processes_under_torchrun_train_what_one_process_averaging_two_batch
     # The schedule really was split: one process taking one batch per step trains something else.
     alone = train(stage, towns, tmp_path / "alone", cfg, rotation_run if stage == "translation" else None)
     assert alone.losses[1:] != pytest.approx(single.losses[1:], abs=1e-5)
+
+
+def test_translation_trains_at_the_structure_heading_without_the_rotation_stage(towns_without_ground_truth, rotation_run,
+                                                                               tmp_path, monkeypatch):
+    """With ``heading = "structure"`` each translation step takes its headings from the edge orientations of its
+    own ground images and tiles (no ground truth: the logs have none), and never runs the rotation regressor."""
+    import localizer.train as train_module
+    from localizer.model import RotationEstimator
+
+    calls = []
+    real = train_module.structure_heading_batch
+
+    def counting(ground, K, T_cam_body, body_height_m, prior_yaw_rad, satellite, *rest):
+        yaw = real(ground, K, T_cam_body, body_height_m, prior_yaw_rad, satellite, *rest)
+        calls.append((ground.shape[0], float((yaw - prior_yaw_rad).abs().max())))
+        return yaw
+
+    def no_regressor(*_args, **_kwargs):
+        raise AssertionError("the rotation stage ran")
+
+    monkeypatch.setattr(train_module, "structure_heading_batch", counting)
+    monkeypatch.setattr(RotationEstimator, "forward_ground", no_regressor)
+    config = dataclasses.replace(_config(4), heading="structure")
+    result = train("translation", towns_without_ground_truth, tmp_path / "tr", config, rotation_run)
+    assert len(calls) == 4 and all(b == 3 for b, _ in calls)
+    assert all(turn <= np.radians(config.prior.max_yaw_deg) + 1e-6 for _, turn in calls)
+    assert any(turn > 0 for _, turn in calls)  # the headings are the estimate's, not the prior's
+    assert load_checkpoint(result.run_dir)["config"]["heading"] == "structure" and np.all(np.isfinite(result.losses))
