@@ -124,8 +124,9 @@ class Localizer:
         ``yaw_rad``: register at this heading instead of the estimated one. The estimated heading is the
         rotation stage's, or with ``config.heading == "structure"`` the edge-orientation estimate
         (``localizer.structure_heading``; it needs ``tile``). ``regressor``: run the rotation stage for
-        ``regressor_pose`` (default: where the heading comes from it; otherwise ``regressor_pose`` is None). ``heading_step_deg``: also measure how far the peak moves across the road per radian
-        of heading (``Registration.heading_lever_m``), re-projecting at +-this step (two more correlations).
+        ``regressor_pose`` (default: where the heading comes from it; otherwise ``regressor_pose`` is None).
+        ``heading_step_deg``: also measure how far the peak moves across the road per radian of heading
+        (``Registration.heading_lever_m``), re-projecting at +-this step (two more correlations).
         """
         geometry = self.config.geometry
         prior = prior or frame.prior
@@ -162,8 +163,9 @@ class Localizer:
         yaw0 = torch.tensor([prior.yaw_rad], dtype=torch.float32)
 
         regressor_pose = None
-        from_regressor = self.config.heading == "regressor"
-        if (from_regressor and yaw_rad is None) or (from_regressor if regressor is None else regressor):
+        heading_from_regressor = self.config.heading == "regressor" and yaw_rad is None
+        run_regressor = self.config.heading == "regressor" if regressor is None else regressor
+        if heading_from_regressor or run_regressor:
             if features is not None and features.rotation is None:
                 raise ValueError(f"frame {frame.index}: the rotation stage runs, but the satellite features given hold none of its own")
             units = self.rotation.forward_ground(ground, camera.K, camera.T_cam_body, camera.height_m, yaw0, sat,
