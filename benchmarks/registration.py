@@ -31,9 +31,10 @@ from localizer.allocator import keep_freed_memory
 
 from fusion.measurement import MeasurementRules, measurement_from_registration
 from localizer.checkpoint import SHIPPED_WEIGHTS
-from localizer.config import LocalizerConfig, cpu_config, paper_config
+from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig, cpu_config, paper_config
 from localizer.correlation import subpixel_peak
 from localizer.model import RotationEstimator, TranslationEstimator
+from localizer.edge_alignment import edge_alignment_heading_rad, resample_tile
 from localizer.structure_heading import structure_heading_rad
 from localizer.registration import Localizer, Registration
 from sequences.drive_log import Frame
@@ -104,12 +105,17 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
         rows.append(("correlation (FFT weighted NCC)", best_of(lambda: tr.similarity(kernels, mask, sat_feats), repeats, warm_up=True), None))
         sim = tr.similarity(kernels, mask, sat_feats)[0, 0]
         rows.append(("sub-cell peak", best_of(lambda: subpixel_peak(sim), repeats, warm_up=True), None))
-    if config.heading == "structure":  # the edge-orientation heading replaces the regressor's (numpy and OpenCV)
+    if config.heading in HEADINGS_FROM_TILE_PIXELS:  # a no-learning heading replaces the regressor's (numpy and OpenCV)
         image_u8 = (ground[0].permute(1, 2, 0) * 255).to(torch.uint8).numpy()
         tile_u8 = (sat[0].permute(1, 2, 0) * 255).to(torch.uint8).numpy()
         rows.append(("structure heading (edge orientations)", best_of(lambda: structure_heading_rad(
             image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, tile_u8, g.satellite_mpp, config.prior.max_yaw_deg,
             config.structure_heading), repeats, warm_up=True), None))
+    if config.heading == "edges":  # the sweep of dense edge alignments (its acceptance does not change the work)
+        ea = config.edge_alignment
+        crop = resample_tile(tile_u8, g.satellite_mpp, ea.tile_px, ea.grid_mpp)
+        rows.append(("edge alignment (heading sweep)", best_of(lambda: edge_alignment_heading_rad(
+            image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, crop, ea), repeats, warm_up=True), None))
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
     rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True), None))
@@ -148,19 +154,25 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
     localizer.register(drive[0], satellite.cut_tile((drive[0].prior.x_m, drive[0].prior.y_m), g.satellite_px, g.satellite_mpp))
     # The two modes frame by frame in turn, so that the machine's drift during the run falls on both alike; the
     # per-area mode's blocks are computed as the drive reaches them, inside its own timings.
+    spec = localizer.detail_tile_spec()
+
+    def detail(tile):  # the "edges" heading's fine crop, cut as g2s refine cuts it
+        return None if spec is None else satellite.cut_tile(tile.grid.centre_en, spec[0], spec[1], allow_outside=True)
+
     per_pair = per_area = 0.0
     start = time.perf_counter()
     area = localizer.area_features(satellite)
     per_area += time.perf_counter() - start
     for f in drive:
         start = time.perf_counter()
-        localizer.register(f, satellite.cut_tile((f.prior.x_m, f.prior.y_m), g.satellite_px, g.satellite_mpp))
+        tile = satellite.cut_tile((f.prior.x_m, f.prior.y_m), g.satellite_px, g.satellite_mpp)
+        localizer.register(f, tile, detail_tile=detail(tile))
         middle = time.perf_counter()
         features = area.tile((f.prior.x_m, f.prior.y_m), rotation=localizer.config.heading == "regressor")
-        # The structure heading reads the tile's pixels: cut at the features' lattice point, as g2s refine does.
+        # The no-learning headings read the tile's pixels: cut at the features' lattice point, as g2s refine does.
         tile = (satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
-                if localizer.config.heading == "structure" else None)
-        localizer.register(f, tile, features=features)
+                if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS else None)
+        localizer.register(f, tile, features=features, detail_tile=None if tile is None else detail(tile))
         per_pair += middle - start
         per_area += time.perf_counter() - middle
     per_pair, per_area = per_pair / frames, per_area / frames

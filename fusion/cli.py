@@ -156,8 +156,8 @@ def evaluate(
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")] = None,
     prior: Annotated[str, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")] = "uniform",
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
-    heading: Annotated[str | None, typer.Option(help="The method's heading: regressor (the paper's rotation stage) or "
-                                                "structure (edge orientations, not the paper's); default: the checkpoint's.")] = None,
+    heading: Annotated[str | None, typer.Option(help="The method's heading: regressor (the paper's rotation stage), "
+                                                "structure (edge orientations) or edges (those aligned in place; neither is the paper's); default: the checkpoint's.")] = None,
 ) -> None:
     """The paper's table (prior, raw-pixel baseline, regressor, method) on held-out frames."""
     from localizer.evaluate import evaluate as run_evaluation
@@ -298,8 +298,8 @@ def refine(
                                                          "(faster; less accurate with the shipped weights).")] = "per-frame",
     factor_covariance: Annotated[str, typer.Option(help="core: the measurement factors take a right registration's covariance "
                                                         "under the robust kernel; calibrated: the tail-widened one (NEES 3).")] = "core",
-    heading: Annotated[str | None, typer.Option(help="The registrations' heading: regressor (the paper's rotation stage) or "
-                                                "structure (edge orientations, not the paper's); default: the checkpoint's.")] = None,
+    heading: Annotated[str | None, typer.Option(help="The registrations' heading: regressor (the paper's rotation stage), "
+                                                "structure (edge orientations) or edges (those aligned in place; neither is the paper's); default: the checkpoint's.")] = None,
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,

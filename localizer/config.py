@@ -15,6 +15,7 @@ from typing import Any
 from localizer.feature_extractor import FeatureExtractorConfig
 from localizer.pose_regressor import PoseRegressorConfig
 from localizer.rotation_pairs import PriorRange
+from localizer.edge_alignment import EdgeAlignmentConfig
 from localizer.structure_heading import StructureHeadingConfig
 from sequences.files import atomic_write_text
 
@@ -59,7 +60,8 @@ class TrainingConfig:
     accumulate_batches: int = 1  # k: a step's gradient is the mean over k batches (per process under torchrun)
 
 
-HEADINGS = ("regressor", "structure")
+HEADINGS = ("regressor", "structure", "edges")
+HEADINGS_FROM_TILE_PIXELS = ("structure", "edges")  # no-learning headings: they read the satellite tile's pixels
 
 
 @dataclass(frozen=True)
@@ -72,11 +74,14 @@ class LocalizerConfig:
     prior: PriorRange = field(default_factory=PriorRange)
     satellite_norm: str = "masked"  # "box" (Eq. 2 as printed) or "masked" (normalise over the camera's view)
     training: TrainingConfig = field(default_factory=TrainingConfig)
-    # Where the translation stage's heading comes from: "regressor" (the paper's rotation stage) or
+    # Where the translation stage's heading comes from: "regressor" (the paper's rotation stage),
     # "structure" (edge orientations of the ground view against the tile, localizer.structure_heading; not
-    # the paper's). Checkpoints written before this field existed read as "regressor".
+    # the paper's) or "edges" (the structure heading refined by aligning the edges in place,
+    # localizer.edge_alignment; not the paper's either). Checkpoints written before this field existed read
+    # as "regressor".
     heading: str = "regressor"
     structure_heading: StructureHeadingConfig = field(default_factory=StructureHeadingConfig)
+    edge_alignment: EdgeAlignmentConfig = field(default_factory=EdgeAlignmentConfig)
 
     def __post_init__(self) -> None:
         if self.heading not in HEADINGS:

@@ -3,9 +3,10 @@ rotation stage's regressor and the full method.
 
 Rows (names as in ``metrics.json``): ``prior`` (the coarse pose itself), ``baseline_raw_ncc`` (raw
 pixels projected by the same homography and correlated the same way, no learning: at the prior heading, or
-at the edge-orientation heading where the method takes that one, since it learns nothing either),
+at the method's heading where that is a no-learning one -- ``structure`` or ``edges`` -- since it learns nothing either),
 ``regressor`` (the rotation stage's own translation and heading), ``method`` (the estimated heading -- the
-rotation stage's, or the edge-orientation estimate with ``heading="structure"`` -- and the similarity map's peak).
+rotation stage's, or the edge-orientation estimate with ``heading="structure"``, or that aligned in place with
+``heading="edges"`` -- and the similarity map's peak).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from localizer.config import GeometryConfig
+from localizer.config import HEADINGS_FROM_TILE_PIXELS, GeometryConfig
 from localizer.correlation import subpixel_peak, weighted_ncc
 from localizer.data import LogWithMap, body_height_m, open_datasets
 from localizer.metrics import RECALL_HEADER, paper_metrics, recall_cells
@@ -87,6 +88,12 @@ def frames_with_tiles(
         yield item, frame, item.tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
 
 
+def detail_tile(localizer: Localizer, item: LogWithMap, tile: SatelliteTile) -> SatelliteTile | None:
+    """The fine crop of ``item``'s map that ``localizer``'s heading reads, centred like ``tile``; None if it reads none."""
+    spec = localizer.detail_tile_spec()
+    return None if spec is None else item.tile(tile.grid.centre_en, *spec)
+
+
 def evaluate(
     data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, prior: str = "uniform",
     prior_seed: int = 0, progress: Progress | None = None, heading: str | None = None,
@@ -97,10 +104,10 @@ def evaluate(
     g = localizer.config.geometry
     estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
     truths: list[np.ndarray] = []
-    for _, frame, tile in frames_with_tiles(data, g, every, prior, prior_seed, max_frames, progress):
+    for item, frame, tile in frames_with_tiles(data, g, every, prior, prior_seed, max_frames, progress):
         p = frame.prior
-        reg = localizer.register(frame, tile, regressor=True)
-        baseline_yaw = reg.yaw_rad if localizer.config.heading == "structure" else p.yaw_rad
+        reg = localizer.register(frame, tile, regressor=True, detail_tile=detail_tile(localizer, item, tile))
+        baseline_yaw = reg.yaw_rad if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS else p.yaw_rad
         de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), baseline_yaw, tile, g)
         estimates["prior"].append(p.as_array())
         estimates["baseline_raw_ncc"].append(np.array([p.x_m + de, p.y_m + dn, baseline_yaw]))

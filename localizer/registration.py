@@ -17,10 +17,11 @@ import torch
 
 from localizer.area_features import AreaFeatures, TileFeatures
 from localizer.checkpoint import load_checkpoint
-from localizer.config import LocalizerConfig
+from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
 from localizer.correlation import CorrelationGrid, subpixel_peak
 from localizer.data import body_height_m, ground_at_model_size
 from localizer.model import RotationEstimator, TranslationEstimator
+from localizer.edge_alignment import edge_alignment_heading_rad, resample_tile
 from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose, wrap_angle_rad
@@ -87,7 +88,7 @@ class Localizer:
     def from_checkpoint(cls, path: Path, heading: str | None = None) -> "Localizer":
         """A translation-stage run folder (or its checkpoint file), which records its rotation stage.
 
-        ``heading``: where the translation stage's heading comes from ("regressor" or "structure",
+        ``heading``: where the translation stage's heading comes from ("regressor", "structure" or "edges",
         ``LocalizerConfig.heading``), instead of what the checkpoint's config says.
         """
         ckpt = load_checkpoint(Path(path))
@@ -112,10 +113,18 @@ class Localizer:
         return AreaFeatures(self.rotation.satellite_features, self.translation.satellite_features, satellite,
                             self.config.geometry)
 
+    def detail_tile_spec(self) -> tuple[int, float] | None:
+        """(side in px, m/px) of the fine satellite crop the "edges" heading reads (``register(detail_tile=)``),
+        centred like the tile; None where the heading reads none."""
+        if self.config.heading != "edges":
+            return None
+        return self.config.edge_alignment.tile_px, self.config.edge_alignment.grid_mpp
+
     @torch.no_grad()
     def register(self, frame: Frame, tile: SatelliteTile | None, prior: PlanarPose | None = None, keep_views: bool = False,
                  features: TileFeatures | None = None, yaw_rad: float | None = None,
-                 heading_step_deg: float | None = None, regressor: bool | None = None) -> Registration:
+                 heading_step_deg: float | None = None, regressor: bool | None = None,
+                 detail_tile: SatelliteTile | None = None) -> Registration:
         """Register one frame against a north-up tile centred on its prior (at the configured size and m/px).
 
         ``features``: the tile's satellite features computed beforehand (:meth:`area_features`); then the
@@ -123,7 +132,10 @@ class Localizer:
         ``keep_views`` keeps the confidence map and the projected overhead features in ``Registration.views``.
         ``yaw_rad``: register at this heading instead of the estimated one. The estimated heading is the
         rotation stage's, or with ``config.heading == "structure"`` the edge-orientation estimate
-        (``localizer.structure_heading``; it needs ``tile``). ``regressor``: run the rotation stage for
+        (``localizer.structure_heading``; it needs ``tile``), or with ``"edges"`` that estimate refined by
+        aligning the edges in place (``localizer.edge_alignment``) against ``detail_tile``, a crop of the map at
+        :meth:`detail_tile_spec` centred like ``tile`` (without it, ``tile`` resampled to that crop: coarser,
+        fewer frames within 1 deg). ``regressor``: run the rotation stage for
         ``regressor_pose`` (default: where the heading comes from it; otherwise ``regressor_pose`` is None).
         ``heading_step_deg``: also measure how far the peak moves across the road per radian of heading
         (``Registration.heading_lever_m``), re-projecting at +-this step (two more correlations).
@@ -134,8 +146,8 @@ class Localizer:
             raise ValueError(f"frame {frame.index}: no prior pose to refine")
         if tile is None and features is None:
             raise ValueError(f"frame {frame.index}: register needs a satellite tile or its features")
-        if tile is None and yaw_rad is None and self.config.heading == "structure":
-            raise ValueError(f"frame {frame.index}: the 'structure' heading reads the satellite tile's pixels; pass the tile "
+        if tile is None and yaw_rad is None and self.config.heading in HEADINGS_FROM_TILE_PIXELS:
+            raise ValueError(f"frame {frame.index}: the {self.config.heading!r} heading reads the satellite tile's pixels; pass the tile "
                              "with its features (cut at the features' centre)")
         if tile is not None and (
             tile.grid.size_hw != (geometry.satellite_px,) * 2 or abs(tile.grid.metres_per_pixel - geometry.satellite_mpp) > 1e-9
@@ -175,10 +187,13 @@ class Localizer:
             regressor_pose = PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), regressor_yaw)
         if yaw_rad is not None:
             yaw = float(wrap_angle_rad(yaw_rad))
-        elif self.config.heading == "structure":
-            yaw = float(wrap_angle_rad(structure_heading_rad(
+        elif self.config.heading in HEADINGS_FROM_TILE_PIXELS:
+            yaw = structure_heading_rad(
                 image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, tile.image, tile.grid.metres_per_pixel,
-                self.config.prior.max_yaw_deg, self.config.structure_heading)))
+                self.config.prior.max_yaw_deg, self.config.structure_heading)
+            if self.config.heading == "edges":
+                yaw = self._aligned_heading(frame, image, K, prior, yaw, tile, detail_tile)
+            yaw = float(wrap_angle_rad(yaw))
         else:
             yaw = regressor_pose.yaw_rad
         feats, conf = self.translation.ground_extractor(ground)
@@ -207,6 +222,25 @@ class Localizer:
             views=views,
             heading_lever_m=lever,
         )
+
+    def _aligned_heading(self, frame: Frame, image: np.ndarray, K: np.ndarray, prior: PlanarPose, start_yaw_rad: float,
+                         tile: SatelliteTile, detail_tile: SatelliteTile | None) -> float:
+        """The "edges" heading: ``start_yaw_rad`` refined by :func:`edge_alignment_heading_rad`, kept within
+        the prior's yaw range."""
+        ea = self.config.edge_alignment
+        if detail_tile is None:
+            pixels = resample_tile(tile.image, tile.grid.metres_per_pixel, ea.tile_px, ea.grid_mpp)
+        else:
+            if detail_tile.grid.size_hw != (ea.tile_px, ea.tile_px) or abs(detail_tile.grid.metres_per_pixel - ea.grid_mpp) > 1e-9:
+                raise ValueError(
+                    f"frame {frame.index}: the detail tile is {detail_tile.grid.size_hw} px at {detail_tile.grid.metres_per_pixel} m/px; "
+                    f"the 'edges' heading expects {ea.tile_px} px at {ea.grid_mpp} m/px (Localizer.detail_tile_spec)")
+            if np.hypot(detail_tile.grid.centre_en[0] - tile.grid.centre_en[0], detail_tile.grid.centre_en[1] - tile.grid.centre_en[1]) > 1e-6:
+                raise ValueError(f"frame {frame.index}: the detail tile and the tile are not centred on the same point")
+            pixels = detail_tile.image
+        yaw = edge_alignment_heading_rad(image, K, frame.T_cam_body, body_height_m(frame), start_yaw_rad, pixels, ea)
+        limit = math.radians(self.config.prior.max_yaw_deg)
+        return prior.yaw_rad + float(np.clip(wrap_angle_rad(yaw - prior.yaw_rad), -limit, limit))
 
     def _similarity_at(
         self, feats: torch.Tensor, conf: torch.Tensor, camera: "_Camera", yaw_rad: float, sat_feats: torch.Tensor

@@ -32,11 +32,12 @@ import torch
 import torch.distributed as dist
 
 from localizer.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
-from localizer.config import LocalizerConfig
+from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
 from localizer.data import FrameIndex, collate, draw_separated_batches, open_datasets
 from localizer.losses import rotation_l1_loss, translation_loss
 from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.rotation_pairs import make_pseudo_pairs
+from localizer.edge_alignment import edge_alignment_batch
 from localizer.structure_heading import structure_heading_batch
 from localizer.projection import OverheadGrid
 from sequences.files import atomic_write_text
@@ -280,9 +281,12 @@ def _translation_step(model: torch.nn.Module, rotation: RotationEstimator, grid_
                       batch: list[int], config: LocalizerConfig) -> torch.Tensor:
     g, t = config.geometry, config.training
     s = collate([index.sample(j, g) for j in batch])
-    if config.heading == "structure":  # the edge-orientation heading instead of the rotation stage's
+    if config.heading in HEADINGS_FROM_TILE_PIXELS:  # a no-learning heading instead of the rotation stage's
         yaw = structure_heading_batch(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite,
                                       g.satellite_mpp, config.prior.max_yaw_deg, config.structure_heading)
+        if config.heading == "edges":  # aligned against the tile itself (the batch holds no finer map crop)
+            yaw = edge_alignment_batch(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], yaw, s.satellite,
+                                       g.satellite_mpp, config.prior.max_yaw_deg, config.edge_alignment)
     else:
         with torch.no_grad():
             units = rotation.forward_ground(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite)

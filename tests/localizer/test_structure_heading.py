@@ -137,7 +137,7 @@ def test_the_batch_form_gives_each_frame_its_own_heading(town_frames):
 
 
 def test_the_localizer_registers_at_the_structure_heading_when_asked(town_frames):
-    """The shipped weights (``heading="structure"`` in their config): the registration's heading is the edge
+    """The shipped weights at ``heading="structure"``: the registration's heading is the edge
     estimate (the regressor still reports its own, which ``heading="regressor"`` registers at), and per-area
     features without their tile are refused, saying why."""
     from localizer.checkpoint import SHIPPED_WEIGHTS
@@ -147,7 +147,7 @@ def test_the_localizer_registers_at_the_structure_heading_when_asked(town_frames
 
     frames, satellite = town_frames
     regressor = Localizer.from_checkpoint(SHIPPED_WEIGHTS, heading="regressor")
-    structure = Localizer.from_checkpoint(SHIPPED_WEIGHTS)  # the shipped weights' config asks for it
+    structure = Localizer.from_checkpoint(SHIPPED_WEIGHTS, heading="structure")
     assert regressor.config.heading == "regressor" and structure.config.heading == "structure"
     g = structure.config.geometry
     frame = frames[2]

@@ -1,0 +1,245 @@
+"""Heading by dense edge alignment: the edge-orientation heading, refined against the map's edges in place.
+
+Not the paper's method (the paper regresses the heading; see ``localizer.structure_heading`` for why this
+library offers a no-learning alternative). The histogram of ``localizer.structure_heading`` compares edge
+*orientations* and forgets where the edges are, so every edge of the tile around the prior votes -- roofs,
+crosswalk stripes, shadows far from the camera -- and a frame is often off by 1-3 deg. Here the heading is
+refined by aligning the edges themselves:
+
+1. the ground image is projected to a north-up overhead view (the method's ground-plane homography) at each
+   heading of a sweep around the edge-orientation heading, and its image gradients are taken (a Gaussian
+   derivative), cells within ``range_m`` of the body only;
+2. each view's gradient field is correlated with the satellite tile's over every translation within
+   ``search_m`` of the prior (the +-20 m prior box fits, whatever the heading), normalised like an NCC:
+   score(t) = sum g_view . g_sat(t) / sqrt(sum |g_view|^2 * sum_window |g_sat(t)|^2);
+3. the heading whose best translation scores highest, refined below one step by a parabola, is the estimate,
+   unless its score is low (the view hardly matches the map: parked cars, trees overhead) or it lies at the
+   end of the sweep (still climbing: a wrong structure); then the edge-orientation heading stands.
+
+The sweep is coarse-to-fine (``coarse_step_deg`` over +-``span_deg``, then ``step_deg`` around the best).
+The translation found on the way is not used: the learned translation stage estimates it at this heading.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from localizer.projection import OverheadGrid, project_to_overhead
+
+
+@dataclass(frozen=True)
+class EdgeAlignmentConfig:
+    """Constants of the dense edge alignment (chosen on validation towns 204, 206, 207)."""
+
+    grid_mpp: float = 0.2  # metres per cell of the views and of the satellite crop (the orthophoto's own: 0.4 loses detail)
+    range_m: float = 20.0  # ground-view cells used: within this distance of the body (15: fewer frames within 1 deg)
+    search_m: float = 28.0  # translations searched, +- this per axis around the prior
+    span_deg: float = 5.0  # headings searched: +- this around the edge-orientation heading (3: fewer within 1 deg)
+    coarse_step_deg: float = 1.0
+    step_deg: float = 0.25
+    gradient_sigma_px: float = 0.5  # of the Gaussian derivative, in cells (1 and 2 blur the evidence away)
+    mask_margin_px: int = 3  # view cells this close to the edge of the camera's view are left out
+    # Below this best score the start heading is kept. Right alignments on the validation towns score 0.29
+    # (5th percentile) to 0.52 (median); 0 / 0.25 / 0.3 -> 80.6 / 81.2 / 80.0 % within 1 deg there.
+    min_score: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("grid_mpp", "range_m", "coarse_step_deg", "step_deg", "gradient_sigma_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"EdgeAlignmentConfig.{name}: {getattr(self, name)}; expected a positive number")
+        if self.search_m < 0 or self.span_deg < 0:
+            raise ValueError(f"EdgeAlignmentConfig: search_m {self.search_m} and span_deg {self.span_deg} must not be negative")
+
+    @property
+    def view_cells(self) -> int:
+        """Side of the square overhead view, in cells."""
+        return int(round(2 * self.range_m / self.grid_mpp))
+
+    @property
+    def search_cells(self) -> int:
+        return int(round(self.search_m / self.grid_mpp))
+
+    @property
+    def tile_px(self) -> int:
+        """Side of the satellite crop (at ``grid_mpp``) the alignment reads, centred on the prior."""
+        return self.view_cells + 2 * self.search_cells
+
+
+def gradient_field(gray: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gray image (H, W) float32 -> its x (columns) and y (rows) derivatives (H, W), Gaussian of ``sigma_px``."""
+    half = int(math.ceil(3 * sigma_px))
+    x = np.arange(-half, half + 1, dtype=np.float32)
+    smooth = np.exp(-0.5 * (x / sigma_px) ** 2)
+    smooth /= smooth.sum()
+    derivative = x * smooth  # cv2.sepFilter2D correlates: out[i] = sum_x k[x] in[i + x]
+    derivative /= np.sum(x * derivative)  # a unit ramp has derivative 1
+    gray = np.ascontiguousarray(gray, dtype=np.float32)
+    return cv2.sepFilter2D(gray, cv2.CV_32F, derivative, smooth), cv2.sepFilter2D(gray, cv2.CV_32F, smooth, derivative)
+
+
+@functools.lru_cache(maxsize=4)
+def _view_grid(cells: int, mpp: float, range_m: float) -> tuple[OverheadGrid, np.ndarray]:
+    grid = OverheadGrid((cells, cells), mpp)
+    offsets = grid.cell_offsets_en().numpy()
+    return grid, np.hypot(offsets[..., 0], offsets[..., 1]) < range_m
+
+
+class SatelliteGradients:
+    """The satellite crop's gradient field and squared magnitude, computed once per frame."""
+
+    def __init__(self, tile_rgb: np.ndarray, config: EdgeAlignmentConfig) -> None:
+        if tile_rgb.shape[:2] != (config.tile_px, config.tile_px):
+            raise ValueError(
+                f"edge alignment: the satellite crop is {tile_rgb.shape[1]}x{tile_rgb.shape[0]} px; expected "
+                f"{config.tile_px}x{config.tile_px} px at {config.grid_mpp} m/px (view {config.view_cells} px + 2 x {config.search_cells} px search)"
+            )
+        gx, gy = gradient_field(tile_rgb.astype(np.float32).mean(axis=2) / 255.0, config.gradient_sigma_px)
+        off_map = tile_rgb.max(axis=2) == 0
+        if off_map.any():  # the border of a tile reaching off its map is no edge of the world
+            near = cv2.dilate(off_map.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+            gx, gy = np.where(near, 0, gx).astype(np.float32), np.where(near, 0, gy).astype(np.float32)
+        self.gx, self.gy = gx, gy
+        self.energy = gx * gx + gy * gy
+
+
+def alignment_scores(
+    views: np.ndarray, masks: np.ndarray, satellite: SatelliteGradients, config: EdgeAlignmentConfig
+) -> np.ndarray:
+    """Overhead views (N, S, S) float32 with their validity (N, S, S) bool -> the best normalised gradient
+    correlation of each over the search window (N,)."""
+    _, near = _view_grid(config.view_cells, config.grid_mpp, config.range_m)
+    kernel = np.ones((2 * config.mask_margin_px + 1,) * 2, np.uint8)
+    best = np.zeros(len(views))
+    for j, (view, mask) in enumerate(zip(views, masks)):
+        used = ((cv2.erode(mask.astype(np.uint8), kernel) > 0) & near).astype(np.float32)
+        if not used.any():
+            continue
+        vx, vy = gradient_field(view, config.gradient_sigma_px)
+        vx, vy = vx * used, vy * used
+        view_energy = float((vx * vx + vy * vy).sum())
+        if view_energy <= 0:
+            continue
+        product = cv2.matchTemplate(satellite.gx, vx, cv2.TM_CCORR) + cv2.matchTemplate(satellite.gy, vy, cv2.TM_CCORR)
+        window_energy = cv2.matchTemplate(satellite.energy, used, cv2.TM_CCORR)
+        best[j] = float((product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12))).max())
+    return best
+
+
+def _project(gray: torch.Tensor, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaws_rad: np.ndarray,
+             config: EdgeAlignmentConfig) -> tuple[np.ndarray, np.ndarray]:
+    grid, _ = _view_grid(config.view_cells, config.grid_mpp, config.range_m)
+    n = len(yaws_rad)
+    view, mask = project_to_overhead(
+        gray.expand(n, 1, -1, -1), grid,
+        torch.from_numpy(np.asarray(K, np.float32))[None].expand(n, 3, 3),
+        torch.from_numpy(np.asarray(T_cam_body, np.float32))[None].expand(n, 4, 4),
+        torch.full((n,), float(body_height_m)), torch.from_numpy(np.asarray(yaws_rad, np.float32)),
+    )
+    return view[:, 0].numpy(), mask[:, 0].numpy() > 0
+
+
+def resample_tile(tile_rgb: np.ndarray, tile_mpp: float, out_px: int, out_mpp: float) -> np.ndarray:
+    """A north-up tile (S, S, 3) uint8 at ``tile_mpp`` -> the (out_px, out_px, 3) crop at ``out_mpp`` about the
+    same centre, bilinear (black where the tile ends): the alignment's crop where no finer map is at hand."""
+    size = tile_rgb.shape[0]
+    scale = out_mpp / tile_mpp  # tile pixels per output pixel
+    offset = size / 2 - 0.5 - (out_px / 2 - 0.5) * scale  # pixel-centre coordinates: output 0 -> tile offset
+    A = np.array([[scale, 0, offset], [0, scale, offset]], np.float64)
+    return cv2.warpAffine(tile_rgb, A, (out_px, out_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def edge_alignment_batch(
+    ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor, prior_yaw_rad: torch.Tensor,
+    start_yaw_rad: torch.Tensor, satellite: torch.Tensor, satellite_mpp: float, max_yaw_deg: float,
+    config: EdgeAlignmentConfig | None = None,
+) -> torch.Tensor:
+    """:func:`edge_alignment_heading_rad` for a training batch, against the batch's own tiles resampled to the
+    alignment's crop: ground (B, 3, H, W) and satellite (B, 3, S, S) floats in [0, 1] (tiles centred on the
+    priors), K (B, 3, 3) at the ground images' size, T_cam_body (B, 4, 4), body_height_m, prior_yaw_rad and
+    start_yaw_rad (B,) -> headings (B,) radians, within +-``max_yaw_deg`` of the priors."""
+    config = config or EdgeAlignmentConfig()
+
+    def rgb(images: torch.Tensor, b: int) -> np.ndarray:
+        return (images[b].permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+
+    limit = math.radians(max_yaw_deg)
+    yaws = []
+    for b in range(ground.shape[0]):
+        crop = resample_tile(rgb(satellite, b), satellite_mpp, config.tile_px, config.grid_mpp)
+        yaw = edge_alignment_heading_rad(rgb(ground, b), K[b].numpy(), T_cam_body[b].numpy(), float(body_height_m[b]),
+                                         float(start_yaw_rad[b]), crop, config)
+        prior = float(prior_yaw_rad[b])
+        yaws.append(prior + float(np.clip(math.remainder(yaw - prior, 2 * math.pi), -limit, limit)))
+    return torch.tensor(yaws, dtype=prior_yaw_rad.dtype)
+
+
+def _parabola_peak(scores: np.ndarray, k: int) -> float:
+    """Offset in (-0.5, 0.5) steps of the parabola through scores[k-1:k+2]; 0 at the ends or without a maximum."""
+    if not 0 < k < len(scores) - 1:
+        return 0.0
+    left, mid, right = scores[k - 1], scores[k], scores[k + 1]
+    curvature = left - 2 * mid + right
+    return float(0.5 * (left - right) / curvature) if curvature < 0 else 0.0
+
+
+@dataclass(frozen=True)
+class HeadingAlignment:
+    """The sweep's outcome for one frame."""
+
+    yaw_rad: float  # the heading taken: the aligned one if accepted, else the start
+    aligned_yaw_rad: float  # the best-scoring heading of the sweep (sub-step)
+    score: float  # its normalised gradient correlation, in [-1, 1] (0: nothing of the ground in view)
+    accepted: bool  # score >= min_score and the peak inside the sweep, not at its end
+
+
+def align_heading(
+    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, start_yaw_rad: float,
+    tile_rgb: np.ndarray, config: EdgeAlignmentConfig | None = None,
+) -> HeadingAlignment:
+    """Sweep the headings within +-``span_deg`` of ``start_yaw_rad`` for the one whose overhead view's edges best
+    align with the satellite crop's, at any translation within ``search_m``.
+
+    ``image_rgb`` (H, W, 3) uint8 with its (3, 3) intrinsics ``K``; ``tile_rgb`` (P, P, 3) uint8 north-up,
+    centred on the prior position, ``P = config.tile_px`` at ``config.grid_mpp`` m/px. The start is kept where
+    the best score is below ``min_score`` (what the camera sees hardly matches the map: parked cars, trees
+    overhead) or the best heading is the sweep's last (the score still climbing: a wrong structure).
+    """
+    config = config or EdgeAlignmentConfig()
+    satellite = SatelliteGradients(tile_rgb, config)
+    gray = torch.from_numpy(image_rgb.astype(np.float32).mean(axis=2) / 255.0)[None, None]
+
+    def sweep(offsets_deg: np.ndarray) -> np.ndarray:
+        views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), config)
+        return alignment_scores(views, masks, satellite, config)
+
+    n_coarse = int(math.floor(config.span_deg / config.coarse_step_deg + 1e-9))
+    coarse = np.arange(-n_coarse, n_coarse + 1) * config.coarse_step_deg
+    coarse_scores = sweep(coarse)
+    if not coarse_scores.any():  # nothing of the ground in view
+        return HeadingAlignment(float(start_yaw_rad), float(start_yaw_rad), 0.0, False)
+    centre = coarse[int(np.argmax(coarse_scores))]
+    n_fine = int(math.ceil(config.coarse_step_deg / config.step_deg))
+    fine = centre + np.arange(-n_fine, n_fine + 1) * config.step_deg
+    fine = fine[np.abs(fine) <= config.span_deg + 1e-9]
+    fine_scores = sweep(fine)
+    k = int(np.argmax(fine_scores))
+    aligned = float(start_yaw_rad + math.radians(fine[k] + _parabola_peak(fine_scores, k) * config.step_deg))
+    score = float(fine_scores[k])
+    accepted = score >= config.min_score and abs(fine[k]) < config.span_deg - 1e-9
+    return HeadingAlignment(aligned if accepted else float(start_yaw_rad), aligned, score, accepted)
+
+
+def edge_alignment_heading_rad(
+    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, start_yaw_rad: float,
+    tile_rgb: np.ndarray, config: EdgeAlignmentConfig | None = None,
+) -> float:
+    """The heading (rad, CCW from east) of :func:`align_heading`: the aligned one, or the start where the
+    alignment is not to be trusted."""
+    return align_heading(image_rgb, K, T_cam_body, body_height_m, start_yaw_rad, tile_rgb, config).yaw_rad

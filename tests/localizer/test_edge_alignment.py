@@ -1,0 +1,208 @@
+"""``localizer.edge_alignment``: gradients, the tile resampling, the sweep, and the heading it gives on
+synthetic drives, against known answers."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from localizer.config import cpu_config
+from localizer.edge_alignment import (
+    EdgeAlignmentConfig,
+    SatelliteGradients,
+    align_heading,
+    alignment_scores,
+    edge_alignment_batch,
+    edge_alignment_heading_rad,
+    gradient_field,
+    resample_tile,
+)
+from localizer.structure_heading import structure_heading_rad
+
+
+def test_the_gradient_of_a_ramp_is_its_slope():
+    """I = 0.3 col - 0.1 row: d/dcol = 0.3 and d/drow = -0.1 away from the border, whatever the sigma."""
+    rows, cols = np.mgrid[0:40, 0:50].astype(np.float32)
+    for sigma in (0.5, 1.5):
+        gx, gy = gradient_field(0.3 * cols - 0.1 * rows, sigma)
+        assert gx[10:30, 10:40] == pytest.approx(0.3, abs=1e-5)
+        assert gy[10:30, 10:40] == pytest.approx(-0.1, abs=1e-5)
+
+
+def test_resampling_keeps_the_centre_and_scales_about_it():
+    """A tile whose pixel value is its column: at half the m/px each output pixel reads column
+    ``S/2 - 0.5 + (c - P/2 + 0.5) / 2``; at the same m/px and size it is the tile itself."""
+    size = 64
+    ramp = np.repeat(np.repeat(np.arange(size, dtype=np.uint8)[None, :, None], size, 0), 3, 2)
+    assert np.array_equal(resample_tile(ramp, 0.4, size, 0.4), ramp)
+    out = resample_tile(ramp, 0.4, 100, 0.2)
+    expected = size / 2 - 0.5 + (np.arange(100) - 50 + 0.5) / 2
+    inside = (expected >= 0) & (expected <= size - 1)
+    assert out[50, inside, 0].astype(float) == pytest.approx(np.round(expected[inside]), abs=1.0)
+    # Beyond the tile the crop is black (the alignment leaves such pixels out).
+    wide = resample_tile(ramp, 0.4, 200, 0.2)
+    assert not wide[:, :20].any() and wide[:, 60:140].any()
+
+
+def _scene(seed: int = 0, size: int = 300) -> np.ndarray:
+    """A gray scene of random bars, float32 in [0, 1]."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    image = np.full((size, size), 0.5, np.float32)
+    for _ in range(40):
+        centre = tuple(float(v) for v in rng.uniform(20, size - 20, 2))
+        box = cv2.boxPoints((centre, (float(rng.uniform(3, 40)), float(rng.uniform(3, 12))), float(rng.uniform(0, 180))))
+        cv2.fillConvexPoly(image, box.astype(np.int32), float(rng.uniform(0, 1)))
+    return image
+
+
+def test_the_view_that_matches_the_map_scores_highest_wherever_it_lies():
+    """Views cut from the scene turned by -2..2 deg and shifted by (7, -4) px: the unturned one, wherever it
+    lies in the search window, scores highest, and its score is an NCC (1 for the exact crop)."""
+    import cv2
+
+    config = EdgeAlignmentConfig(range_m=6.0, search_m=3.0, grid_mpp=0.1)  # 120-px views, 30-px search each way
+    scene = _scene()
+    p = config.tile_px
+    tile = np.repeat((scene[:p, :p] * 255).astype(np.uint8)[..., None], 3, 2)
+    satellite = SatelliteGradients(tile, config)
+    n, s = config.view_cells, config.search_cells
+    angles = [-2.0, -1.0, 0.0, 1.0, 2.0]
+    views = []
+    for a in angles:
+        turn = cv2.getRotationMatrix2D((s + 7 + n / 2 - 0.5, s - 4 + n / 2 - 0.5), a, 1.0)
+        turned = cv2.warpAffine(tile[..., 0].astype(np.float32) / 255, turn, (p, p), flags=cv2.INTER_LINEAR)
+        views.append(turned[s - 4:s - 4 + n, s + 7:s + 7 + n])
+    scores = alignment_scores(np.stack(views), np.ones((5, n, n), bool), satellite, config)
+    assert int(np.argmax(scores)) == 2 and scores[2] == pytest.approx(1.0, abs=1e-3)
+    assert np.all(np.diff(scores[:3]) > 0) and np.all(np.diff(scores[2:]) < 0)
+    # Nothing in view scores 0 (and the heading search keeps its start there).
+    assert alignment_scores(np.stack(views[:1]), np.zeros((1, n, n), bool), satellite, config)[0] == 0.0
+
+
+def test_bad_settings_and_crops_are_refused_naming_them():
+    with pytest.raises(ValueError, match="EdgeAlignmentConfig.grid_mpp: 0"):
+        EdgeAlignmentConfig(grid_mpp=0)
+    with pytest.raises(ValueError, match="satellite crop is 100x100 px; expected 480x480 px at 0.2 m/px"):
+        SatelliteGradients(np.zeros((100, 100, 3), np.uint8), EdgeAlignmentConfig())
+    with pytest.raises(ValueError, match="expected one of regressor, structure, edges"):
+        dataclasses.replace(cpu_config(), heading="compass")
+
+
+@pytest.fixture(scope="module")
+def town_frames(tiny_town):
+    """(frame, satellite map) of every 3rd frame of the tiny town's drive, at the CPU preset's image size."""
+    from fusion.refine import open_map
+    from sequences.kitti_raw import KittiRawLog, KittiRawOptions
+
+    g = cpu_config().geometry
+    log = KittiRawLog(tiny_town.drives[0], KittiRawOptions(image_size_wh=tuple(g.ground_size_wh)))
+    satellite = open_map(tiny_town.out / "map" / "orthophoto.tif", log)
+    return [log[i] for i in range(0, len(log), 3)], satellite
+
+
+def test_on_a_synthetic_drive_the_alignment_recovers_a_start_degrees_off(town_frames):
+    """Starts 3 deg off the true heading (either way; the histogram's errors on hard frames) and priors 12 m
+    off its position: the alignment lands within 1 deg on most frames, median under 0.6 deg."""
+    from localizer.data import body_height_m
+
+    frames, satellite = town_frames
+    config = EdgeAlignmentConfig()
+    errors_deg, accepted = [], []
+    for k, frame in enumerate(frames):
+        truth = frame.ground_truth
+        start = truth.yaw_rad + math.radians(3.0 if k % 2 else -3.0)
+        centre = (truth.x_m + 12.0 * math.cos(k), truth.y_m + 12.0 * math.sin(k))
+        fine = satellite.cut_tile(centre, config.tile_px, config.grid_mpp)
+        result = align_heading(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, fine.image, config)
+        errors_deg.append(abs(math.degrees(math.remainder(result.yaw_rad - truth.yaw_rad, 2 * math.pi))))
+        accepted.append(result.accepted)
+        assert result.yaw_rad == (result.aligned_yaw_rad if result.accepted else start)
+    errors_deg = np.array(errors_deg)
+    assert float(np.median(errors_deg)) < 0.6, errors_deg.round(2)
+    assert float(np.mean(errors_deg <= 1.0)) >= 0.75, errors_deg.round(2)
+    assert np.mean(accepted) >= 0.75
+
+
+def test_a_weak_or_edge_of_sweep_alignment_keeps_the_start(town_frames):
+    """A satellite crop of another place (40 m away) and a sweep too narrow to reach the truth: the start stands."""
+    from localizer.data import body_height_m
+
+    frames, satellite = town_frames
+    frame = frames[1]
+    truth = frame.ground_truth
+    narrow = EdgeAlignmentConfig(span_deg=1.0, coarse_step_deg=0.5)
+    fine = satellite.cut_tile((truth.x_m, truth.y_m), narrow.tile_px, narrow.grid_mpp)
+    start = truth.yaw_rad + math.radians(4.0)
+    at_end = align_heading(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, fine.image, narrow)
+    assert not at_end.accepted and at_end.yaw_rad == start
+    assert math.degrees(at_end.aligned_yaw_rad - start) == pytest.approx(-1.0, abs=0.2)  # pulled to the sweep's end
+    strict = EdgeAlignmentConfig(min_score=0.99)
+    fine = satellite.cut_tile((truth.x_m, truth.y_m), strict.tile_px, strict.grid_mpp)
+    weak = align_heading(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, fine.image, strict)
+    assert not weak.accepted and weak.yaw_rad == start and 0 < weak.score < 0.99
+
+
+def test_the_batch_form_aligns_each_frame_against_its_own_resampled_tile(town_frames):
+    """The training step's batch call equals the per-frame call on the tiles resampled to the crop, within the prior's range."""
+    from localizer.data import body_height_m
+
+    frames, satellite = town_frames
+    g, config = cpu_config().geometry, EdgeAlignmentConfig()
+    frames = frames[:2]
+    priors = [f.ground_truth.yaw_rad + math.radians(d) for f, d in zip(frames, (4.0, -3.0))]
+    tiles = [satellite.cut_tile((f.ground_truth.x_m - 6.0, f.ground_truth.y_m), g.satellite_px, g.satellite_mpp) for f in frames]
+    one_by_one = [edge_alignment_heading_rad(f.image, f.K, f.T_cam_body, body_height_m(f), p,
+                                             resample_tile(t.image, g.satellite_mpp, config.tile_px, config.grid_mpp), config)
+                  for f, p, t in zip(frames, priors, tiles)]
+
+    def batch(images):
+        return torch.stack([torch.from_numpy(i).permute(2, 0, 1).float() / 255.0 for i in images])
+
+    prior = torch.tensor(priors, dtype=torch.float64)
+    batched = edge_alignment_batch(
+        batch([f.image for f in frames]), torch.tensor(np.stack([f.K for f in frames]), dtype=torch.float32),
+        torch.tensor(np.stack([f.T_cam_body for f in frames]), dtype=torch.float32),
+        torch.tensor([body_height_m(f) for f in frames]), prior, prior, batch([t.image for t in tiles]), g.satellite_mpp, 10.0, config,
+    )
+    assert batched.numpy() == pytest.approx(np.array(one_by_one), abs=1e-4)
+
+
+def test_the_localizer_registers_at_the_aligned_heading(town_frames):
+    """``heading="edges"`` (the shipped weights' config): the registration's heading is the histogram's estimate
+    aligned against the detail tile; without one, against the tile resampled; a detail tile of the wrong size
+    or centre is refused, naming what it expected."""
+    from localizer.checkpoint import SHIPPED_WEIGHTS
+    from localizer.data import body_height_m
+    from localizer.registration import Localizer
+    from sequences.geometry import PlanarPose
+
+    frames, satellite = town_frames
+    edges = Localizer.from_checkpoint(SHIPPED_WEIGHTS)
+    assert edges.config.heading == "edges" and edges.detail_tile_spec() == (480, 0.2)
+    assert Localizer.from_checkpoint(SHIPPED_WEIGHTS, heading="structure").detail_tile_spec() is None
+    g, ea = edges.config.geometry, edges.config.edge_alignment
+    frame = frames[2]
+    truth = frame.ground_truth
+    prior = PlanarPose(truth.x_m + 8.0, truth.y_m - 5.0, truth.yaw_rad + math.radians(6.0))
+    tile = satellite.cut_tile((prior.x_m, prior.y_m), g.satellite_px, g.satellite_mpp)
+    detail = satellite.cut_tile((prior.x_m, prior.y_m), ea.tile_px, ea.grid_mpp)
+    reg = edges.register(frame, tile, prior=prior, detail_tile=detail)
+    start = structure_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad,
+                                  tile.image, g.satellite_mpp, 10.0)
+    expected = edge_alignment_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, detail.image, ea)
+    assert reg.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
+    assert reg.regressor_pose is None
+    coarse = edges.register(frame, tile, prior=prior)
+    expected = edge_alignment_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start,
+                                          resample_tile(tile.image, g.satellite_mpp, ea.tile_px, ea.grid_mpp), ea)
+    assert coarse.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
+    small = satellite.cut_tile((prior.x_m, prior.y_m), 200, ea.grid_mpp)
+    with pytest.raises(ValueError, match=r"detail tile is \(200, 200\) px at 0.2 m/px; the 'edges' heading expects 480 px"):
+        edges.register(frame, tile, prior=prior, detail_tile=small)
+    shifted = satellite.cut_tile((prior.x_m + 3.0, prior.y_m), ea.tile_px, ea.grid_mpp)
+    with pytest.raises(ValueError, match="not centred on the same point"):
+        edges.register(frame, tile, prior=prior, detail_tile=shifted)
