@@ -82,7 +82,7 @@ class RefineConfig:
     # 44.7 | 47.0 / 58.0 / 0.0 %, 4 deg 65.3 / 68.3 / 58.0 | 48.5 / 61.5 / 9.0 %, 5 deg 66.0 / 68.3 / 64.7 |
     # 49.5 / 55.0 / 31.5 %, 7 deg 66.7 / 68.3 / 69.7 | 50.5 / 56.0 / 37.0 %, 10 deg: town 206 breaks (ATE 18 m, the
     # headings left to the positions alone). 7 deg scored a little higher, 5 keeps a margin from the breakdown.
-    # With the edge-orientation heading (localizer.structure_heading, the shipped weights' since the sixth session)
+    # With the edge-orientation heading (localizer.structure_heading, the shipped weights' in the sixth session)
     # the same towns read 68.3 / 57.3 / 100 | 52.5 / 61.0 / 61.5 | 100 / 100 / 100 % at 5 deg, 70.7 / 56.0 / 97.7 |
     # 65.0 / 65.0 / 100 | 98.0 / 100 / 7.0 % at 2 deg and 70.0 / 57.0 / 100 | 54.0 / 64.0 / 76.5 | 100 / 100 / 82.0 %
     # at 3 deg (its heading is biased on some stretches: -1.7 deg along town 207): 5 deg kept.

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -115,20 +116,27 @@ def alignment_scores(
     correlation of each over the search window (N,)."""
     _, near = _view_grid(config.view_cells, config.grid_mpp, config.range_m)
     kernel = np.ones((2 * config.mask_margin_px + 1,) * 2, np.uint8)
-    best = np.zeros(len(views))
-    for j, (view, mask) in enumerate(zip(views, masks)):
+
+    def best_score(view: np.ndarray, mask: np.ndarray) -> float:
         used = ((cv2.erode(mask.astype(np.uint8), kernel) > 0) & near).astype(np.float32)
         if not used.any():
-            continue
+            return 0.0
         vx, vy = gradient_field(view, config.gradient_sigma_px)
         vx, vy = vx * used, vy * used
         view_energy = float((vx * vx + vy * vy).sum())
         if view_energy <= 0:
-            continue
+            return 0.0
         product = cv2.matchTemplate(satellite.gx, vx, cv2.TM_CCORR) + cv2.matchTemplate(satellite.gy, vy, cv2.TM_CCORR)
         window_energy = cv2.matchTemplate(satellite.energy, used, cv2.TM_CCORR)
-        best[j] = float((product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12))).max())
-    return best
+        return float((product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12))).max())
+
+    # The headings are independent and OpenCV releases the GIL: one thread per core the process may use
+    # (torch's setting); each score is computed the same way whatever the thread.
+    workers = max(1, min(torch.get_num_threads(), len(views)))
+    if workers == 1:
+        return np.array([best_score(v, m) for v, m in zip(views, masks)])
+    with ThreadPoolExecutor(workers) as pool:
+        return np.array(list(pool.map(best_score, views, masks)))
 
 
 def _project(gray: torch.Tensor, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaws_rad: np.ndarray,
