@@ -58,6 +58,10 @@ KISS_ICP_GROUND_BAND_M = 0.2
 GPS_COVARIANCE = np.diag([GPS_SIGMA_M**2, GPS_SIGMA_M**2, math.radians(GPS_YAW_SIGMA_DEG) ** 2])
 
 
+# The default floor of the heading measurements' sigma, per heading source (RefineConfig.min_heading_sigma_deg).
+HEADING_FLOOR_DEG = {"regressor": 5.0, "structure": 5.0, "edges": 2.0}
+
+
 @dataclass(frozen=True)
 class RefineConfig:
     """Everything that decides a refinement's result; written to ``DIR/config.json`` and checked on a rerun."""
@@ -86,7 +90,13 @@ class RefineConfig:
     # the same towns read 68.3 / 57.3 / 100 | 52.5 / 61.0 / 61.5 | 100 / 100 / 100 % at 5 deg, 70.7 / 56.0 / 97.7 |
     # 65.0 / 65.0 / 100 | 98.0 / 100 / 7.0 % at 2 deg and 70.0 / 57.0 / 100 | 54.0 / 64.0 / 76.5 | 100 / 100 / 82.0 %
     # at 3 deg (its heading is biased on some stretches: -1.7 deg along town 207): 5 deg kept.
-    min_heading_sigma_deg: float = 5.0
+    # With the heading aligned in place (localizer.edge_alignment, the shipped weights' since the seventh session;
+    # calibrated sigma 0.48 deg) the same towns, 204 | 206 | 207 (fused lateral / longitudinal within 1 m, yaw
+    # within 1 deg, ATE): 5 deg 70.0 / 66.3 / 100, 1.27 m | 67.0 / 81.5 / 53.0, 1.19 m | 100 / 100 / 100, 0.33 m;
+    # 2 deg 70.0 / 65.3 / 100, 1.26 | 82.0 / 82.0 / 100, 1.04 | 100 / 100 / 100, 0.42; 1 deg 70.0 / 63.3 / 100, 1.24
+    # | 88.5 / 83.0 / 100, 0.89 | 100 / 100 / 100, 0.32; 0.5 deg: town 206 breaks (ATE 18 m). 2 deg taken, four
+    # times the breakdown's. None: the floor of the heading the registrations take (HEADING_FLOOR_DEG).
+    min_heading_sigma_deg: float | None = None
     # per-frame: every keyframe's tile through the extractors, as the paper does per pair (and as the shipped
     # weights were trained). per-area: the satellite features of a GeoTIFF map computed once per block of the
     # map and shared by the frames whose tiles overlap it (each tile centre snapped to the feature lattice,
@@ -472,7 +482,10 @@ def refine(
     n, log_ = inputs.frames, inputs.log
     times = log_.timestamps_s[:n]
     rules = inputs.calibration.rules(MeasurementRules())
-    rules = replace(rules, yaw_sigma_rad=max(rules.yaw_sigma_rad, math.radians(config.min_heading_sigma_deg)))
+    floor_deg = config.min_heading_sigma_deg
+    if floor_deg is None:
+        floor_deg = HEADING_FLOOR_DEG[inputs.localizer.config.heading]
+    rules = replace(rules, yaw_sigma_rad=max(rules.yaw_sigma_rad, math.radians(floor_deg)))
     registered = register_frames(inputs, out, inputs.keyframes, rules, times, progress, per_area=_per_area(inputs, config))
     measurements, computed = registered.measurements, registered.computed
     write_measurements(out / "measurements.jsonl", measurement_records(measurements),

@@ -226,3 +226,19 @@ def test_per_area_satellite_features_register_every_keyframe_at_a_lattice_point_
     assert np.all(np.abs(centres - priors) <= cell / 2 + 1e-3)
     with pytest.raises(ValueError, match="satellite_features"):
         refine(drive, ortho, tmp_path / "bad", None, RefineConfig(satellite_features="per-block"))
+
+
+def test_the_heading_floor_follows_the_heading_the_registrations_take(refined):
+    """``min_heading_sigma_deg=None``: the shipped weights' aligned heading gets a 2-deg floor on the core
+    covariance's heading sigma (its calibrated sigma is 0.48 deg), every heading source has one."""
+    import json
+    import math
+
+    from fusion.refine import HEADING_FLOOR_DEG
+    from localizer.config import HEADINGS
+
+    assert set(HEADING_FLOOR_DEG) == set(HEADINGS)
+    result, _, _, _ = refined
+    lines = (result.out / "measurements.jsonl").read_text().splitlines()[1:]
+    sigmas_deg = [math.degrees(math.sqrt(json.loads(line)["cov_core"][2][2])) for line in lines]
+    assert len(sigmas_deg) > 0 and np.allclose(sigmas_deg, HEADING_FLOOR_DEG["edges"])
