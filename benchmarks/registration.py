@@ -154,11 +154,6 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
     localizer.register(drive[0], satellite.cut_tile((drive[0].prior.x_m, drive[0].prior.y_m), g.satellite_px, g.satellite_mpp))
     # The two modes frame by frame in turn, so that the machine's drift during the run falls on both alike; the
     # per-area mode's blocks are computed as the drive reaches them, inside its own timings.
-    spec = localizer.detail_tile_spec()
-
-    def detail(tile):  # the "edges" heading's fine crop, cut as g2s refine cuts it
-        return None if spec is None else satellite.cut_tile(tile.grid.centre_en, spec[0], spec[1], allow_outside=True)
-
     per_pair = per_area = 0.0
     start = time.perf_counter()
     area = localizer.area_features(satellite)
@@ -166,13 +161,13 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
     for f in drive:
         start = time.perf_counter()
         tile = satellite.cut_tile((f.prior.x_m, f.prior.y_m), g.satellite_px, g.satellite_mpp)
-        localizer.register(f, tile, detail_tile=detail(tile))
+        localizer.register(f, tile, detail_tile=localizer.detail_tile(satellite, tile))
         middle = time.perf_counter()
         features = area.tile((f.prior.x_m, f.prior.y_m), rotation=localizer.config.heading == "regressor")
         # The no-learning headings read the tile's pixels: cut at the features' lattice point, as g2s refine does.
         tile = (satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
                 if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS else None)
-        localizer.register(f, tile, features=features, detail_tile=None if tile is None else detail(tile))
+        localizer.register(f, tile, features=features, detail_tile=None if tile is None else localizer.detail_tile(satellite, tile))
         per_pair += middle - start
         per_area += time.perf_counter() - middle
     per_pair, per_area = per_pair / frames, per_area / frames

@@ -373,7 +373,7 @@ def calibrate_checkpoint(
     tail_bins: int = TAIL_BINS,
 ) -> Calibration:
     """Register validation frames of ``data`` (towns not trained on) and fit the calibration of ``checkpoint``."""
-    from localizer.evaluate import detail_tile, frames_with_tiles
+    from localizer.evaluate import frames_with_tiles
     from localizer.registration import Localizer
 
     localizer = Localizer.from_checkpoint(Path(checkpoint))
@@ -381,7 +381,7 @@ def calibrate_checkpoint(
     for item, frame, tile in frames_with_tiles(data, localizer.config.geometry, every, prior, prior_seed, max_frames,
                                                progress, label="calibrate"):
         regs.append(localizer.register(frame, tile, heading_step_deg=HEADING_STEP_DEG,
-                                       detail_tile=detail_tile(localizer, item, tile)))
+                                       detail_tile=localizer.detail_tile(item.satellite, tile)))
         truths.append(frame.ground_truth.as_array())
     if not regs:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")

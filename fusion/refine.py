@@ -44,7 +44,6 @@ from localizer.registration import Localizer, Registration, RegistrationViews
 from sequences.errors import DataError
 from sequences.files import atomic_write, atomic_write_bytes, atomic_write_text
 from sequences.geometry import PlanarPose
-from sequences.satellite_map import SatelliteTile
 from sequences.kitti_raw import NOISY_OXTS, KittiRawLog, KittiRawOptions
 from sequences.satellite_map import GeoTiffMap, SatelliteMap, TileGrid
 from sequences.trajectory_io import planar_to_kitti_camera_poses, planar_to_poses, write_kitti_trajectory, write_tum_trajectory
@@ -294,12 +293,6 @@ class RegisteredFrames:
     computed: int  # registrations computed in this run (the rest came from the cache)
 
 
-
-def _detail_tile(inputs: "RefineInputs", tile: SatelliteTile) -> SatelliteTile | None:
-    """The fine map crop the localizer's heading reads (the "edges" heading), centred like ``tile``."""
-    spec = inputs.localizer.detail_tile_spec()
-    return None if spec is None else inputs.satellite.cut_tile(tile.grid.centre_en, spec[0], spec[1], allow_outside=True)
-
 def registrations(inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None,
                   per_area: bool = False) -> Iterator[tuple[Registration, bool]]:
     """Each keyframe's registration, from the cache where it is there, else registered and cached at once;
@@ -324,14 +317,14 @@ def registrations(inputs: RefineInputs, out: Path, keyframes: list[int], progres
             p = frame.prior
             if area is None:
                 tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
-                reg = inputs.localizer.register(frame, tile, keep_views=True, detail_tile=_detail_tile(inputs, tile))
+                reg = inputs.localizer.register(frame, tile, keep_views=True, detail_tile=inputs.localizer.detail_tile(inputs.satellite, tile))
             else:
                 features = area.tile((p.x_m, p.y_m), rotation=inputs.localizer.config.heading == "regressor")
                 tile = None  # the no-learning headings read the tile's pixels: cut at the features' lattice point
                 if inputs.localizer.config.heading in HEADINGS_FROM_TILE_PIXELS:
                     tile = inputs.satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
                 reg = inputs.localizer.register(frame, tile, keep_views=True, features=features,
-                                                detail_tile=None if tile is None else _detail_tile(inputs, tile))
+                                                detail_tile=None if tile is None else inputs.localizer.detail_tile(inputs.satellite, tile))
             save_registration(path, reg)
             reg = replace(reg, views=None)
         yield reg, computed

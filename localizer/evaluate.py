@@ -88,12 +88,6 @@ def frames_with_tiles(
         yield item, frame, item.tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
 
 
-def detail_tile(localizer: Localizer, item: LogWithMap, tile: SatelliteTile) -> SatelliteTile | None:
-    """The fine crop of ``item``'s map that ``localizer``'s heading reads, centred like ``tile``; None if it reads none."""
-    spec = localizer.detail_tile_spec()
-    return None if spec is None else item.tile(tile.grid.centre_en, *spec)
-
-
 def evaluate(
     data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, prior: str = "uniform",
     prior_seed: int = 0, progress: Progress | None = None, heading: str | None = None,
@@ -106,7 +100,7 @@ def evaluate(
     truths: list[np.ndarray] = []
     for item, frame, tile in frames_with_tiles(data, g, every, prior, prior_seed, max_frames, progress):
         p = frame.prior
-        reg = localizer.register(frame, tile, regressor=True, detail_tile=detail_tile(localizer, item, tile))
+        reg = localizer.register(frame, tile, regressor=True, detail_tile=localizer.detail_tile(item.satellite, tile))
         baseline_yaw = reg.yaw_rad if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS else p.yaw_rad
         de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), baseline_yaw, tile, g)
         estimates["prior"].append(p.as_array())

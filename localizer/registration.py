@@ -120,6 +120,12 @@ class Localizer:
             return None
         return self.config.edge_alignment.tile_px, self.config.edge_alignment.grid_mpp
 
+    def detail_tile(self, satellite: SatelliteMap, tile: SatelliteTile) -> SatelliteTile | None:
+        """The crop of :meth:`detail_tile_spec` cut from ``satellite`` about ``tile``'s centre (black beyond the
+        map, which the alignment leaves out); None where the heading reads none."""
+        spec = self.detail_tile_spec()
+        return None if spec is None else satellite.cut_tile(tile.grid.centre_en, spec[0], spec[1], allow_outside=True)
+
     @torch.no_grad()
     def register(self, frame: Frame, tile: SatelliteTile | None, prior: PlanarPose | None = None, keep_views: bool = False,
                  features: TileFeatures | None = None, yaw_rad: float | None = None,

@@ -92,18 +92,6 @@ def test_bad_settings_and_crops_are_refused_naming_them():
         dataclasses.replace(cpu_config(), heading="compass")
 
 
-@pytest.fixture(scope="module")
-def town_frames(tiny_town):
-    """(frame, satellite map) of every 3rd frame of the tiny town's drive, at the CPU preset's image size."""
-    from fusion.refine import open_map
-    from sequences.kitti_raw import KittiRawLog, KittiRawOptions
-
-    g = cpu_config().geometry
-    log = KittiRawLog(tiny_town.drives[0], KittiRawOptions(image_size_wh=tuple(g.ground_size_wh)))
-    satellite = open_map(tiny_town.out / "map" / "orthophoto.tif", log)
-    return [log[i] for i in range(0, len(log), 3)], satellite
-
-
 def test_on_a_synthetic_drive_the_alignment_recovers_a_start_degrees_off(town_frames):
     """Starts 3 deg off the true heading (either way; the histogram's errors on hard frames) and priors 12 m
     off its position: the alignment lands within 1 deg on most frames, median under 0.6 deg."""

@@ -11,7 +11,6 @@ import torch
 
 from localizer.config import LocalizerConfig, cpu_config
 from localizer.structure_heading import (
-    StructureHeadingConfig,
     histogram_rotation_deg,
     orientation_histogram,
     structure_heading_batch,
@@ -76,18 +75,6 @@ def test_the_heading_setting_is_checked_and_old_configs_read_as_the_regressor():
     assert LocalizerConfig.from_dict(old).heading == "regressor"
     with pytest.raises(ValueError, match="LocalizerConfig.heading: 'compass'; expected one of regressor, structure"):
         dataclasses.replace(cpu_config(), heading="compass")
-
-
-@pytest.fixture(scope="module")
-def town_frames(tiny_town):
-    """(frame, satellite map) of every 3rd frame of the tiny town's drive, at the CPU preset's image size."""
-    from fusion.refine import open_map
-    from sequences.kitti_raw import KittiRawLog, KittiRawOptions
-
-    g = cpu_config().geometry
-    log = KittiRawLog(tiny_town.drives[0], KittiRawOptions(image_size_wh=tuple(g.ground_size_wh)))
-    satellite = open_map(tiny_town.out / "map" / "orthophoto.tif", log)
-    return [log[i] for i in range(0, len(log), 3)], satellite
 
 
 def test_on_a_synthetic_drive_the_edges_find_the_heading_whatever_the_shift(town_frames):
