@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from localizer.projection import OverheadGrid, project_to_overhead
+from localizer.structure_heading import batch_image_rgb, gray_image, parabola_offset
 
 
 @dataclass(frozen=True)
@@ -100,7 +101,7 @@ class SatelliteGradients:
                 f"edge alignment: the satellite crop is {tile_rgb.shape[1]}x{tile_rgb.shape[0]} px; expected "
                 f"{config.tile_px}x{config.tile_px} px at {config.grid_mpp} m/px (view {config.view_cells} px + 2 x {config.search_cells} px search)"
             )
-        gx, gy = gradient_field(tile_rgb.astype(np.float32).mean(axis=2) / 255.0, config.gradient_sigma_px)
+        gx, gy = gradient_field(gray_image(tile_rgb), config.gradient_sigma_px)
         off_map = tile_rgb.max(axis=2) == 0
         if off_map.any():  # the border of a tile reaching off its map is no edge of the world
             near = cv2.dilate(off_map.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
@@ -173,28 +174,20 @@ def edge_alignment_batch(
     priors), K (B, 3, 3) at the ground images' size, T_cam_body (B, 4, 4), body_height_m, prior_yaw_rad and
     start_yaw_rad (B,) -> headings (B,) radians, within +-``max_yaw_deg`` of the priors."""
     config = config or EdgeAlignmentConfig()
-
-    def rgb(images: torch.Tensor, b: int) -> np.ndarray:
-        return (images[b].permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
-
-    limit = math.radians(max_yaw_deg)
+    rgb = batch_image_rgb
     yaws = []
     for b in range(ground.shape[0]):
         crop = resample_tile(rgb(satellite, b), satellite_mpp, config.tile_px, config.grid_mpp)
         yaw = edge_alignment_heading_rad(rgb(ground, b), K[b].numpy(), T_cam_body[b].numpy(), float(body_height_m[b]),
                                          float(start_yaw_rad[b]), crop, config)
-        prior = float(prior_yaw_rad[b])
-        yaws.append(prior + float(np.clip(math.remainder(yaw - prior, 2 * math.pi), -limit, limit)))
+        yaws.append(within_prior_yaw(yaw, float(prior_yaw_rad[b]), max_yaw_deg))
     return torch.tensor(yaws, dtype=prior_yaw_rad.dtype)
 
 
-def _parabola_peak(scores: np.ndarray, k: int) -> float:
-    """Offset in (-0.5, 0.5) steps of the parabola through scores[k-1:k+2]; 0 at the ends or without a maximum."""
-    if not 0 < k < len(scores) - 1:
-        return 0.0
-    left, mid, right = scores[k - 1], scores[k], scores[k + 1]
-    curvature = left - 2 * mid + right
-    return float(0.5 * (left - right) / curvature) if curvature < 0 else 0.0
+def within_prior_yaw(yaw_rad: float, prior_yaw_rad: float, max_yaw_deg: float) -> float:
+    """``yaw_rad`` moved into +-``max_yaw_deg`` of the prior's heading (the sweep may reach past the prior's range)."""
+    limit = math.radians(max_yaw_deg)
+    return prior_yaw_rad + float(np.clip(math.remainder(yaw_rad - prior_yaw_rad, 2 * math.pi), -limit, limit))
 
 
 @dataclass(frozen=True)
@@ -221,7 +214,7 @@ def align_heading(
     """
     config = config or EdgeAlignmentConfig()
     satellite = SatelliteGradients(tile_rgb, config)
-    gray = torch.from_numpy(image_rgb.astype(np.float32).mean(axis=2) / 255.0)[None, None]
+    gray = torch.from_numpy(gray_image(image_rgb))[None, None]
 
     def sweep(offsets_deg: np.ndarray) -> np.ndarray:
         views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), config)
@@ -238,7 +231,7 @@ def align_heading(
     fine = fine[np.abs(fine) <= config.span_deg + 1e-9]
     fine_scores = sweep(fine)
     k = int(np.argmax(fine_scores))
-    aligned = float(start_yaw_rad + math.radians(fine[k] + _parabola_peak(fine_scores, k) * config.step_deg))
+    aligned = float(start_yaw_rad + math.radians(fine[k] + parabola_offset(fine_scores, k) * config.step_deg))
     score = float(fine_scores[k])
     accepted = score >= config.min_score and abs(fine[k]) < config.span_deg - 1e-9
     return HeadingAlignment(aligned if accepted else float(start_yaw_rad), aligned, score, accepted)

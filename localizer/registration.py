@@ -21,7 +21,7 @@ from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
 from localizer.correlation import CorrelationGrid, subpixel_peak
 from localizer.data import body_height_m, ground_at_model_size
 from localizer.model import RotationEstimator, TranslationEstimator
-from localizer.edge_alignment import edge_alignment_heading_rad, resample_tile
+from localizer.edge_alignment import edge_alignment_heading_rad, resample_tile, within_prior_yaw
 from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose, wrap_angle_rad
@@ -245,8 +245,7 @@ class Localizer:
                 raise ValueError(f"frame {frame.index}: the detail tile and the tile are not centred on the same point")
             pixels = detail_tile.image
         yaw = edge_alignment_heading_rad(image, K, frame.T_cam_body, body_height_m(frame), start_yaw_rad, pixels, ea)
-        limit = math.radians(self.config.prior.max_yaw_deg)
-        return prior.yaw_rad + float(np.clip(wrap_angle_rad(yaw - prior.yaw_rad), -limit, limit))
+        return within_prior_yaw(yaw, prior.yaw_rad, self.config.prior.max_yaw_deg)
 
     def _similarity_at(
         self, feats: torch.Tensor, conf: torch.Tensor, camera: "_Camera", yaw_rad: float, sat_feats: torch.Tensor

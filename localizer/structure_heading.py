@@ -93,17 +93,27 @@ def histogram_rotation_deg(query: np.ndarray, reference: np.ndarray, max_deg: fl
     shifts = np.arange(-int(max_deg / bin_deg), int(max_deg / bin_deg) + 1)
     scores = np.array([float(np.dot(query, np.roll(reference, -int(s)))) for s in shifts])
     k = int(np.argmax(scores))
-    offset = 0.0
-    if 0 < k < len(scores) - 1:
-        left, mid, right = scores[k - 1], scores[k], scores[k + 1]
-        curvature = left - 2 * mid + right
-        if curvature < 0:
-            offset = 0.5 * (left - right) / curvature
-    return float((shifts[k] + offset) * bin_deg)
+    return float((shifts[k] + parabola_offset(scores, k)) * bin_deg)
 
 
-def _gray(image_rgb: np.ndarray) -> np.ndarray:
+def parabola_offset(scores: np.ndarray, k: int) -> float:
+    """Offset in (-0.5, 0.5) steps of the vertex of the parabola through scores[k-1:k+2] from k; 0 at the ends
+    or where that parabola has no maximum."""
+    if not 0 < k < len(scores) - 1:
+        return 0.0
+    left, mid, right = scores[k - 1], scores[k], scores[k + 1]
+    curvature = left - 2 * mid + right
+    return float(0.5 * (left - right) / curvature) if curvature < 0 else 0.0
+
+
+def gray_image(image_rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 -> (H, W) float32 in [0, 1], the channels' mean."""
     return image_rgb.astype(np.float32).mean(axis=2) / 255.0
+
+
+def batch_image_rgb(images: torch.Tensor, b: int) -> np.ndarray:
+    """Item ``b`` of a (B, 3, H, W) batch of floats in [0, 1] -> (H, W, 3) uint8."""
+    return (images[b].permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
 
 
 @functools.lru_cache(maxsize=8)
@@ -127,7 +137,7 @@ def ground_view_histogram(
     directions turned into the world by ``yaw_rad - 90 deg``.
     """
     grid, offsets, near = _forward_view(config.query_range_m, config.grid_mpp)
-    gray = torch.from_numpy(_gray(image_rgb))[None, None]
+    gray = torch.from_numpy(gray_image(image_rgb))[None, None]
     view, mask = project_to_overhead(  # heading 90 deg: the body's x axis along the grid's north
         gray, grid, torch.from_numpy(np.asarray(K, np.float32))[None], torch.from_numpy(np.asarray(T_cam_body, np.float32))[None],
         torch.tensor([body_height_m], dtype=torch.float32), torch.tensor([math.pi / 2], dtype=torch.float32),
@@ -163,7 +173,7 @@ def satellite_histogram(tile_rgb: np.ndarray, metres_per_pixel: float, config: S
     used = _disc(h, w, config.reference_radius_m / metres_per_pixel)
     if not tile_rgb.all():  # a tile reaching off its map: leave out the black and a border around it
         used = used & (cv2.erode((tile_rgb.max(axis=2) > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)
-    normal_rad, magnitude = edge_normals(_gray(tile_rgb), used)
+    normal_rad, magnitude = edge_normals(gray_image(tile_rgb), used)
     return angle_histogram(np.degrees(normal_rad), magnitude, config.bin_deg, config.smooth_deg)
 
 
@@ -174,9 +184,7 @@ def structure_heading_batch(
     """:func:`structure_heading_rad` for a training batch: ground (B, 3, H, W) and satellite (B, 3, S, S)
     floats in [0, 1], K (B, 3, 3) at the ground images' size, T_cam_body (B, 4, 4), body_height_m and
     prior_yaw_rad (B,) -> headings (B,) radians."""
-    def rgb(images: torch.Tensor, b: int) -> np.ndarray:
-        return (images[b].permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
-
+    rgb = batch_image_rgb
     yaws = [
         structure_heading_rad(rgb(ground, b), K[b].numpy(), T_cam_body[b].numpy(), float(body_height_m[b]),
                               float(prior_yaw_rad[b]), rgb(satellite, b), satellite_mpp, max_yaw_deg, config)
