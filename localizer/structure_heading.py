@@ -40,6 +40,10 @@ class StructureHeadingConfig:
     grid_mpp: float = 0.1  # metres per cell of the projected ground view (0.2: 47 % within 1 deg instead of 60 %)
     query_range_m: float = 20.0  # ground-view cells used: within this distance of the camera
     reference_radius_m: float = 50.0  # satellite pixels used: within this distance of the tile centre
+    # The tile is resampled to this many metres per pixel before its edges are taken, whatever the model's tile
+    # (the constants were chosen at 0.4 m; a 0.2-m tile's 3x3 derivatives see finer texture: validation towns
+    # 204/206/207 read 55.9 % within 1 deg from 0.2-m tiles, 60.3 % from 0.4-m ones). None: the tile as given.
+    reference_mpp: float | None = 0.4
     bin_deg: float = 0.25
     smooth_deg: float = 1.0  # sigma of the circular Gaussian smoothing of each histogram
     mask_margin_m: float = 1.0  # cells this close to the edge of the camera's view are dropped (the view's border is an edge)
@@ -167,8 +171,21 @@ def _disc(h: int, w: int, radius_px: float) -> np.ndarray:
     return np.hypot(cols - w / 2 + 0.5, rows - h / 2 + 0.5) < radius_px
 
 
+def at_reference_resolution(tile_rgb: np.ndarray, metres_per_pixel: float, reference_mpp: float | None) -> tuple[np.ndarray, float]:
+    """A north-up tile (S, S, 3) at ``metres_per_pixel`` -> the same ground at ``reference_mpp`` (area-averaged
+    when coarser, bilinear when finer; unchanged when None or equal) and its metres per pixel."""
+    if reference_mpp is None or abs(reference_mpp - metres_per_pixel) < 1e-9:
+        return tile_rgb, metres_per_pixel
+    side = int(round(tile_rgb.shape[0] * metres_per_pixel / reference_mpp))
+    interpolation = cv2.INTER_AREA if reference_mpp > metres_per_pixel else cv2.INTER_LINEAR
+    resized = cv2.resize(tile_rgb, (side, side), interpolation=interpolation)
+    return resized, metres_per_pixel * tile_rgb.shape[0] / side
+
+
 def satellite_histogram(tile_rgb: np.ndarray, metres_per_pixel: float, config: StructureHeadingConfig) -> np.ndarray:
-    """A north-up tile (S, S, 3) uint8 centred on the prior -> its histogram (pixels off the map, black, left out)."""
+    """A north-up tile (S, S, 3) uint8 centred on the prior -> its histogram (pixels off the map, black, left out),
+    taken at ``config.reference_mpp``."""
+    tile_rgb, metres_per_pixel = at_reference_resolution(tile_rgb, metres_per_pixel, config.reference_mpp)
     h, w = tile_rgb.shape[:2]
     used = _disc(h, w, config.reference_radius_m / metres_per_pixel)
     if not tile_rgb.all():  # a tile reaching off its map: leave out the black and a border around it

@@ -20,6 +20,7 @@ from fusion.plots import cumulative_share
 from fusion.refine import FRAME_COLUMNS, RefineConfig, refine
 from fusion.viz import RerunRecorder, entity_paths
 from localizer.checkpoint import SHIPPED_WEIGHTS
+from localizer.registration import Localizer
 from sequences.errors import DataError
 from sequences.synthetic.synth import synthesize
 
@@ -218,7 +219,7 @@ def test_per_area_satellite_features_register_every_keyframe_at_a_lattice_point_
     assert len(result.measurements) == FRAMES // 4 and np.all(np.isfinite(result.poses))
     with np.load(tmp_path / "out" / "similarity_maps.npz") as maps:
         centres, frames = maps["tile_centre_en"], maps["frames"]
-    cell = 4 * 0.4  # the shipped weights' feature cell, metres
+    cell = Localizer.from_checkpoint(SHIPPED_WEIGHTS).config.geometry.feature_mpp  # the shipped weights' feature cell, metres
     np.testing.assert_allclose(centres / cell, np.round(centres / cell), atol=1e-9)
     with open(tmp_path / "out" / "frames.csv") as f:
         rows = list(csv.DictReader(f))

@@ -11,8 +11,11 @@ import torch
 
 from localizer.config import LocalizerConfig, cpu_config
 from localizer.structure_heading import (
+    StructureHeadingConfig,
+    at_reference_resolution,
     histogram_rotation_deg,
     orientation_histogram,
+    satellite_histogram,
     structure_heading_batch,
     structure_heading_rad,
 )
@@ -46,6 +49,22 @@ def test_stripes_put_the_histogram_peak_at_their_edge_normal():
     hist = orientation_histogram(image, np.ones_like(image), bin_deg=0.25, smooth_deg=1.0)
     assert hist.shape == (720,) and abs(float(hist.mean())) < 1e-6 * float(np.abs(hist).max())
     assert int(np.argmax(hist)) * 0.25 == pytest.approx(30.0, abs=0.5)
+
+
+def test_the_tile_histogram_is_taken_at_the_reference_resolution_whatever_the_tile():
+    """A 0.2-m tile is averaged 2 x 2 to the 0.4-m reference before its edges are taken: its histogram is the
+    one of that 0.4-m tile, bit for bit; a tile at the reference is used as given; None keeps the finer tile."""
+    fine = (np.stack([_scene(3, 512)] * 3, axis=-1) * 255).astype(np.uint8)
+    coarse = fine.reshape(256, 2, 256, 2, 3).astype(np.float32).mean(axis=(1, 3)).round().astype(np.uint8)
+    config = StructureHeadingConfig()
+    assert config.reference_mpp == 0.4
+    resized, mpp = at_reference_resolution(fine, 0.2, 0.4)
+    assert resized.shape == (256, 256, 3) and mpp == pytest.approx(0.4)
+    assert np.abs(resized.astype(int) - coarse.astype(int)).max() <= 1  # the 2 x 2 mean (cv2 rounds its own way)
+    assert at_reference_resolution(coarse, 0.4, 0.4)[0] is coarse
+    np.testing.assert_array_equal(satellite_histogram(fine, 0.2, config), satellite_histogram(resized, 0.4, config))
+    as_given = satellite_histogram(fine, 0.2, dataclasses.replace(config, reference_mpp=None))
+    assert not np.allclose(as_given, satellite_histogram(fine, 0.2, config))
 
 
 @pytest.mark.parametrize("delta_deg", [-7.3, -2.0, 0.6, 4.4, 9.1])
