@@ -131,7 +131,12 @@ def paper_config() -> LocalizerConfig:
 
 
 def cpu_config() -> LocalizerConfig:
-    """Small enough to train on two CPU cores: 128x512 ground, 256-px satellite at 0.4 m, the small encoder."""
+    """Small enough to train on two CPU cores: 128x512 ground, 256-px satellite at 0.4 m, the small encoder.
+
+    The shipped weights (``weights/cpu``) take the same ground images with 512-px tiles at 0.2 m (the paper's
+    satellite geometry; 0.8-m feature cells, 31 minutes of training for both stages on this machine) and the
+    ``efficientnet-lite0`` encoder: their configs are ``weights/cpu/train_rotation.json`` and
+    ``weights/cpu/train_translation.json``."""
     return LocalizerConfig()
 
 
