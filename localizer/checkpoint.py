@@ -9,6 +9,7 @@ from typing import Any
 
 import torch
 
+from localizer.config import LocalizerConfig
 from sequences.files import atomic_write_bytes
 
 CHECKPOINT_VERSION = 1
@@ -49,12 +50,41 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return ckpt
 
 
-def export_weights(run: Path, out: Path, half: bool = True) -> Path:
+#: The config sections an export may change: how the heading is found, which no network weight depends on.
+INFERENCE_SECTIONS = ("heading", "structure_heading", "edge_alignment")
+
+
+def with_inference_settings(config: dict[str, Any], inference: dict[str, Any], source: str) -> dict[str, Any]:
+    """A checkpoint's config dict with the ``INFERENCE_SECTIONS`` of ``inference`` merged in (a section's keys
+    replace its keys one by one); refuses any other section, which would change what the weights mean."""
+    other = sorted(set(inference) - set(INFERENCE_SECTIONS))
+    if other:
+        raise ValueError(f"{source}: an export may change only {', '.join(INFERENCE_SECTIONS)}; not {', '.join(other)} "
+                         "(they change what the weights were trained for: retrain instead)")
+    merged = {k: (dict(v) if isinstance(v, dict) else v) for k, v in config.items()}
+    for name, value in inference.items():
+        if isinstance(value, dict):
+            merged[name] = {**merged.get(name, {}), **value}
+        else:
+            merged[name] = value
+    try:
+        return LocalizerConfig.from_dict(merged).to_dict()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{source}: the inference settings do not make a valid config ({e})") from None
+
+
+def export_weights(run: Path, out: Path, half: bool = True, inference: dict[str, Any] | None = None) -> Path:
     """A translation-stage run -> a small inference checkpoint in ``out`` (no optimizer state, no loss history;
-    float16 weights when ``half``; loaded back into float32 modules). The run's ``calibration.json`` comes along."""
+    float16 weights when ``half``; loaded back into float32 modules). The run's ``calibration.json`` comes along.
+
+    ``inference``: settings of ``INFERENCE_SECTIONS`` to store instead of the run's (say
+    ``{"edge_alignment": {"range_m": 35.0}}``): constants of the no-learning heading chosen after training.
+    """
     ckpt = load_checkpoint(Path(run))
     if ckpt.get("stage") != "translation" or "rotation" not in ckpt:
         raise ValueError(f"{run}: not a translation-stage checkpoint (it holds {ckpt.get('stage')!r}); export the translation run")
+    if inference:
+        ckpt["config"] = with_inference_settings(ckpt["config"], inference, str(run))
 
     def shrink(state: dict) -> dict:
         # Tensors shared between modules (one extractor for ground and satellite) stay shared: one copy on disk.

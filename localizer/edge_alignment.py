@@ -40,16 +40,21 @@ class EdgeAlignmentConfig:
     """Constants of the dense edge alignment (chosen on validation towns 204, 206, 207)."""
 
     grid_mpp: float = 0.2  # metres per cell of the views and of the satellite crop (the orthophoto's own: 0.4 loses detail)
-    range_m: float = 20.0  # ground-view cells used: within this distance of the body (15: fewer frames within 1 deg)
+    # Ground-view cells used: within this distance of the body. Validation towns 204/206/207 (every 2nd frame),
+    # within 1 deg, with min_score near the right alignments' 5th-percentile score at each range: 15 fewer than
+    # 20; 20 -> 81.4 %, 25 -> 85.5, 30 -> 85.5, 35 -> 87.8, 40 -> 86.1, 45 -> 85.2 (town 202: 20 -> 82, 35 -> 89 %).
+    # Further cells are coarser in the image but add the road's far edges; the scores fall with the range.
+    range_m: float = 35.0
     search_m: float = 28.0  # translations searched, +- this per axis around the prior
     span_deg: float = 5.0  # headings searched: +- this around the edge-orientation heading (3: fewer within 1 deg)
     coarse_step_deg: float = 1.0
     step_deg: float = 0.25
     gradient_sigma_px: float = 0.5  # of the Gaussian derivative, in cells (1 and 2 blur the evidence away)
     mask_margin_px: int = 3  # view cells this close to the edge of the camera's view are left out
-    # Below this best score the start heading is kept. Right alignments on the validation towns score 0.29
-    # (5th percentile) to 0.52 (median); 0 / 0.25 / 0.3 -> 80.6 / 81.2 / 80.0 % within 1 deg there.
-    min_score: float = 0.25
+    # Below this best score the start heading is kept. At range_m 35 right alignments on the validation towns
+    # score 0.14 (5th percentile) to 0.29 (median); 0 / 0.12 / 0.14 / 0.16 / 0.2 -> 88.4 / 88.1 / 87.8 / 85.8 / 82.0 %
+    # within 1 deg there. (At range_m 20: 0.29 to 0.51; 0 / 0.25 / 0.3 -> 80.6 / 81.2 / 80.0 %, 0.25 was used.)
+    min_score: float = 0.14
 
     def __post_init__(self) -> None:
         for name in ("grid_mpp", "range_m", "coarse_step_deg", "step_deg", "gradient_sigma_px"):
@@ -83,6 +88,9 @@ def gradient_field(gray: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.nd
     derivative /= np.sum(x * derivative)  # a unit ramp has derivative 1
     gray = np.ascontiguousarray(gray, dtype=np.float32)
     return cv2.sepFilter2D(gray, cv2.CV_32F, derivative, smooth), cv2.sepFilter2D(gray, cv2.CV_32F, smooth, derivative)
+
+
+EMPTY_WINDOW = 1e-4  # windows of the crop holding under this share of the richest window's gradient energy
 
 
 @functools.lru_cache(maxsize=4)
@@ -127,9 +135,19 @@ def alignment_scores(
         view_energy = float((vx * vx + vy * vy).sum())
         if view_energy <= 0:
             return 0.0
-        product = cv2.matchTemplate(satellite.gx, vx, cv2.TM_CCORR) + cv2.matchTemplate(satellite.gy, vy, cv2.TM_CCORR)
-        window_energy = cv2.matchTemplate(satellite.energy, used, cv2.TM_CCORR)
-        return float((product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12))).max())
+        # Only the camera's wedge of the view is non-zero: correlate its bounding box against the same box of
+        # the crop grown by the search on each side. The same sums over the same translations, on a template
+        # about half the size (and under OpenCV's block size, so several times faster).
+        rows, cols = box_of(used)
+        s = 2 * config.search_cells
+        sat_rows, sat_cols = slice(rows.start, rows.stop + s), slice(cols.start, cols.stop + s)
+        product = (cv2.matchTemplate(satellite.gx[sat_rows, sat_cols], vx[rows, cols], cv2.TM_CCORR)
+                   + cv2.matchTemplate(satellite.gy[sat_rows, sat_cols], vy[rows, cols], cv2.TM_CCORR))
+        window_energy = cv2.matchTemplate(satellite.energy[sat_rows, sat_cols], used[rows, cols], cv2.TM_CCORR)
+        # A window of the crop with (next to) no edges, flat ground, holds only the round-off of OpenCV's DFT
+        # in both sums, whose ratio can be anything: it scores 0.
+        edged = window_energy > EMPTY_WINDOW * float(window_energy.max())
+        return float(np.where(edged, product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12)), 0.0).max())
 
     # The headings are independent and OpenCV releases the GIL: one thread per core the process may use
     # (torch's setting); each score is computed the same way whatever the thread.
@@ -138,6 +156,12 @@ def alignment_scores(
         return np.array([best_score(v, m) for v, m in zip(views, masks)])
     with ThreadPoolExecutor(workers) as pool:
         return np.array(list(pool.map(best_score, views, masks)))
+
+
+def box_of(mask: np.ndarray) -> tuple[slice, slice]:
+    """The (rows, cols) slices of the smallest box holding every non-zero cell of ``mask`` (H, W); not empty."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
 
 
 def _project(gray: torch.Tensor, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaws_rad: np.ndarray,

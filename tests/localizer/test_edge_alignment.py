@@ -83,10 +83,48 @@ def test_the_view_that_matches_the_map_scores_highest_wherever_it_lies():
     assert alignment_scores(np.stack(views[:1]), np.zeros((1, n, n), bool), satellite, config)[0] == 0.0
 
 
+def test_a_wedge_of_view_scores_as_the_whole_view_correlated_everywhere():
+    """The score correlates only the box around the camera's wedge; the same NCC, computed on the whole view
+    against the whole crop (the direct form), must give the same best score to 1e-5."""
+    import cv2
+
+    config = EdgeAlignmentConfig(range_m=6.0, search_m=3.0, grid_mpp=0.1, mask_margin_px=1)
+    scene = _scene(seed=1)
+    p, n = config.tile_px, config.view_cells
+    textured = 40 + scene[:p, :p] * 200 + np.random.default_rng(4).normal(0, 4, (p, p))  # no black (all on the map), no flat window
+    tile = np.repeat(np.clip(textured, 1, 255).astype(np.uint8)[..., None], 3, 2)
+    satellite = SatelliteGradients(tile, config)
+    views = np.random.default_rng(3).random((3, n, n)).astype(np.float32)
+    rows, cols = np.mgrid[0:n, 0:n]
+    masks = np.stack([  # wedges opening north-east, south and west of the centre, as a camera's view would
+        (cols - n / 2 > 0) & (n / 2 - rows > 0) & (cols - n / 2 < 2 * (n / 2 - rows)),
+        rows - n / 2 > np.abs(cols - n / 2),
+        (n / 2 - cols > 0) & (np.abs(rows - n / 2) < 0.5 * (n / 2 - cols)),
+    ])
+    got = alignment_scores(views, masks, satellite, config)
+
+    def whole(view: np.ndarray, mask: np.ndarray) -> float:
+        kernel = np.ones((2 * config.mask_margin_px + 1,) * 2, np.uint8)
+        offsets = (np.stack([cols, rows], -1) - n / 2 + 0.5) * config.grid_mpp
+        used = ((cv2.erode(mask.astype(np.uint8), kernel) > 0) & (np.hypot(*offsets.transpose(2, 0, 1)) < config.range_m)).astype(np.float32)
+        vx, vy = gradient_field(view, config.gradient_sigma_px)
+        vx, vy = vx * used, vy * used
+        product = cv2.matchTemplate(satellite.gx, vx, cv2.TM_CCORR) + cv2.matchTemplate(satellite.gy, vy, cv2.TM_CCORR)
+        energy = cv2.matchTemplate(satellite.energy, used, cv2.TM_CCORR)
+        return float((product / np.sqrt(np.maximum(energy * float((vx * vx + vy * vy).sum()), 1e-12))).max())
+
+    expected = [whole(v, m) for v, m in zip(views, masks)]
+    assert got == pytest.approx(expected, abs=1e-5)
+    assert len(set(np.round(expected, 4))) == 3  # three different views, three different scores
+    # Without the texture, windows of bare background hold only the DFT's round-off: still NCCs, at most 1.
+    bare = SatelliteGradients(np.repeat((40 + scene[:p, :p] * 200).astype(np.uint8)[..., None], 3, 2), config)
+    assert np.all(alignment_scores(views, masks, bare, config) <= 1 + 1e-4)
+
+
 def test_bad_settings_and_crops_are_refused_naming_them():
     with pytest.raises(ValueError, match="EdgeAlignmentConfig.grid_mpp: 0"):
         EdgeAlignmentConfig(grid_mpp=0)
-    with pytest.raises(ValueError, match="satellite crop is 100x100 px; expected 480x480 px at 0.2 m/px"):
+    with pytest.raises(ValueError, match="satellite crop is 100x100 px; expected 630x630 px at 0.2 m/px"):
         SatelliteGradients(np.zeros((100, 100, 3), np.uint8), EdgeAlignmentConfig())
     with pytest.raises(ValueError, match="expected one of regressor, structure, edges"):
         dataclasses.replace(cpu_config(), heading="compass")
@@ -170,7 +208,7 @@ def test_the_localizer_registers_at_the_aligned_heading(town_frames):
 
     frames, satellite = town_frames
     edges = Localizer.from_checkpoint(SHIPPED_WEIGHTS)
-    assert edges.config.heading == "edges" and edges.detail_tile_spec() == (480, 0.2)
+    assert edges.config.heading == "edges" and edges.detail_tile_spec() == (630, 0.2)
     assert Localizer.from_checkpoint(SHIPPED_WEIGHTS, heading="structure").detail_tile_spec() is None
     g, ea = edges.config.geometry, edges.config.edge_alignment
     frame = frames[2]
@@ -189,7 +227,7 @@ def test_the_localizer_registers_at_the_aligned_heading(town_frames):
                                           resample_tile(tile.image, g.satellite_mpp, ea.tile_px, ea.grid_mpp), ea)
     assert coarse.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
     small = satellite.cut_tile((prior.x_m, prior.y_m), 200, ea.grid_mpp)
-    with pytest.raises(ValueError, match=r"detail tile is \(200, 200\) px at 0.2 m/px; the 'edges' heading expects 480 px"):
+    with pytest.raises(ValueError, match=r"detail tile is \(200, 200\) px at 0.2 m/px; the 'edges' heading expects 630 px"):
         edges.register(frame, tile, prior=prior, detail_tile=small)
     shifted = satellite.cut_tile((prior.x_m + 3.0, prior.y_m), ea.tile_px, ea.grid_mpp)
     with pytest.raises(ValueError, match="not centred on the same point"):

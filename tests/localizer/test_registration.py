@@ -110,3 +110,24 @@ def test_registering_at_a_given_heading_and_the_peak_moving_across_the_road_with
     # The camera sees the ground from about 6 m to the kernel's 20 m half-width ahead and beyond: a lever of
     # roughly 10-20 m (about 15 m on the validation towns), positive (the peak moves against the turn).
     assert 5.0 < float(np.median(levers)) < 30.0
+
+
+def test_an_export_keeps_the_weights_and_may_change_only_the_heading_settings(tmp_path):
+    from localizer.checkpoint import export_weights, load_checkpoint
+
+    run = tmp_path / "run"
+    run.mkdir()
+    _save(run, _config())
+    out = tmp_path / "export"
+    export_weights(run, out, half=False, inference={"edge_alignment": {"range_m": 35.0, "min_score": 0.14}})
+    a, b = load_checkpoint(run), load_checkpoint(out)
+    assert all(np.array_equal(a["translation"][k].numpy(), b["translation"][k].numpy()) for k in a["translation"])
+    config = Localizer.from_checkpoint(out).config
+    assert (config.edge_alignment.range_m, config.edge_alignment.min_score) == (35.0, 0.14)
+    assert config.edge_alignment.step_deg == _config().edge_alignment.step_deg  # the keys not named are the run's
+    assert dataclasses.replace(config, edge_alignment=_config().edge_alignment) == _config()
+    with pytest.raises(ValueError, match="may change only .*not geometry"):
+        export_weights(run, tmp_path / "bad", inference={"geometry": {"satellite_mpp": 0.3}})
+    with pytest.raises(ValueError, match="do not make a valid config.*range_m"):
+        export_weights(run, tmp_path / "bad", inference={"edge_alignment": {"range_m": -1.0}})
+    assert not (tmp_path / "bad").exists()
