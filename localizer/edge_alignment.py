@@ -41,8 +41,8 @@ class EdgeAlignmentConfig:
 
     grid_mpp: float = 0.2  # metres per cell of the views and of the satellite crop (the orthophoto's own: 0.4 loses detail)
     # Ground-view cells used: within this distance of the body. Validation towns 204/206/207 (every 2nd frame),
-    # within 1 deg, with min_score near the right alignments' 5th-percentile score at each range: 15 fewer than
-    # 20; 20 -> 81.4 %, 25 -> 85.5, 30 -> 85.5, 35 -> 87.8, 40 -> 86.1, 45 -> 85.2 (town 202: 20 -> 82, 35 -> 89 %).
+    # within 1 deg, with min_score near the right alignments' 5th-percentile score at each range: 15 -> fewer than
+    # at 20; 20 -> 81.4 %, 25 -> 85.5, 30 -> 85.5, 35 -> 87.8, 40 -> 86.1, 45 -> 85.2 (town 202: 20 -> 82, 35 -> 89 %).
     # Further cells are coarser in the image but add the road's far edges; the scores fall with the range.
     range_m: float = 35.0
     search_m: float = 28.0  # translations searched, +- this per axis around the prior
@@ -136,8 +136,8 @@ def alignment_scores(
         if view_energy <= 0:
             return 0.0
         # Only the camera's wedge of the view is non-zero: correlate its bounding box against the same box of
-        # the crop grown by the search on each side. The same sums over the same translations, on a template
-        # about half the size (and under OpenCV's block size, so several times faster).
+        # the crop grown by the search on each side. The same sums over the same translations on a smaller
+        # template, which keeps OpenCV's matchTemplate fast (at range_m 35: 224 -> 145 ms a frame, /tmp, town 204).
         rows, cols = box_of(used)
         s = 2 * config.search_cells
         sat_rows, sat_cols = slice(rows.start, rows.stop + s), slice(cols.start, cols.stop + s)
