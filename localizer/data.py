@@ -15,6 +15,7 @@ import torch
 
 from localizer.config import GeometryConfig
 from sequences.drive_log import Frame
+from sequences.geometry import wrap_angle_rad
 from sequences.images import resize_rgb
 from sequences.kitti_calib import scale_intrinsics
 from sequences.kitti_raw import NOISY_OXTS, KittiRawLog, KittiRawOptions, find_drives
@@ -49,13 +50,20 @@ def ground_at_model_size(frame: Frame, geometry: GeometryConfig) -> tuple[np.nda
 
 
 def frame_to_sample(
-    frame: Frame, item: "LogWithMap", geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False
+    frame: Frame, item: "LogWithMap", geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False,
+    prior_offset: np.ndarray | None = None,
 ) -> Sample:
-    """Tensors for one frame; ``tile_px`` cuts a larger tile (the rotation stage's pseudo pairs need margin)."""
+    """Tensors for one frame; ``tile_px`` cuts a larger tile (the rotation stage's pseudo pairs need margin).
+
+    ``prior_offset`` (3,) (east m, north m, yaw rad) moves the sample's prior, its tile's centre and query
+    heading, off the frame's own prior (training on tiles as far off as a deployment prior)."""
     if frame.prior is None:
         raise ValueError(f"frame {frame.index}: no prior pose; the localizer refines a prior")
     image, K = ground_at_model_size(frame, geometry)
     prior = frame.prior.as_array()
+    if prior_offset is not None:
+        prior = prior + np.asarray(prior_offset, dtype=prior.dtype)
+        prior[2] = wrap_angle_rad(prior[2])
     tile = item.tile((prior[0], prior[1]), tile_px or geometry.satellite_px, geometry.satellite_mpp)
     gt = None
     if with_ground_truth:
@@ -165,10 +173,11 @@ class FrameIndex:
     def __len__(self) -> int:
         return len(self.entries)
 
-    def sample(self, j: int, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False) -> Sample:
+    def sample(self, j: int, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False,
+               prior_offset: np.ndarray | None = None) -> Sample:
         k, i = self.entries[j]
         item = self.logs[k]
-        return frame_to_sample(item.log[i], item, geometry, tile_px, with_ground_truth)
+        return frame_to_sample(item.log[i], item, geometry, tile_px, with_ground_truth, prior_offset)
 
 
 def draw_separated_batches(

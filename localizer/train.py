@@ -3,7 +3,8 @@
 Rotation (self-supervised): pseudo pairs cut from the satellite map around each frame's *prior*, the query
 masked to the camera's wedge at the prior heading; L1 on the pose. Translation (weakly supervised): the
 rotation estimator frozen; batches of frames whose priors lie at least 60 m apart; each ground image's own
-tile (centred on its noisy prior) is its positive, the others' tiles its negatives. Neither stage reads a
+tile (centred on its noisy prior, or, with ``training.tile_offset_m``, up to that far from it as a deployment
+prior would be) is its positive, the others' tiles its negatives. Neither stage reads a
 ground-truth pose: samples are built with ``with_ground_truth=False``.
 
 The schedule (which frames form step s's batch, which random poses its pairs get) is a pure function of
@@ -32,6 +33,7 @@ import torch
 import torch.distributed as dist
 
 from localizer.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from localizer.correlation import CorrelationGrid
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
 from localizer.data import FrameIndex, collate, draw_separated_batches, open_datasets
 from localizer.losses import rotation_l1_loss, translation_loss
@@ -185,7 +187,7 @@ def train(
             raise ValueError("the translation stage needs a trained rotation stage (--rotation RUN)")
         extra["rotation_run"] = str(Path(rotation_run))
     resume = _prepare_run_dir(out, stage, config, extra)
-    tile_px = rotation_tile_px(config) if stage == "rotation" else config.geometry.satellite_px
+    tile_px = rotation_tile_px(config) if stage == "rotation" else translation_coverage_px(config)
     index = FrameIndex(open_datasets([Path(d) for d in data], config.geometry), config.geometry, tile_px)
     if len(index) == 0:
         raise ValueError(f"no frame of {[str(d) for d in data]} has a {tile_px}-px tile inside its map")
@@ -230,7 +232,8 @@ def train(
             if stage == "rotation":
                 loss = _rotation_step(model, index, batch, config, torch.Generator().manual_seed(t.seed * 1_000_003 + slot))
             else:
-                loss = _translation_step(model, rotation, translation.crop, index, batch, config)
+                offsets = tile_offsets(len(batch), config, torch.Generator().manual_seed(t.seed * 1_000_003 + slot))
+                loss = _translation_step(model, rotation, translation.grid, index, batch, offsets, config)
             sync = model.no_sync() if world > 1 and micro < k - 1 else contextlib.nullcontext()
             with sync:
                 (loss / k).backward()
@@ -277,10 +280,32 @@ def _rotation_step(model: torch.nn.Module, index: FrameIndex, batch: list[int], 
     return rotation_l1_loss(model(query, mask, reference), target)
 
 
-def _translation_step(model: torch.nn.Module, rotation: RotationEstimator, grid_crop: int, index: FrameIndex,
-                      batch: list[int], config: LocalizerConfig) -> torch.Tensor:
+def translation_coverage_px(config: LocalizerConfig) -> int:
+    """Side of the area around a frame's label that must lie on the map: its tile, wherever the offset puts it."""
+    g = config.geometry
+    return g.satellite_px + 2 * int(math.ceil(config.training.tile_offset_m / g.satellite_mpp))
+
+
+def tile_offsets(n: int, config: LocalizerConfig, generator: torch.Generator) -> np.ndarray:
+    """(n, 3) offsets (east m, north m, yaw rad) of n training tiles from their labels: uniform within
+    +-``tile_offset_m`` per axis and +-``tile_offset_yaw_deg`` (all zero when both are 0)."""
+    t = config.training
+    u = torch.rand((n, 3), generator=generator, dtype=torch.float64) * 2 - 1
+    scale = torch.tensor([t.tile_offset_m, t.tile_offset_m, math.radians(t.tile_offset_yaw_deg)], dtype=torch.float64)
+    return (u * scale).numpy()
+
+
+def label_cells(grid: CorrelationGrid, offsets: np.ndarray) -> torch.Tensor:
+    """(n, 3) tile offsets from the labels -> (n, 2) (row, col) of each label in its similarity map (the
+    label lies at minus the offset from the tile's centre)."""
+    row, col = grid.offset_to_cell(-torch.from_numpy(offsets[:, 0]), -torch.from_numpy(offsets[:, 1]))
+    return torch.stack([row, col], dim=1).float()
+
+
+def _translation_step(model: torch.nn.Module, rotation: RotationEstimator, grid: CorrelationGrid, index: FrameIndex,
+                      batch: list[int], offsets: np.ndarray, config: LocalizerConfig) -> torch.Tensor:
     g, t = config.geometry, config.training
-    s = collate([index.sample(j, g) for j in batch])
+    s = collate([index.sample(j, g, prior_offset=o if o.any() else None) for j, o in zip(batch, offsets)])
     if config.heading in HEADINGS_FROM_TILE_PIXELS:  # a no-learning heading instead of the rotation stage's
         yaw = structure_heading_batch(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite,
                                       g.satellite_mpp, config.prior.max_yaw_deg, config.structure_heading)
@@ -293,7 +318,6 @@ def _translation_step(model: torch.nn.Module, rotation: RotationEstimator, grid_
             _, dyaw = rotation.to_metric(units)
         yaw = s.prior[:, 2] + dyaw
     sim = model(s.ground, s.K, s.T_cam_body, s.body_height_m, yaw, s.satellite)
-    # The noisy label is the prior, the tile's centre: the zero-offset cell.
-    label = torch.full((len(batch), 2), float(grid_crop))
-    loss, _ = translation_loss(sim, label, t.alpha, t.lambda_weight, t.label_radius_m, g.feature_mpp)
+    # The noisy label: the tile's centre moved back by the tile's offset (the zero-offset cell when there is none).
+    loss, _ = translation_loss(sim, label_cells(grid, offsets), t.alpha, t.lambda_weight, t.label_radius_m, g.feature_mpp)
     return loss

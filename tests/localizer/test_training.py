@@ -176,3 +176,67 @@ def test_translation_trains_at_the_structure_heading_without_the_rotation_stage(
     assert all(turn <= np.radians(config.prior.max_yaw_deg) + 1e-6 for _, turn in calls)
     assert any(turn > 0 for _, turn in calls)  # the headings are the estimate's, not the prior's
     assert load_checkpoint(result.run_dir)["config"]["heading"] == "structure" and np.all(np.isfinite(result.losses))
+
+
+def test_tile_offsets_stay_within_their_ranges_and_follow_the_seed():
+    from localizer.train import tile_offsets
+
+    cfg = _config(2)
+    off = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, tile_offset_m=4.0, tile_offset_yaw_deg=5.0))
+    a = tile_offsets(500, off, torch.Generator().manual_seed(7))
+    assert a.shape == (500, 3)
+    assert np.abs(a[:, :2]).max() <= 4.0 and np.abs(a[:, :2]).max() > 3.9
+    assert np.abs(a[:, 2]).max() <= np.radians(5.0) and np.abs(a[:, 2]).max() > np.radians(4.9)
+    np.testing.assert_array_equal(a, tile_offsets(500, off, torch.Generator().manual_seed(7)))
+    assert not np.array_equal(a, tile_offsets(500, off, torch.Generator().manual_seed(8)))
+    assert not tile_offsets(5, cfg, torch.Generator().manual_seed(7)).any()
+    with pytest.raises(ValueError, match="tile_offset_m"):
+        dataclasses.replace(cfg.training, tile_offset_m=-1.0)
+
+
+def test_label_cells_by_hand():
+    from localizer.correlation import CorrelationGrid
+    from localizer.train import label_cells
+
+    grid = CorrelationGrid((41, 41), crop_row=20, crop_col=20, metres_per_cell=0.8)
+    # Tile 3.2 m east and 1.6 m south of its label: the label is 3.2 m west and 1.6 m north of the tile's centre.
+    cells = label_cells(grid, np.array([[3.2, -1.6, 0.1], [0.0, 0.0, 0.0]]))
+    torch.testing.assert_close(cells, torch.tensor([[18.0, 16.0], [20.0, 20.0]]))
+
+
+def test_offset_tiles_keep_the_lambda_window_on_the_label(towns_without_ground_truth, rotation_run, tmp_path, monkeypatch):
+    """With ``tile_offset_m`` each training tile (and query heading) is off the frame's noisy label, and the
+    lambda term's window is centred where that label lies in the similarity map, not on the tile's centre."""
+    import localizer.data as data_module
+    import localizer.train as train_module
+    from localizer.model import correlation_grid
+
+    samples, labels = [], []
+    real_sample, real_loss = data_module.frame_to_sample, train_module.translation_loss
+
+    def recording_sample(frame, *args, **kwargs):
+        s = real_sample(frame, *args, **kwargs)
+        samples.append((frame.prior.as_array(), s.prior.numpy().astype(np.float64)))
+        return s
+
+    def recording_loss(similarity, label_rc, *args, **kwargs):
+        labels.append(label_rc.clone())
+        return real_loss(similarity, label_rc, *args, **kwargs)
+
+    monkeypatch.setattr(data_module, "frame_to_sample", recording_sample)
+    monkeypatch.setattr(train_module, "translation_loss", recording_loss)
+    cfg = _config(2)
+    cfg = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, tile_offset_m=4.0, tile_offset_yaw_deg=5.0,
+                                                                lambda_weight=1.0))
+    result = train("translation", towns_without_ground_truth, tmp_path / "tr", cfg, rotation_run)
+    assert np.all(np.isfinite(result.losses)) and len(labels) == 2 and len(samples) == 2 * 3
+    grid = correlation_grid(cfg.geometry)
+    rc = torch.cat(labels)
+    east, north = grid.cell_to_offset_m(rc[:, 0], rc[:, 1])
+    for (label, prior), e, n in zip(samples, east.tolist(), north.tolist()):
+        offset = prior - label
+        offset[2] = np.remainder(offset[2] + np.pi, 2 * np.pi) - np.pi
+        assert np.all(np.abs(offset[:2]) <= 4.0 + 1e-4) and abs(offset[2]) <= np.radians(5.0) + 1e-6
+        assert np.abs(offset).max() > 0.01
+        # The label's place in the similarity map (float32 cells) is the label itself.
+        np.testing.assert_allclose(prior[:2] + [e, n], label[:2], atol=1e-3)
