@@ -89,6 +89,8 @@ def synth(
     preset: Annotated[Preset, typer.Option(help="cpu: small images and scans; kitti: 256x1024 images, full scans.")] = Preset.cpu,
     tiles: Annotated[bool, typer.Option(help="Also write cross-view KITTI per-frame tiles and split files.")] = False,
     labels: Annotated[bool, typer.Option(help="Also write the class of every camera pixel (semantic_02/).")] = False,
+    gps_max_error_m: Annotated[float | None, typer.Option(
+        help="Bound the noisy GPS (oxts_noisy/) to this many metres from the truth (labels 'within d m').")] = None,
 ) -> None:
     """Make a synthetic town: a GeoTIFF orthophoto and drives through it in the KITTI raw layout."""
     from sequences.errors import DataError
@@ -97,9 +99,9 @@ def synth(
     try:
         summary = synthesize(
             out, seed=seed, frames=frames, drives=drives, preset=preset.value, cross_view_tiles=tiles,
-            write_labels=labels, progress=_ProgressBars().update,
+            write_labels=labels, progress=_ProgressBars().update, gps_max_error_m=gps_max_error_m,
         )
-    except (DataError, FileExistsError) as e:
+    except (DataError, FileExistsError, ValueError) as e:
         _fail(e)
     typer.echo(summary.describe())
 

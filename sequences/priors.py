@@ -43,6 +43,13 @@ class GpsNoiseModel:
     yaw_bias_sigma_deg: float = 2.0
     yaw_bias_tau_s: float = 120.0
     yaw_white_sigma_deg: float = 1.0
+    # A receiver whose position error never exceeds this: longer errors are shortened to it, their direction
+    # kept (the paper's lambda = 1 labels "within d metres"). None: unbounded.
+    max_error_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.max_error_m is not None and not self.max_error_m > 0:
+            raise ValueError(f"GpsNoiseModel.max_error_m: {self.max_error_m}; expected a positive number of metres or None")
 
 
 def uniform_prior(ground_truth: np.ndarray, model: UniformPriorModel, rng: np.random.Generator) -> np.ndarray:
@@ -94,6 +101,9 @@ def gps_prior(
             angle = rng.uniform(0.0, 2.0 * np.pi)
             jump = rng.uniform(model.jump_min_m, model.jump_max_m) * np.array([np.cos(angle), np.sin(angle)])
         error[i] += jump
+    if model.max_error_m is not None:  # after every draw: the same generator state whatever the bound
+        length = np.hypot(error[:, 0], error[:, 1])
+        error *= np.minimum(1.0, model.max_error_m / np.maximum(length, 1e-12))[:, None]
     yaw_error = _gauss_markov(t, np.deg2rad(model.yaw_bias_sigma_deg), model.yaw_bias_tau_s, rng, 1)[:, 0]
     yaw_error += rng.normal(0.0, np.deg2rad(model.yaw_white_sigma_deg), n)
     out = gt.copy()

@@ -146,7 +146,7 @@ def _exposure_gains(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def _write_drive(
     staging: Path, town: Town, town_frame: LocalFrame, preset: SynthPreset, seed: int, index: int, frames: int,
-    write_labels: bool, progress: Progress | None,
+    write_labels: bool, progress: Progress | None, gps: GpsNoiseModel,
 ) -> Path:
     rig = preset.rig
     drive_dir = staging / "raw" / SYNTH_DATE / drive_folder_name(SYNTH_DATE, index)
@@ -157,7 +157,7 @@ def _write_drive(
     stamps = START_EPOCH_S + town_time_s + jitter
 
     # Ground truth and prior, both in the town's frame (lat/lon in the files).
-    prior = gps_prior(poses, stamps, GpsNoiseModel(), _stream(seed, index, 2))
+    prior = gps_prior(poses, stamps, gps, _stream(seed, index, 2))
     noise = OxtsRateNoise()
     write_oxts_folder(drive_dir / "oxts", oxts_records(poses, stamps, town_frame, noise, _stream(seed, index, 3), True), stamps)
     write_oxts_folder(
@@ -219,12 +219,15 @@ def synthesize(
     write_labels: bool = False,
     town_size_m: float | None = None,
     progress: Progress | None = None,
+    gps_max_error_m: float | None = None,
 ) -> SynthSummary:
     """Write one town with ``drives`` drives of ``frames`` frames into ``out`` (which must not hold anything).
 
     ``write_labels`` adds ``semantic_02/`` (the class of every camera pixel, values as in ``town.json``);
-    ``town_size_m`` overrides the preset's town size (small towns for tests).
+    ``town_size_m`` overrides the preset's town size (small towns for tests); ``gps_max_error_m`` bounds the
+    noisy GPS of ``oxts_noisy/`` (:class:`GpsNoiseModel`'s ``max_error_m``; everything else is unchanged).
     """
+    gps = GpsNoiseModel(max_error_m=gps_max_error_m)
     started = time.perf_counter()
     spec = get_preset(preset)
     if town_size_m is not None:
@@ -241,7 +244,7 @@ def synthesize(
         rig = spec.rig
         write_kitti_calibration(staging / "raw" / SYNTH_DATE, rig.K, rig.image_size_wh, rig.T_cam0_velo, rig.T_velo_body)
         drive_dirs = [
-            _write_drive(staging, town, town_frame, spec, seed, k, frames, write_labels, progress)
+            _write_drive(staging, town, town_frame, spec, seed, k, frames, write_labels, progress, gps)
             for k in range(1, drives + 1)
         ]
         tiles = _write_cross_view_tiles(staging, drive_dirs, ortho, seed) if cross_view_tiles else 0

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from sequences.geometry import wrap_angle_rad
 from sequences.priors import GpsNoiseModel, UniformPriorModel, gps_prior, uniform_prior
@@ -42,3 +43,21 @@ def test_gps_jumps_happen_at_their_rate():
     big_calm = np.mean(np.hypot(*(calm[:, :2] - gt[:, :2]).T) > 10)
     big_jumpy = np.mean(np.hypot(*(jumpy[:, :2] - gt[:, :2]).T) > 10)
     assert big_jumpy > big_calm + 0.05
+
+
+def test_a_bounded_gps_shortens_only_the_errors_beyond_its_bound():
+    gt, t = _straight_drive(6000)
+    free = gps_prior(gt, t, GpsNoiseModel(jump_rate_hz=0.05), np.random.default_rng(3))
+    bounded = gps_prior(gt, t, GpsNoiseModel(jump_rate_hz=0.05, max_error_m=4.9), np.random.default_rng(3))
+    e_free, e_bounded = free[:, :2] - gt[:, :2], bounded[:, :2] - gt[:, :2]
+    r_free, r_bounded = np.hypot(*e_free.T), np.hypot(*e_bounded.T)
+    long = r_free > 4.9
+    assert 0.05 < long.mean() < 0.9  # the bound has work to do
+    assert r_bounded.max() <= 4.9 + 1e-9
+    np.testing.assert_allclose(r_bounded[long], 4.9)
+    # The same draws: short errors and headings untouched, long ones keep their direction.
+    np.testing.assert_array_equal(bounded[~long], free[~long])
+    np.testing.assert_array_equal(bounded[:, 2], free[:, 2])
+    np.testing.assert_allclose(e_bounded[long] * r_free[long, None] / 4.9, e_free[long], atol=1e-9)
+    with pytest.raises(ValueError, match="max_error_m"):
+        GpsNoiseModel(max_error_m=0.0)
