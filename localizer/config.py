@@ -56,19 +56,19 @@ class TrainingConfig:
     alpha: float = 10.0  # contrastive loss sharpness
     lambda_weight: float = 0.0  # the paper's lambda: 0 = noisy labels only
     label_radius_m: float = 5.0  # d of the lambda term
-    # Translation stage: each tile is centred this far (uniform per axis, from the seed) from the frame's noisy
+    # Translation stage: each tile is centred up to this far (uniform per axis, from the seed) from the frame's noisy
     # label, and the query heading is off it by up to tile_offset_yaw_deg, as a deployment prior is: the paper's
     # training pairs carry errors "up to tens of metres". The lambda window stays on the label. 0: the tile on
     # the label.
     tile_offset_m: float = 0.0
     tile_offset_yaw_deg: float = 0.0
+    num_workers: int = 0
+    accumulate_batches: int = 1  # k: a step's gradient is the mean over k batches (per process under torchrun)
 
     def __post_init__(self) -> None:
         for name in ("tile_offset_m", "tile_offset_yaw_deg"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"TrainingConfig.{name}: {getattr(self, name)}; expected a number >= 0")
-    num_workers: int = 0
-    accumulate_batches: int = 1  # k: a step's gradient is the mean over k batches (per process under torchrun)
 
 
 HEADINGS = ("regressor", "structure", "edges")
