@@ -101,7 +101,8 @@ class RefineConfig:
     # map and shared by the frames whose tiles overlap it (each tile centre snapped to the feature lattice,
     # <= half a cell): 54-56 % of the per-pair cost (benchmarks/registration.py), but the shipped weights
     # learnt their satellite features on single tiles with zero padding, and features with the real context
-    # around them register worse (town 203, 500 frames, per-frame -> per-area: single-frame lateral within
+    # around them register worse (an earlier shipped model, not re-measured with the tenth session's; town 203,
+    # 500 frames, per-frame -> per-area: single-frame lateral within
     # 1 / 3 m 55.4 / 90.4 -> 39.4 / 75.6 %, fused lateral / longitudinal within 1 m 100 / 99.4 -> 80.6 / 83.2 %).
     # Tile-folder maps (cross-view tiles, one per frame) are always per-frame.
     satellite_features: str = "per-frame"
