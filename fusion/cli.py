@@ -91,15 +91,20 @@ def synth(
     labels: Annotated[bool, typer.Option(help="Also write the class of every camera pixel (semantic_02/).")] = False,
     gps_max_error_m: Annotated[float | None, typer.Option(
         help="Bound the noisy GPS (oxts_noisy/) to this many metres from the truth (labels 'within d m').")] = None,
+    ground_appearance: Annotated[bool, typer.Option(
+        help="Let each drive's camera see the ground's materials in its own light and season, unlike the orthophoto "
+             "(--no-ground-appearance: the orthophoto's albedo, as generator version 1).")] = True,
 ) -> None:
     """Make a synthetic town: a GeoTIFF orthophoto and drives through it in the KITTI raw layout."""
     from sequences.errors import DataError
+    from sequences.synthetic.ground_appearance import GroundAppearanceConfig
     from sequences.synthetic.synth import synthesize
 
     try:
         summary = synthesize(
             out, seed=seed, frames=frames, drives=drives, preset=preset.value, cross_view_tiles=tiles,
             write_labels=labels, progress=_ProgressBars().update, gps_max_error_m=gps_max_error_m,
+            ground_appearance=GroundAppearanceConfig() if ground_appearance else None,
         )
     except (DataError, FileExistsError, ValueError) as e:
         _fail(e)

@@ -55,8 +55,15 @@ class EdgeAlignmentConfig:
     # score 0.14 (5th percentile) to 0.29 (median); 0 / 0.12 / 0.14 / 0.16 / 0.2 -> 88.4 / 88.1 / 87.8 / 85.8 / 82.0 %
     # within 1 deg there. (At range_m 20: 0.29 to 0.51; 0 / 0.25 / 0.3 -> 80.6 / 81.2 / 80.0 %, 0.25 was used.)
     min_score: float = 0.14
+    # Each gradient is rescaled to magnitude |g| ** gradient_power (same direction): below 1, faint edges weigh
+    # nearly as much as strong ones, so the alignment depends less on how bright the camera sees each material
+    # against the satellite (``sequences.synthetic.ground_appearance``; lane markings worn, asphalt brighter).
+    # 1: the plain gradient (the ninth session's constants). Chosen on validation towns: docs/localizer-status.md.
+    gradient_power: float = 1.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.gradient_power <= 1.0:
+            raise ValueError(f"EdgeAlignmentConfig.gradient_power: {self.gradient_power}; expected a number in [0, 1]")
         for name in ("grid_mpp", "range_m", "coarse_step_deg", "step_deg", "gradient_sigma_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EdgeAlignmentConfig.{name}: {getattr(self, name)}; expected a positive number")
@@ -90,6 +97,16 @@ def gradient_field(gray: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.nd
     return cv2.sepFilter2D(gray, cv2.CV_32F, derivative, smooth), cv2.sepFilter2D(gray, cv2.CV_32F, smooth, derivative)
 
 
+def edge_field(gray: np.ndarray, config: EdgeAlignmentConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The field the alignment correlates (two (H, W) float32): the Gaussian gradient of ``gray`` (H, W), each
+    vector rescaled to magnitude ``|g| ** config.gradient_power``."""
+    gx, gy = gradient_field(gray, config.gradient_sigma_px)
+    if config.gradient_power != 1.0:
+        scale = np.power(np.maximum(np.sqrt(gx * gx + gy * gy), 1e-6), config.gradient_power - 1.0)
+        gx, gy = (gx * scale).astype(np.float32), (gy * scale).astype(np.float32)
+    return gx, gy
+
+
 EMPTY_WINDOW = 1e-4  # windows of the crop holding under this share of the richest window's gradient energy
 
 
@@ -109,7 +126,7 @@ class SatelliteGradients:
                 f"edge alignment: the satellite crop is {tile_rgb.shape[1]}x{tile_rgb.shape[0]} px; expected "
                 f"{config.tile_px}x{config.tile_px} px at {config.grid_mpp} m/px (view {config.view_cells} px + 2 x {config.search_cells} px search)"
             )
-        gx, gy = gradient_field(gray_image(tile_rgb), config.gradient_sigma_px)
+        gx, gy = edge_field(gray_image(tile_rgb), config)
         off_map = tile_rgb.max(axis=2) == 0
         if off_map.any():  # the border of a tile reaching off its map is no edge of the world
             near = cv2.dilate(off_map.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
@@ -130,7 +147,7 @@ def alignment_scores(
         used = ((cv2.erode(mask.astype(np.uint8), kernel) > 0) & near).astype(np.float32)
         if not used.any():
             return 0.0
-        vx, vy = gradient_field(view, config.gradient_sigma_px)
+        vx, vy = edge_field(view, config)
         vx, vy = vx * used, vy * used
         view_energy = float((vx * vx + vy * vy).sum())
         if view_energy <= 0:

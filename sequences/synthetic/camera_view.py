@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .raycast import Scene, build_scene, cast_rays, sky_colour
+from .ground_appearance import GroundAppearance, apply_ground_appearance
+from .raycast import HIT_GROUND, Scene, build_scene, cast_rays, sky_colour
 from .town import Town
 
 _FOG_DISTANCE_M = 700.0
@@ -39,12 +40,13 @@ def camera_rays(T_world_cam: np.ndarray, K: np.ndarray, width_px: int, height_px
 def render_camera(town: Town, T_world_cam: np.ndarray, K: np.ndarray, width_px: int, height_px: int,
                   time_s: float = 0.0, exposure_gain: float = 1.0, rng: np.random.Generator | None = None,
                   scene: Scene | None = None, cull_radius_m: float = 160.0, noise_sigma: float = 0.012,
-                  vignetting: float = 0.25) -> CameraRender:
+                  vignetting: float = 0.25, ground_appearance: GroundAppearance | None = None) -> CameraRender:
     """Render the ground view of ``town`` at ``time_s`` (moving cars included).
 
     Simple shading (sun + ambient, ground shadows of the drives' sun), distance
     haze, exposure gain, mild vignetting and Gaussian sensor noise from ``rng``.
-    ``scene`` overrides the scene built from the town (e.g. a custom test scene).
+    ``scene`` overrides the scene built from the town (e.g. a custom test scene). ``ground_appearance``
+    (the drive's, :mod:`.ground_appearance`) changes how the ground's classes look against the orthophoto.
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     origin, d_world, d_cam = camera_rays(T_world_cam, K, width_px, height_px)
@@ -57,6 +59,9 @@ def render_camera(town: Town, T_world_cam: np.ndarray, K: np.ndarray, width_px: 
     colour = hits.colour
     hit = np.isfinite(hits.t)
     d_unit = d_world / np.linalg.norm(d_world, axis=1, keepdims=True)
+    if ground_appearance is not None:
+        colour = apply_ground_appearance(colour, hits.label, hits.kind == HIT_GROUND, d_unit, scene.sun_dir,
+                                         ground_appearance)
     haze = sky_colour(np.stack([d_unit[:, 0], d_unit[:, 1], np.zeros(d_unit.shape[0])], axis=1))
     f = np.where(hit, 1.0 - np.exp(-np.where(hit, hits.t, 0.0) / _FOG_DISTANCE_M), 0.0).astype(np.float32)[:, None]
     colour = colour * (1 - f) + haze * f

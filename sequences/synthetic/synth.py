@@ -39,6 +39,7 @@ from sequences.priors import GpsNoiseModel, gps_prior
 from sequences.satellite_map import GeoTiffMap
 from sequences.synthetic.camera_view import render_camera
 from sequences.synthetic.drive import plan_drive
+from sequences.synthetic.ground_appearance import GroundAppearance, GroundAppearanceConfig, draw_ground_appearance
 from sequences.synthetic.lidar import cast_lidar
 from sequences.synthetic.orthophoto import render_orthophoto
 from sequences.synthetic.presets import BODY_HEIGHT_M, SynthPreset, get_preset
@@ -47,7 +48,7 @@ from sequences.synthetic.writer import OxtsRateNoise, drive_folder_name, frame_s
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: each drive's ground appearance (sequences/synthetic/ground_appearance.py)
 UTM_32N_EPSG = 32632
 SYNTH_DATE = "2030_06_01"
 START_EPOCH_S = _dt.datetime(2030, 6, 1, 10, 0, 0, tzinfo=_dt.timezone.utc).timestamp()
@@ -146,7 +147,7 @@ def _exposure_gains(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def _write_drive(
     staging: Path, town: Town, town_frame: LocalFrame, preset: SynthPreset, seed: int, index: int, frames: int,
-    write_labels: bool, progress: Progress | None, gps: GpsNoiseModel,
+    write_labels: bool, progress: Progress | None, gps: GpsNoiseModel, appearance: GroundAppearance,
 ) -> Path:
     rig = preset.rig
     drive_dir = staging / "raw" / SYNTH_DATE / drive_folder_name(SYNTH_DATE, index)
@@ -175,7 +176,8 @@ def _write_drive(
     for i, pose in enumerate(poses):
         T_world_body = planar_to_matrix(pose, BODY_HEIGHT_M)
         rng = _stream(seed, index, 100 + i)
-        view = render_camera(town, T_world_body @ T_body_cam, K, width, height, float(town_time_s[i]), float(gains[i]), rng)
+        view = render_camera(town, T_world_body @ T_body_cam, K, width, height, float(town_time_s[i]), float(gains[i]), rng,
+                             ground_appearance=appearance)
         write_png(drive_dir / "image_02" / "data" / f"{frame_stem(i)}.png", view.rgb, preset.png_compression)
         if write_labels:
             write_png(drive_dir / "semantic_02" / "data" / f"{frame_stem(i)}.png", view.labels.astype(np.uint8))
@@ -220,12 +222,15 @@ def synthesize(
     town_size_m: float | None = None,
     progress: Progress | None = None,
     gps_max_error_m: float | None = None,
+    ground_appearance: GroundAppearanceConfig | None = GroundAppearanceConfig(),
 ) -> SynthSummary:
     """Write one town with ``drives`` drives of ``frames`` frames into ``out`` (which must not hold anything).
 
     ``write_labels`` adds ``semantic_02/`` (the class of every camera pixel, values as in ``town.json``);
     ``town_size_m`` overrides the preset's town size (small towns for tests); ``gps_max_error_m`` bounds the
-    noisy GPS of ``oxts_noisy/`` (:class:`GpsNoiseModel`'s ``max_error_m``; everything else is unchanged).
+    noisy GPS of ``oxts_noisy/`` (:class:`GpsNoiseModel`'s ``max_error_m``; everything else is unchanged);
+    ``ground_appearance`` draws each drive's look of the ground materials against the orthophoto (``None``: the
+    camera sees the orthophoto's albedo, as generator version 1 did).
     """
     gps = GpsNoiseModel(max_error_m=gps_max_error_m)
     started = time.perf_counter()
@@ -243,8 +248,13 @@ def synthesize(
 
         rig = spec.rig
         write_kitti_calibration(staging / "raw" / SYNTH_DATE, rig.K, rig.image_size_wh, rig.T_cam0_velo, rig.T_velo_body)
+        appearances = [
+            GroundAppearance.identity() if ground_appearance is None
+            else draw_ground_appearance(_stream(seed, k, 5), ground_appearance)
+            for k in range(1, drives + 1)
+        ]
         drive_dirs = [
-            _write_drive(staging, town, town_frame, spec, seed, k, frames, write_labels, progress, gps)
+            _write_drive(staging, town, town_frame, spec, seed, k, frames, write_labels, progress, gps, appearances[k - 1])
             for k in range(1, drives + 1)
         ]
         tiles = _write_cross_view_tiles(staging, drive_dirs, ortho, seed) if cross_view_tiles else 0
@@ -258,6 +268,7 @@ def synthesize(
             "labels": "map/labels.tif",
             "orthophoto_epsg": UTM_32N_EPSG,
             "drives": [str(d.relative_to(staging)) for d in drive_dirs],
+            "ground_appearance": [a.as_dict() for a in appearances],
             "label_names": {int(v): k for k, v in Label.__members__.items()},
         }
         atomic_write_text(staging / "town.json", json.dumps(manifest, indent=2, default=str) + "\n")

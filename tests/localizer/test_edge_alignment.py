@@ -16,6 +16,7 @@ from localizer.edge_alignment import (
     alignment_scores,
     edge_alignment_batch,
     edge_alignment_heading_rad,
+    edge_field,
     gradient_field,
     resample_tile,
 )
@@ -29,6 +30,27 @@ def test_the_gradient_of_a_ramp_is_its_slope():
         gx, gy = gradient_field(0.3 * cols - 0.1 * rows, sigma)
         assert gx[10:30, 10:40] == pytest.approx(0.3, abs=1e-5)
         assert gy[10:30, 10:40] == pytest.approx(-0.1, abs=1e-5)
+
+
+def test_the_gradient_power_keeps_each_direction_and_compresses_the_magnitude():
+    """Two steps of contrast 0.1 and 0.4: at power 0.5 their gradient magnitudes are the square roots of the
+    plain ones (ratio 2 instead of 4), at power 0 both are 1; directions unchanged everywhere."""
+    image = np.zeros((30, 60), np.float32)
+    image[:, 20:] += 0.1
+    image[:, 40:] += 0.4
+    plain = EdgeAlignmentConfig()
+    gx, gy = edge_field(image, plain)
+    for power in (0.5, 0.0):
+        hx, hy = edge_field(image, dataclasses.replace(plain, gradient_power=power))
+        strong = np.hypot(gx, gy) > 1e-3
+        np.testing.assert_allclose(np.hypot(hx, hy)[strong], np.hypot(gx, gy)[strong] ** power, rtol=1e-4)
+        np.testing.assert_allclose(np.arctan2(hy, hx)[strong], np.arctan2(gy, gx)[strong], atol=1e-5)
+    weak, sharp = np.abs(gx[15, 19:21]).max(), np.abs(gx[15, 39:41]).max()
+    assert sharp / weak == pytest.approx(4.0, rel=1e-3)
+    hx, _ = edge_field(image, dataclasses.replace(plain, gradient_power=0.5))
+    assert np.abs(hx[15, 39:41]).max() / np.abs(hx[15, 19:21]).max() == pytest.approx(2.0, rel=1e-3)
+    with pytest.raises(ValueError, match="gradient_power: 1.5"):
+        EdgeAlignmentConfig(gradient_power=1.5)
 
 
 def test_resampling_keeps_the_centre_and_scales_about_it():

@@ -131,6 +131,22 @@ def test_same_seed_same_bytes_other_seed_other_town(tmp_path):
     assert da["map/orthophoto.tif"] != dc["map/orthophoto.tif"]
 
 
+def test_the_ground_appearance_changes_the_camera_images_and_nothing_else(tmp_path):
+    """Each drive's ground appearance (recorded in town.json) is the camera's alone: the orthophoto, the labels,
+    the poses, the GPS and the lidar are the same bytes without it, so the rotation stage (trained on the
+    orthophoto and the GPS only) sees the same data either way."""
+    seen = synthesize(tmp_path / "seen", seed=11, frames=3, drives=2, town_size_m=200)
+    plain = synthesize(tmp_path / "plain", seed=11, frames=3, drives=2, town_size_m=200, ground_appearance=None)
+    ds, dp = _tree_digest(seen.out), _tree_digest(plain.out)
+    assert ds.keys() == dp.keys()
+    differ = {k for k in ds if ds[k] != dp[k]}
+    assert differ - {"town.json"} == {k for k in ds if "/image_02/data/" in k}
+    assert len(differ) == 1 + 2 * 3
+    looks = json.loads((seen.out / "town.json").read_text())["ground_appearance"]
+    assert len(looks) == 2 and looks[0] != looks[1] and set(looks[0]["gains_rgb"]) >= {"ROAD", "SIDEWALK", "GRASS"}
+    assert json.loads((plain.out / "town.json").read_text())["ground_appearance"] == [{"gains_rgb": {}, "sheen": 0.0}] * 2
+
+
 def test_existing_output_is_never_overwritten(tmp_path):
     out = tmp_path / "town"
     out.mkdir()
