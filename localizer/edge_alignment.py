@@ -58,7 +58,8 @@ class EdgeAlignmentConfig:
     # Each gradient is rescaled to magnitude |g| ** gradient_power (same direction): below 1, faint edges weigh
     # nearly as much as strong ones, so the alignment depends less on how bright the camera sees each material
     # against the satellite (``sequences.synthetic.ground_appearance``; lane markings worn, asphalt brighter).
-    # 1: the plain gradient (the ninth session's constants). Chosen on validation towns: docs/localizer-status.md.
+    # 1: the plain gradient (the default, as checkpoints before this field were made). The shipped weights use 0
+    # (directions only), chosen on validation towns of generator version 2: docs/localizer-status.md.
     gradient_power: float = 1.0
 
     def __post_init__(self) -> None:
