@@ -34,7 +34,7 @@ from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig, cpu_config, paper_config
 from localizer.correlation import subpixel_peak
 from localizer.model import RotationEstimator, TranslationEstimator
-from localizer.edge_alignment import edge_alignment_heading_rad, resample_tile
+from localizer.edge_alignment import heading_within_prior_rad, resample_tile
 from localizer.structure_heading import structure_heading_rad
 from localizer.registration import Localizer, Registration
 from sequences.drive_log import Frame
@@ -114,8 +114,8 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     if config.heading == "edges":  # the sweep of dense edge alignments (its acceptance does not change the work)
         ea = config.edge_alignment
         crop = resample_tile(tile_u8, g.satellite_mpp, ea.tile_px, ea.grid_mpp)
-        rows.append(("edge alignment (heading sweep)", best_of(lambda: edge_alignment_heading_rad(
-            image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, crop, ea), repeats, warm_up=True), None))
+        rows.append((f"edge alignment (heading sweep: {ea.sweep})", best_of(lambda: heading_within_prior_rad(
+            image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, 0.3, crop, config.prior.max_yaw_deg, ea), repeats, warm_up=True), None))
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
     rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True), None))

@@ -385,7 +385,8 @@ def calibrate_checkpoint(
         truths.append(frame.ground_truth.as_array())
     if not regs:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")
-    source = (f"{', '.join(str(d) for d in data)}; every {every}; prior {prior} (seed {prior_seed}); "
+    # The data folders by name: where they lie on the fitting machine is no part of the weights' record.
+    source = (f"{', '.join(Path(d).name for d in data)}; every {every}; prior {prior} (seed {prior_seed}); "
               f"heading {localizer.config.heading}")
     return fit_calibration(regs, np.stack(truths), base, source=source, scale_covariance=scale_covariance,
                            tail_bins=tail_bins)

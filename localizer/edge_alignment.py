@@ -17,11 +17,14 @@ refined by aligning the edges themselves:
    end of the sweep (still climbing: a wrong structure); then the edge-orientation heading stands.
 
 The sweep is coarse-to-fine (``coarse_step_deg`` over +-``span_deg``, then ``step_deg`` around the best).
+With ``sweep = "prior"`` it covers the prior's whole yaw range about the prior's heading instead, and the
+edge-orientation heading is only what stands when the alignment is not trusted (:func:`heading_within_prior_rad`).
 The translation found on the way is not used: the learned translation stage estimates it at this heading.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
@@ -33,6 +36,9 @@ import torch
 
 from localizer.projection import OverheadGrid, project_to_overhead
 from localizer.structure_heading import batch_image_rgb, gray_image, parabola_offset
+
+
+SWEEPS = ("start", "prior")  # EdgeAlignmentConfig.sweep
 
 
 @dataclass(frozen=True)
@@ -61,8 +67,16 @@ class EdgeAlignmentConfig:
     # 1: the plain gradient (the default, as checkpoints before this field were made). The shipped weights use 0
     # (directions only), chosen on validation towns of generator version 2: docs/localizer-status.md.
     gradient_power: float = 1.0
+    # Where the headings swept lie. "start": +-span_deg about the edge-orientation heading (the default, as
+    # checkpoints before this field were made). "prior": the prior's whole yaw range, +-(max_yaw_deg +
+    # coarse_step_deg) about the prior's heading, so a histogram heading 5-20 deg off (7.5 % of validation frames
+    # on generator version 2) no longer drags the sweep away from the truth: validation towns 204/206/207 84.3 ->
+    # 91.9 % within 1 deg (docs/localizer-status.md). The shipped weights use "prior".
+    sweep: str = "start"
 
     def __post_init__(self) -> None:
+        if self.sweep not in SWEEPS:
+            raise ValueError(f"EdgeAlignmentConfig.sweep: {self.sweep!r}; expected one of {', '.join(SWEEPS)}")
         if not 0.0 <= self.gradient_power <= 1.0:
             raise ValueError(f"EdgeAlignmentConfig.gradient_power: {self.gradient_power}; expected a number in [0, 1]")
         for name in ("grid_mpp", "range_m", "coarse_step_deg", "step_deg", "gradient_sigma_px"):
@@ -220,9 +234,8 @@ def edge_alignment_batch(
     yaws = []
     for b in range(ground.shape[0]):
         crop = resample_tile(rgb(satellite, b), satellite_mpp, config.tile_px, config.grid_mpp)
-        yaw = edge_alignment_heading_rad(rgb(ground, b), K[b].numpy(), T_cam_body[b].numpy(), float(body_height_m[b]),
-                                         float(start_yaw_rad[b]), crop, config)
-        yaws.append(within_prior_yaw(yaw, float(prior_yaw_rad[b]), max_yaw_deg))
+        yaws.append(heading_within_prior_rad(rgb(ground, b), K[b].numpy(), T_cam_body[b].numpy(), float(body_height_m[b]),
+                                             float(prior_yaw_rad[b]), float(start_yaw_rad[b]), crop, max_yaw_deg, config))
     return torch.tensor(yaws, dtype=prior_yaw_rad.dtype)
 
 
@@ -286,3 +299,25 @@ def edge_alignment_heading_rad(
     """The heading (rad, CCW from east) of :func:`align_heading`: the aligned one, or the start where the
     alignment is not to be trusted."""
     return align_heading(image_rgb, K, T_cam_body, body_height_m, start_yaw_rad, tile_rgb, config).yaw_rad
+
+
+def heading_within_prior_rad(
+    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, prior_yaw_rad: float,
+    start_yaw_rad: float, tile_rgb: np.ndarray, max_yaw_deg: float, config: EdgeAlignmentConfig | None = None,
+) -> float:
+    """The "edges" heading (rad, CCW from east) of a frame whose prior heading is ``prior_yaw_rad`` +-
+    ``max_yaw_deg``, within that range.
+
+    ``config.sweep == "start"``: :func:`edge_alignment_heading_rad` about ``start_yaw_rad`` (the edge-orientation
+    heading). ``"prior"``: the sweep covers the prior's whole range (+-``max_yaw_deg`` and one coarse step more,
+    about the prior's heading); where its alignment is not trusted, ``start_yaw_rad`` stands. Arguments as
+    :func:`align_heading`.
+    """
+    config = config or EdgeAlignmentConfig()
+    if config.sweep == "prior":
+        wide = dataclasses.replace(config, span_deg=max_yaw_deg + config.coarse_step_deg)
+        result = align_heading(image_rgb, K, T_cam_body, body_height_m, prior_yaw_rad, tile_rgb, wide)
+        yaw = result.aligned_yaw_rad if result.accepted else start_yaw_rad
+    else:
+        yaw = edge_alignment_heading_rad(image_rgb, K, T_cam_body, body_height_m, start_yaw_rad, tile_rgb, config)
+    return within_prior_yaw(yaw, prior_yaw_rad, max_yaw_deg)

@@ -21,7 +21,7 @@ from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
 from localizer.correlation import CorrelationGrid, subpixel_peak
 from localizer.data import body_height_m, ground_at_model_size
 from localizer.model import RotationEstimator, TranslationEstimator
-from localizer.edge_alignment import edge_alignment_heading_rad, resample_tile, within_prior_yaw
+from localizer.edge_alignment import heading_within_prior_rad, resample_tile
 from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose, wrap_angle_rad
@@ -138,8 +138,9 @@ class Localizer:
         ``keep_views`` keeps the confidence map and the projected overhead features in ``Registration.views``.
         ``yaw_rad``: register at this heading instead of the estimated one. The estimated heading is the
         rotation stage's, or with ``config.heading == "structure"`` the edge-orientation estimate
-        (``localizer.structure_heading``; it needs ``tile``), or with ``"edges"`` that estimate refined by
-        aligning the edges in place (``localizer.edge_alignment``) against ``detail_tile``, a crop of the map at
+        (``localizer.structure_heading``; it needs ``tile``), or with ``"edges"`` the heading found by aligning
+        the edges in place (``localizer.edge_alignment``: about that estimate, or with ``edge_alignment.sweep ==
+        "prior"`` over the prior's whole yaw range, that estimate the fallback) against ``detail_tile``, a crop of the map at
         :meth:`detail_tile_spec` centred like ``tile`` (without it, ``tile`` resampled to that crop: coarser,
         fewer frames within 1 deg). ``regressor``: run the rotation stage for
         ``regressor_pose`` (default: where the heading comes from it; otherwise ``regressor_pose`` is None).
@@ -231,8 +232,7 @@ class Localizer:
 
     def _aligned_heading(self, frame: Frame, image: np.ndarray, K: np.ndarray, prior: PlanarPose, start_yaw_rad: float,
                          tile: SatelliteTile, detail_tile: SatelliteTile | None) -> float:
-        """The "edges" heading: ``start_yaw_rad`` refined by :func:`edge_alignment_heading_rad`, kept within
-        the prior's yaw range."""
+        """The "edges" heading: :func:`heading_within_prior_rad` from the edge-orientation ``start_yaw_rad``."""
         ea = self.config.edge_alignment
         if detail_tile is None:
             pixels = resample_tile(tile.image, tile.grid.metres_per_pixel, ea.tile_px, ea.grid_mpp)
@@ -244,8 +244,8 @@ class Localizer:
             if np.hypot(detail_tile.grid.centre_en[0] - tile.grid.centre_en[0], detail_tile.grid.centre_en[1] - tile.grid.centre_en[1]) > 1e-6:
                 raise ValueError(f"frame {frame.index}: the detail tile and the tile are not centred on the same point")
             pixels = detail_tile.image
-        yaw = edge_alignment_heading_rad(image, K, frame.T_cam_body, body_height_m(frame), start_yaw_rad, pixels, ea)
-        return within_prior_yaw(yaw, prior.yaw_rad, self.config.prior.max_yaw_deg)
+        return heading_within_prior_rad(image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, start_yaw_rad,
+                                        pixels, self.config.prior.max_yaw_deg, ea)
 
     def _similarity_at(
         self, feats: torch.Tensor, conf: torch.Tensor, camera: "_Camera", yaw_rad: float, sat_feats: torch.Tensor

@@ -18,6 +18,7 @@ from localizer.edge_alignment import (
     edge_alignment_heading_rad,
     edge_field,
     gradient_field,
+    heading_within_prior_rad,
     resample_tile,
 )
 from localizer.structure_heading import structure_heading_rad
@@ -148,6 +149,8 @@ def test_bad_settings_and_crops_are_refused_naming_them():
         EdgeAlignmentConfig(grid_mpp=0)
     with pytest.raises(ValueError, match="satellite crop is 100x100 px; expected 630x630 px at 0.2 m/px"):
         SatelliteGradients(np.zeros((100, 100, 3), np.uint8), EdgeAlignmentConfig())
+    with pytest.raises(ValueError, match="EdgeAlignmentConfig.sweep: 'wide'; expected one of start, prior"):
+        EdgeAlignmentConfig(sweep="wide")
     with pytest.raises(ValueError, match="expected one of regressor, structure, edges"):
         dataclasses.replace(cpu_config(), heading="compass")
 
@@ -192,6 +195,32 @@ def test_a_weak_or_edge_of_sweep_alignment_keeps_the_start(town_frames):
     fine = satellite.cut_tile((truth.x_m, truth.y_m), strict.tile_px, strict.grid_mpp)
     weak = align_heading(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, fine.image, strict)
     assert not weak.accepted and weak.yaw_rad == start and 0 < weak.score < 0.99
+
+
+def test_a_sweep_over_the_prior_range_finds_a_heading_the_start_sweep_cannot_reach(town_frames):
+    """A start 12 deg off the truth (the histogram's gross errors; the prior 6 deg off): +-5 deg about it never
+    reaches the truth and the start stands, while ``sweep="prior"`` (+-11 deg about the prior) lands within
+    1 deg on most frames; where it is not trusted (an impossible ``min_score``) the start stands, moved into the
+    prior's range."""
+    from localizer.data import body_height_m
+
+    frames, satellite = town_frames
+    near_start, near_prior = [], []
+    for k, frame in enumerate(frames):
+        truth = frame.ground_truth
+        sign = 1.0 if k % 2 else -1.0
+        prior_yaw, start = truth.yaw_rad + math.radians(6.0 * sign), truth.yaw_rad + math.radians(12.0 * sign)
+        args = (frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw, start)
+        config = EdgeAlignmentConfig(gradient_power=0.0, min_score=0.1)
+        fine = satellite.cut_tile((truth.x_m + 7.0, truth.y_m - 5.0), config.tile_px, config.grid_mpp).image
+        for sweep, errors in (("start", near_start), ("prior", near_prior)):
+            yaw = heading_within_prior_rad(*args, fine, 10.0, dataclasses.replace(config, sweep=sweep))
+            errors.append(abs(math.degrees(math.remainder(yaw - truth.yaw_rad, 2 * math.pi))))
+        strict = dataclasses.replace(config, sweep="prior", min_score=0.99)
+        assert heading_within_prior_rad(*args, fine, 10.0, strict) == pytest.approx(start, abs=1e-12)
+        assert heading_within_prior_rad(*args, fine, 3.0, strict) == pytest.approx(prior_yaw + math.radians(3.0 * sign), abs=1e-9)
+    assert min(near_start) > 6.0, np.round(near_start, 2)
+    assert np.mean(np.array(near_prior) <= 1.0) >= 0.75 and np.median(near_prior) < 0.6, np.round(near_prior, 2)
 
 
 def test_the_batch_form_aligns_each_frame_against_its_own_resampled_tile(town_frames):
@@ -241,12 +270,14 @@ def test_the_localizer_registers_at_the_aligned_heading(town_frames):
     reg = edges.register(frame, tile, prior=prior, detail_tile=detail)
     start = structure_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad,
                                   tile.image, g.satellite_mpp, 10.0)
-    expected = edge_alignment_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, detail.image, ea)
+    assert ea.sweep == "prior"
+    expected = heading_within_prior_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, start,
+                                        detail.image, 10.0, ea)
     assert reg.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
     assert reg.regressor_pose is None
     coarse = edges.register(frame, tile, prior=prior)
-    expected = edge_alignment_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start,
-                                          resample_tile(tile.image, g.satellite_mpp, ea.tile_px, ea.grid_mpp), ea)
+    expected = heading_within_prior_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, start,
+                                        resample_tile(tile.image, g.satellite_mpp, ea.tile_px, ea.grid_mpp), 10.0, ea)
     assert coarse.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
     small = satellite.cut_tile((prior.x_m, prior.y_m), 200, ea.grid_mpp)
     with pytest.raises(ValueError, match=r"detail tile is \(200, 200\) px at 0.2 m/px; the 'edges' heading expects 630 px"):
