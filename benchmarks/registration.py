@@ -18,6 +18,7 @@ included), side by side.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import tempfile
 import time
@@ -34,7 +35,7 @@ from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig, cpu_config, paper_config
 from localizer.correlation import subpixel_peak
 from localizer.model import RotationEstimator, TranslationEstimator
-from localizer.edge_alignment import heading_within_prior_rad, resample_tile
+from localizer.edge_alignment import SWEEPS, heading_within_prior_rad, resample_tile
 from localizer.structure_heading import structure_heading_rad
 from localizer.registration import Localizer, Registration
 from sequences.drive_log import Frame
@@ -114,8 +115,15 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     if config.heading == "edges":  # the sweep of dense edge alignments (its acceptance does not change the work)
         ea = config.edge_alignment
         crop = resample_tile(tile_u8, g.satellite_mpp, ea.tile_px, ea.grid_mpp)
-        rows.append((f"edge alignment (heading sweep: {ea.sweep})", best_of(lambda: heading_within_prior_rad(
-            image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, 0.3, crop, config.prior.max_yaw_deg, ea), repeats, warm_up=True), None))
+
+        def sweep_seconds(sweep: str) -> float:
+            swept = dataclasses.replace(ea, sweep=sweep)
+            return best_of(lambda: heading_within_prior_rad(image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, 0.3, crop,
+                                                            config.prior.max_yaw_deg, swept), repeats, warm_up=True)
+
+        sweeps = {sweep: sweep_seconds(sweep) for sweep in SWEEPS}  # side by side; the config's goes into the total
+        rows.append((f"edge alignment (heading sweep: {ea.sweep})", sweeps[ea.sweep], None))
+        print("edge alignment per sweep (ms): " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in sweeps.items()))
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
     rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True), None))
