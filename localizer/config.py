@@ -88,8 +88,8 @@ class LocalizerConfig:
     # Where the translation stage's heading comes from: "regressor" (the paper's rotation stage),
     # "structure" (edge orientations of the ground view against the tile, localizer.structure_heading; not
     # the paper's) or "edges" (the heading whose edges align best in place, swept about the structure heading
-    # or over the prior's range, localizer.edge_alignment; not the paper's either). Checkpoints written before this field existed read
-    # as "regressor".
+    # or over the prior's range, localizer.edge_alignment; not the paper's either). Checkpoints written before
+    # this field existed read as "regressor".
     heading: str = "regressor"
     structure_heading: StructureHeadingConfig = field(default_factory=StructureHeadingConfig)
     edge_alignment: EdgeAlignmentConfig = field(default_factory=EdgeAlignmentConfig)

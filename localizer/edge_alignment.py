@@ -69,7 +69,7 @@ class EdgeAlignmentConfig:
     gradient_power: float = 1.0
     # Where the headings swept lie. "start": +-span_deg about the edge-orientation heading (the default, as
     # checkpoints before this field were made). "prior": the prior's whole yaw range, +-(max_yaw_deg +
-    # coarse_step_deg) about the prior's heading, so a histogram heading 5-20 deg off (7.5 % of validation frames
+    # coarse_step_deg) about the prior's heading, so a histogram heading 3.9-19.9 deg off (7.5 % of validation frames
     # on generator version 2) no longer drags the sweep away from the truth: validation towns 204/206/207 84.3 ->
     # 91.9 % within 1 deg (docs/localizer-status.md). The shipped weights use "prior".
     sweep: str = "start"
