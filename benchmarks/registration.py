@@ -47,6 +47,9 @@ from sequences.satellite_map import GeoTiffMap
 
 
 
+NOT_IN_TOTAL = " (fallback; not in the total)"
+
+
 def conv_flops(module: torch.nn.Module, *inputs: torch.Tensor) -> float:
     """Floating-point operations of the convolutions and linear layers of one forward pass."""
     total = 0.0
@@ -109,31 +112,43 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     if config.heading in HEADINGS_FROM_TILE_PIXELS:  # a no-learning heading replaces the regressor's (numpy and OpenCV)
         image_u8 = (ground[0].permute(1, 2, 0) * 255).to(torch.uint8).numpy()
         tile_u8 = (sat[0].permute(1, 2, 0) * 255).to(torch.uint8).numpy()
-        rows.append(("structure heading (edge orientations)", best_of(lambda: structure_heading_rad(
+        # With the prior sweep the histogram heading is only the fallback, computed where the alignment fails.
+        fallback_only = config.heading == "edges" and config.edge_alignment.sweep == "prior"
+        rows.append((f"structure heading (edge orientations){NOT_IN_TOTAL if fallback_only else ''}", best_of(lambda: structure_heading_rad(
             image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, tile_u8, g.satellite_mpp, config.prior.max_yaw_deg,
             config.structure_heading), repeats, warm_up=True), None))
     if config.heading == "edges":  # the sweep of dense edge alignments (its acceptance does not change the work)
         ea = config.edge_alignment
         crop = resample_tile(tile_u8, g.satellite_mpp, ea.tile_px, ea.grid_mpp)
 
-        def sweep_seconds(sweep: str) -> float:
-            swept = dataclasses.replace(ea, sweep=sweep)
+        def sweep_seconds(sweep: str, coarse_grid_mpp: float | None) -> float:
+            swept = dataclasses.replace(ea, sweep=sweep, coarse_grid_mpp=coarse_grid_mpp)
             return best_of(lambda: heading_within_prior_rad(image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, 0.3, crop,
                                                             config.prior.max_yaw_deg, swept), repeats, warm_up=True)
 
-        sweeps = {sweep: sweep_seconds(sweep) for sweep in SWEEPS}  # side by side; the config's goes into the total
-        rows.append((f"edge alignment (heading sweep: {ea.sweep})", sweeps[ea.sweep], None))
+        # Side by side: each sweep at the config's cells, and the coarse sweep on cells twice the size; the
+        # config's own goes into the total.
+        coarse = 2 * ea.grid_mpp if ea.coarse_grid_mpp is None else None
+        variants = [(sweep, ea.coarse_grid_mpp) for sweep in SWEEPS] + ([(ea.sweep, coarse)] if coarse else [])
+
+        def label(sweep: str, mpp: float | None) -> str:
+            return sweep + (f", coarse sweep at {mpp} m" if mpp else "")
+
+        sweeps = {label(sweep, mpp): sweep_seconds(sweep, mpp) for sweep, mpp in variants}
+        own = label(ea.sweep, ea.coarse_grid_mpp)
+        rows.append((f"edge alignment (heading sweep: {own})", sweeps[own], None))
         print("edge alignment per sweep (ms): " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in sweeps.items()))
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
     rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True), None))
-    total = sum(t for _, t, _ in rows)
+    total = sum(t for part, t, _ in rows if not part.endswith(NOT_IN_TOTAL))
     print(f"\n== {name}: ground {w}x{h}, satellite {g.satellite_px} px, encoder {config.translation_features.backbone}")
     print(f"{'part':42} {'ms':>9} {'share':>7} {'GFLOP':>8} {'GFLOP/s':>8} {'of peak':>8}")
     for part, t, flops in rows:
         extra = f"{flops / 1e9:8.2f} {flops / t / 1e9:8.1f} {flops / t / 1e9 / peak_gflops:7.0%}" if flops else f"{'':8} {'':8} {'':8}"
         print(f"{part:42} {1e3 * t:9.1f} {t / total:7.1%} {extra}")
-    beyond = sum(t for part, t, _ in rows if part not in ("ground features", "satellite features") and not part.startswith("rotation"))
+    beyond = sum(t for part, t, _ in rows if part not in ("ground features", "satellite features") and not part.startswith("rotation")
+                 and not part.endswith(NOT_IN_TOTAL))
     print(f"{'total per frame':42} {1e3 * total:9.1f}")
     print(f"beyond the feature extractors: {beyond / total:.1%} of the frame (target <= 15 %)")
     return rows

@@ -16,7 +16,8 @@ refined by aligning the edges themselves:
    unless its score is low (the view hardly matches the map: parked cars, trees overhead) or it lies at the
    end of the sweep (still climbing: a wrong structure); then the edge-orientation heading stands.
 
-The sweep is coarse-to-fine (``coarse_step_deg`` over +-``span_deg``, then ``step_deg`` around the best).
+The sweep is coarse-to-fine (``coarse_step_deg`` over +-``span_deg``, then ``step_deg`` around the best); the
+coarse sweep may use coarser cells (``coarse_grid_mpp``), the fine one always ``grid_mpp``.
 With ``sweep = "prior"`` it covers the prior's whole yaw range about the prior's heading instead, and the
 edge-orientation heading is only what stands when the alignment is not trusted (:func:`heading_within_prior_rad`).
 The translation found on the way is not used: the learned translation stage estimates it at this heading.
@@ -29,6 +30,7 @@ import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -73,10 +75,19 @@ class EdgeAlignmentConfig:
     # on generator version 2) no longer drags the sweep away from the truth: validation towns 204/206/207 84.3 ->
     # 91.9 % within 1 deg (docs/localizer-status.md). The shipped weights use "prior".
     sweep: str = "start"
+    # Metres per cell of the coarse sweep's views and crop; None: grid_mpp (the default, as checkpoints before this
+    # field were made). Coarser cells make the coarse sweep, most of the headings tried, cheaper; the fine
+    # sweep about its best heading stays at grid_mpp, and so does the score that decides whether it is trusted.
+    # Validation towns 204/206/207 (every 2nd frame, the prior sweep): 0.4 halves the alignment's time (442 ->
+    # 212 ms a frame) for 91.0 -> 90.7 % within 1 deg and 99.7 -> 98.8 % within 3; the shipped weights keep None.
+    coarse_grid_mpp: float | None = None
 
     def __post_init__(self) -> None:
         if self.sweep not in SWEEPS:
             raise ValueError(f"EdgeAlignmentConfig.sweep: {self.sweep!r}; expected one of {', '.join(SWEEPS)}")
+        if self.coarse_grid_mpp is not None and not self.coarse_grid_mpp >= self.grid_mpp:
+            raise ValueError(f"EdgeAlignmentConfig.coarse_grid_mpp: {self.coarse_grid_mpp}; expected None or at least "
+                             f"grid_mpp ({self.grid_mpp})")
         if not 0.0 <= self.gradient_power <= 1.0:
             raise ValueError(f"EdgeAlignmentConfig.gradient_power: {self.gradient_power}; expected a number in [0, 1]")
         for name in ("grid_mpp", "range_m", "coarse_step_deg", "step_deg", "gradient_sigma_px"):
@@ -98,6 +109,13 @@ class EdgeAlignmentConfig:
     def tile_px(self) -> int:
         """Side of the satellite crop (at ``grid_mpp``) the alignment reads, centred on the prior."""
         return self.view_cells + 2 * self.search_cells
+
+    def coarse_level(self) -> "EdgeAlignmentConfig":
+        """The constants of the coarse sweep: these, at ``coarse_grid_mpp`` if set (the view's margin kept in metres)."""
+        if self.coarse_grid_mpp is None or self.coarse_grid_mpp == self.grid_mpp:
+            return self
+        margin_px = max(1, int(round(self.mask_margin_px * self.grid_mpp / self.coarse_grid_mpp)))
+        return dataclasses.replace(self, grid_mpp=self.coarse_grid_mpp, coarse_grid_mpp=None, mask_margin_px=margin_px)
 
 
 def gradient_field(gray: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
@@ -270,21 +288,24 @@ def align_heading(
     config = config or EdgeAlignmentConfig()
     satellite = SatelliteGradients(tile_rgb, config)
     gray = torch.from_numpy(gray_image(image_rgb))[None, None]
+    coarse_config = config.coarse_level()
+    coarse_satellite = satellite if coarse_config is config else SatelliteGradients(
+        resample_tile(tile_rgb, config.grid_mpp, coarse_config.tile_px, coarse_config.grid_mpp), coarse_config)
 
-    def sweep(offsets_deg: np.ndarray) -> np.ndarray:
-        views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), config)
-        return alignment_scores(views, masks, satellite, config)
+    def sweep(offsets_deg: np.ndarray, level: EdgeAlignmentConfig, level_satellite: SatelliteGradients) -> np.ndarray:
+        views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), level)
+        return alignment_scores(views, masks, level_satellite, level)
 
     n_coarse = int(math.floor(config.span_deg / config.coarse_step_deg + 1e-9))
     coarse = np.arange(-n_coarse, n_coarse + 1) * config.coarse_step_deg
-    coarse_scores = sweep(coarse)
+    coarse_scores = sweep(coarse, coarse_config, coarse_satellite)
     if not coarse_scores.any():  # nothing of the ground in view
         return HeadingAlignment(float(start_yaw_rad), float(start_yaw_rad), 0.0, False)
     centre = coarse[int(np.argmax(coarse_scores))]
     n_fine = int(math.ceil(config.coarse_step_deg / config.step_deg))
     fine = centre + np.arange(-n_fine, n_fine + 1) * config.step_deg
     fine = fine[np.abs(fine) <= config.span_deg + 1e-9]
-    fine_scores = sweep(fine)
+    fine_scores = sweep(fine, config, satellite)
     k = int(np.argmax(fine_scores))
     aligned = float(start_yaw_rad + math.radians(fine[k] + parabola_offset(fine_scores, k) * config.step_deg))
     score = float(fine_scores[k])
@@ -303,21 +324,24 @@ def edge_alignment_heading_rad(
 
 def heading_within_prior_rad(
     image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, prior_yaw_rad: float,
-    start_yaw_rad: float, tile_rgb: np.ndarray, max_yaw_deg: float, config: EdgeAlignmentConfig | None = None,
+    start_yaw_rad: float | Callable[[], float], tile_rgb: np.ndarray, max_yaw_deg: float,
+    config: EdgeAlignmentConfig | None = None,
 ) -> float:
     """The "edges" heading (rad, CCW from east) of a frame whose prior heading is ``prior_yaw_rad`` +-
     ``max_yaw_deg``, within that range.
 
     ``config.sweep == "start"``: :func:`edge_alignment_heading_rad` about ``start_yaw_rad`` (the edge-orientation
     heading). ``"prior"``: the sweep covers the prior's whole range (+-``max_yaw_deg`` and one coarse step more,
-    about the prior's heading); where its alignment is not trusted, ``start_yaw_rad`` stands. Arguments as
-    :func:`align_heading`.
+    about the prior's heading); where its alignment is not trusted, ``start_yaw_rad`` stands. ``start_yaw_rad``
+    may be a function computing it, called only where it is needed (with ``"prior"``, only where the alignment
+    is not trusted). Arguments as :func:`align_heading`.
     """
     config = config or EdgeAlignmentConfig()
+    start = start_yaw_rad if callable(start_yaw_rad) else (lambda: float(start_yaw_rad))
     if config.sweep == "prior":
         wide = dataclasses.replace(config, span_deg=max_yaw_deg + config.coarse_step_deg)
         result = align_heading(image_rgb, K, T_cam_body, body_height_m, prior_yaw_rad, tile_rgb, wide)
-        yaw = result.aligned_yaw_rad if result.accepted else start_yaw_rad
+        yaw = result.aligned_yaw_rad if result.accepted else start()
     else:
-        yaw = edge_alignment_heading_rad(image_rgb, K, T_cam_body, body_height_m, start_yaw_rad, tile_rgb, config)
+        yaw = edge_alignment_heading_rad(image_rgb, K, T_cam_body, body_height_m, start(), tile_rgb, config)
     return within_prior_yaw(yaw, prior_yaw_rad, max_yaw_deg)

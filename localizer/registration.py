@@ -11,6 +11,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -195,11 +196,15 @@ class Localizer:
         if yaw_rad is not None:
             yaw = float(wrap_angle_rad(yaw_rad))
         elif self.config.heading in HEADINGS_FROM_TILE_PIXELS:
-            yaw = structure_heading_rad(
-                image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, tile.image, tile.grid.metres_per_pixel,
-                self.config.prior.max_yaw_deg, self.config.structure_heading)
-            if self.config.heading == "edges":
-                yaw = self._aligned_heading(frame, image, K, prior, yaw, tile, detail_tile)
+            def histogram_heading() -> float:
+                return structure_heading_rad(
+                    image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, tile.image, tile.grid.metres_per_pixel,
+                    self.config.prior.max_yaw_deg, self.config.structure_heading)
+
+            if self.config.heading == "edges":  # the histogram heading computed only where the alignment needs it
+                yaw = self._aligned_heading(frame, image, K, prior, histogram_heading, tile, detail_tile)
+            else:
+                yaw = histogram_heading()
             yaw = float(wrap_angle_rad(yaw))
         else:
             yaw = regressor_pose.yaw_rad
@@ -230,9 +235,9 @@ class Localizer:
             heading_lever_m=lever,
         )
 
-    def _aligned_heading(self, frame: Frame, image: np.ndarray, K: np.ndarray, prior: PlanarPose, start_yaw_rad: float,
-                         tile: SatelliteTile, detail_tile: SatelliteTile | None) -> float:
-        """The "edges" heading: :func:`heading_within_prior_rad` from the edge-orientation ``start_yaw_rad``."""
+    def _aligned_heading(self, frame: Frame, image: np.ndarray, K: np.ndarray, prior: PlanarPose,
+                         start_yaw_rad: Callable[[], float], tile: SatelliteTile, detail_tile: SatelliteTile | None) -> float:
+        """The "edges" heading: :func:`heading_within_prior_rad` from the edge-orientation heading ``start_yaw_rad()``."""
         ea = self.config.edge_alignment
         if detail_tile is None:
             pixels = resample_tile(tile.image, tile.grid.metres_per_pixel, ea.tile_px, ea.grid_mpp)

@@ -223,6 +223,59 @@ def test_a_sweep_over_the_prior_range_finds_a_heading_the_start_sweep_cannot_rea
     assert np.mean(np.array(near_prior) <= 1.0) >= 0.75 and np.median(near_prior) < 0.6, np.round(near_prior, 2)
 
 
+def test_a_coarse_sweep_on_coarser_cells_finds_the_headings_the_full_resolution_one_finds(town_frames):
+    """``coarse_grid_mpp`` 0.4 (the coarse sweep's views and crop at twice the cell size, the fine sweep as
+    before): on priors 6 deg and 7-9 m off, as many frames land within 1 deg, and each heading stays within
+    a fine step or two of the full-resolution sweep's. Its level keeps the view's margin in metres."""
+    from localizer.data import body_height_m
+
+    frames, satellite = town_frames
+    full = EdgeAlignmentConfig(gradient_power=0.0, min_score=0.1, sweep="prior")
+    coarse = dataclasses.replace(full, coarse_grid_mpp=0.4)
+    level = coarse.coarse_level()
+    assert (level.grid_mpp, level.mask_margin_px, level.search_m, level.tile_px) == (0.4, 2, full.search_m, full.tile_px // 2)
+    assert full.coarse_level() is full
+    errors = {"full": [], "coarse": []}
+    for k, frame in enumerate(frames):
+        truth = frame.ground_truth
+        prior_yaw = truth.yaw_rad + math.radians(6.0 if k % 2 else -6.0)
+        crop = satellite.cut_tile((truth.x_m + 7.0, truth.y_m - 5.0), full.tile_px, full.grid_mpp).image
+        for name, config in (("full", full), ("coarse", coarse)):
+            yaw = heading_within_prior_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw,
+                                           prior_yaw, crop, 10.0, config)
+            errors[name].append(math.degrees(math.remainder(yaw - truth.yaw_rad, 2 * math.pi)))
+    full_deg, coarse_deg = np.array(errors["full"]), np.array(errors["coarse"])
+    assert np.mean(np.abs(coarse_deg) <= 1.0) >= np.mean(np.abs(full_deg) <= 1.0) - 1e-9, (full_deg.round(2), coarse_deg.round(2))
+    assert np.median(np.abs(coarse_deg - full_deg)) <= 2 * full.step_deg, (full_deg.round(2), coarse_deg.round(2))
+    with pytest.raises(ValueError, match="coarse_grid_mpp: 0.1; expected None or at least grid_mpp"):
+        EdgeAlignmentConfig(coarse_grid_mpp=0.1)
+
+
+def test_the_start_heading_is_computed_only_where_the_prior_sweep_needs_it(town_frames):
+    """Given as a function, the edge-orientation heading is called once where the prior sweep's alignment is
+    not trusted and never where it is; the start sweep always needs it."""
+    from localizer.data import body_height_m
+
+    frames, satellite = town_frames
+    frame = frames[0]
+    truth = frame.ground_truth
+    calls = []
+
+    def start() -> float:
+        calls.append(1)
+        return truth.yaw_rad + math.radians(2.0)
+
+    args = (frame.image, frame.K, frame.T_cam_body, body_height_m(frame), truth.yaw_rad + math.radians(3.0), start)
+    config = EdgeAlignmentConfig(gradient_power=0.0, min_score=0.1, sweep="prior")
+    crop = satellite.cut_tile((truth.x_m, truth.y_m), config.tile_px, config.grid_mpp).image
+    trusted = heading_within_prior_rad(*args, crop, 10.0, config)
+    assert not calls and abs(math.degrees(math.remainder(trusted - truth.yaw_rad, 2 * math.pi))) < 1.0
+    assert heading_within_prior_rad(*args, crop, 10.0, dataclasses.replace(config, min_score=0.99)) == start()
+    assert len(calls) == 2
+    heading_within_prior_rad(*args, crop, 10.0, dataclasses.replace(config, sweep="start"))
+    assert len(calls) == 3
+
+
 def test_the_batch_form_aligns_each_frame_against_its_own_resampled_tile(town_frames):
     """The training step's batch call equals the per-frame call on the tiles resampled to the crop, within the prior's range."""
     from localizer.data import body_height_m
