@@ -143,13 +143,14 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True), None))
     total = sum(t for part, t, _ in rows if not part.endswith(NOT_IN_TOTAL))
     print(f"\n== {name}: ground {w}x{h}, satellite {g.satellite_px} px, encoder {config.translation_features.backbone}")
-    print(f"{'part':42} {'ms':>9} {'share':>7} {'GFLOP':>8} {'GFLOP/s':>8} {'of peak':>8}")
+    width = max(42, *(len(part) for part, _, _ in rows))
+    print(f"{'part':{width}} {'ms':>9} {'share':>7} {'GFLOP':>8} {'GFLOP/s':>8} {'of peak':>8}")
     for part, t, flops in rows:
         extra = f"{flops / 1e9:8.2f} {flops / t / 1e9:8.1f} {flops / t / 1e9 / peak_gflops:7.0%}" if flops else f"{'':8} {'':8} {'':8}"
-        print(f"{part:42} {1e3 * t:9.1f} {t / total:7.1%} {extra}")
+        print(f"{part:{width}} {1e3 * t:9.1f} {t / total:7.1%} {extra}")
     beyond = sum(t for part, t, _ in rows if part not in ("ground features", "satellite features") and not part.startswith("rotation")
                  and not part.endswith(NOT_IN_TOTAL))
-    print(f"{'total per frame':42} {1e3 * total:9.1f}")
+    print(f"{'total per frame':{width}} {1e3 * total:9.1f}")
     print(f"beyond the feature extractors: {beyond / total:.1%} of the frame (target <= 15 %)")
     return rows
 
