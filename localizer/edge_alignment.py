@@ -16,8 +16,9 @@ refined by aligning the edges themselves:
    unless its score is low (the view hardly matches the map: parked cars, trees overhead) or it lies at the
    end of the sweep (still climbing: a wrong structure); then the edge-orientation heading stands.
 
-The sweep is coarse-to-fine (``coarse_step_deg`` over +-``span_deg``, then ``step_deg`` around the best); the
-coarse sweep may use coarser cells (``coarse_grid_mpp``), the fine one always ``grid_mpp``.
+The sweep is coarse-to-fine (``coarse_step_deg`` over +-``span_deg``, then ``step_deg`` over +-``fine_span_deg``
+around the best); the coarse sweep may use coarser cells (``coarse_grid_mpp``), the fine one always ``grid_mpp``,
+and the fine one may read only the nearer ground (``fine_range_m``).
 With ``sweep = "prior"`` it covers the prior's whole yaw range about the prior's heading instead, and the
 edge-orientation heading is only what stands when the alignment is not trusted (:func:`heading_within_prior_rad`).
 The translation found on the way is not used: the learned translation stage estimates it at this heading.
@@ -52,6 +53,12 @@ class EdgeAlignmentConfig:
     # within 1 deg, with min_score near the right alignments' 5th-percentile score at each range: 15 -> fewer than
     # at 20; 20 -> 81.4 %, 25 -> 85.5, 30 -> 85.5, 35 -> 87.8, 40 -> 86.1, 45 -> 85.2 (town 202: 20 -> 82, 35 -> 89 %).
     # Further cells are coarser in the image but add the road's far edges; the scores fall with the range.
+    # On generator version 2 with gradient directions only (gradient_power 0) and the prior sweep the balance moves
+    # back for the last degree, presumably because a far cell, smeared over metres along its ray by the 128-px
+    # image, then weighs as much as a sharp near one (its gradient's faintness no longer discounts it). Validation
+    # 204/206/207 (every 2nd frame), within 1 deg: 20 -> 91.6 %, 22.5 -> 95.4, 25 -> 94.8, 27.5 -> 93.6, 30 -> 93.3,
+    # 35 -> 91.0; but 25 m alone misses the right degree more often elsewhere (same-area drive: 99.3 -> 90.0 %
+    # within 3 deg). The shipped weights sweep coarsely over 35 m and finely over 25 m (fine_range_m, below).
     range_m: float = 35.0
     search_m: float = 28.0  # translations searched, +- this per axis around the prior
     span_deg: float = 5.0  # headings searched: +- this around the edge-orientation heading (3: fewer within 1 deg)
@@ -62,6 +69,9 @@ class EdgeAlignmentConfig:
     # Below this best score the start heading is kept. At range_m 35 right alignments on the validation towns
     # score 0.14 (5th percentile) to 0.29 (median); 0 / 0.12 / 0.14 / 0.16 / 0.2 -> 88.4 / 88.1 / 87.8 / 85.8 / 82.0 %
     # within 1 deg there. (At range_m 20: 0.29 to 0.51; 0 / 0.25 / 0.3 -> 80.6 / 81.2 / 80.0 %, 0.25 was used.)
+    # The score is the fine sweep's, so with fine_range_m it is read over the nearer cells, where it runs higher:
+    # the shipped weights' 0.1 at 35 m became 0.14 with fine_range_m 25 (the right alignments' 5th percentile on
+    # validation 0.136 -> 0.189; the same ratio).
     min_score: float = 0.14
     # Each gradient is rescaled to magnitude |g| ** gradient_power (same direction): below 1, faint edges weigh
     # nearly as much as strong ones, so the alignment depends less on how bright the camera sees each material
@@ -81,6 +91,16 @@ class EdgeAlignmentConfig:
     # Validation towns 204/206/207 (every 2nd frame, the prior sweep): 0.4 halves the alignment's time (442 ->
     # 212 ms a frame) for 91.0 -> 90.7 % within 1 deg and 99.7 -> 98.8 % within 3; the shipped weights keep None.
     coarse_grid_mpp: float | None = None
+    # The fine sweep (and the score its trust test reads) over the view's cells within this distance of the body
+    # instead of range_m; None: range_m (the default, as checkpoints before this field were made). The coarse sweep
+    # over far ground finds the right degree robustly; far cells, smeared along their rays, bias the last degree.
+    # The fine sweep covers +-fine_span_deg about the coarse sweep's best heading; None: coarse_step_deg (the
+    # default, as before): wider, because the coarse peak over 35 m may lie 1-2 deg from the fine one over 25 m.
+    # Validation towns 202/204/206/207 (every 2nd frame, 447, the prior sweep, /tmp script), within 1 deg:
+    # range_m 35 alone 93.1 %, 25 alone 95.7, fine_range_m 25 94.9, with fine_span_deg 2 96.0 (shipped; 538 ms a
+    # frame against 429 for 35 m alone).
+    fine_range_m: float | None = None
+    fine_span_deg: float | None = None
 
     def __post_init__(self) -> None:
         if self.sweep not in SWEEPS:
@@ -93,6 +113,11 @@ class EdgeAlignmentConfig:
         for name in ("grid_mpp", "range_m", "coarse_step_deg", "step_deg", "gradient_sigma_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EdgeAlignmentConfig.{name}: {getattr(self, name)}; expected a positive number")
+        if self.fine_range_m is not None and not 0 < self.fine_range_m <= self.range_m:
+            raise ValueError(f"EdgeAlignmentConfig.fine_range_m: {self.fine_range_m}; expected None or a number in "
+                             f"(0, range_m = {self.range_m}]")
+        if self.fine_span_deg is not None and not self.fine_span_deg > 0:
+            raise ValueError(f"EdgeAlignmentConfig.fine_span_deg: {self.fine_span_deg}; expected None or a positive number")
         if self.search_m < 0 or self.span_deg < 0:
             raise ValueError(f"EdgeAlignmentConfig: search_m {self.search_m} and span_deg {self.span_deg} must not be negative")
 
@@ -169,11 +194,13 @@ class SatelliteGradients:
 
 
 def alignment_scores(
-    views: np.ndarray, masks: np.ndarray, satellite: SatelliteGradients, config: EdgeAlignmentConfig
+    views: np.ndarray, masks: np.ndarray, satellite: SatelliteGradients, config: EdgeAlignmentConfig,
+    used_range_m: float | None = None,
 ) -> np.ndarray:
     """Overhead views (N, S, S) float32 with their validity (N, S, S) bool -> the best normalised gradient
-    correlation of each over the search window (N,)."""
-    _, near = _view_grid(config.view_cells, config.grid_mpp, config.range_m)
+    correlation of each over the search window (N,), from the view's cells within ``used_range_m`` (default
+    ``config.range_m``, at most that) of the body."""
+    _, near = _view_grid(config.view_cells, config.grid_mpp, config.range_m if used_range_m is None else used_range_m)
     kernel = np.ones((2 * config.mask_margin_px + 1,) * 2, np.uint8)
 
     def best_score(view: np.ndarray, mask: np.ndarray) -> float:
@@ -292,9 +319,10 @@ def align_heading(
     coarse_satellite = satellite if coarse_config is config else SatelliteGradients(
         resample_tile(tile_rgb, config.grid_mpp, coarse_config.tile_px, coarse_config.grid_mpp), coarse_config)
 
-    def sweep(offsets_deg: np.ndarray, level: EdgeAlignmentConfig, level_satellite: SatelliteGradients) -> np.ndarray:
+    def sweep(offsets_deg: np.ndarray, level: EdgeAlignmentConfig, level_satellite: SatelliteGradients,
+              used_range_m: float | None = None) -> np.ndarray:
         views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), level)
-        return alignment_scores(views, masks, level_satellite, level)
+        return alignment_scores(views, masks, level_satellite, level, used_range_m)
 
     n_coarse = int(math.floor(config.span_deg / config.coarse_step_deg + 1e-9))
     coarse = np.arange(-n_coarse, n_coarse + 1) * config.coarse_step_deg
@@ -302,10 +330,11 @@ def align_heading(
     if not coarse_scores.any():  # nothing of the ground in view
         return HeadingAlignment(float(start_yaw_rad), float(start_yaw_rad), 0.0, False)
     centre = coarse[int(np.argmax(coarse_scores))]
-    n_fine = int(math.ceil(config.coarse_step_deg / config.step_deg))
+    fine_span = config.coarse_step_deg if config.fine_span_deg is None else config.fine_span_deg
+    n_fine = int(math.ceil(fine_span / config.step_deg - 1e-9))
     fine = centre + np.arange(-n_fine, n_fine + 1) * config.step_deg
     fine = fine[np.abs(fine) <= config.span_deg + 1e-9]
-    fine_scores = sweep(fine, config, satellite)
+    fine_scores = sweep(fine, config, satellite, config.fine_range_m)
     k = int(np.argmax(fine_scores))
     aligned = float(start_yaw_rad + math.radians(fine[k] + parabola_offset(fine_scores, k) * config.step_deg))
     score = float(fine_scores[k])

@@ -126,10 +126,10 @@ def test_a_wedge_of_view_scores_as_the_whole_view_correlated_everywhere():
     ])
     got = alignment_scores(views, masks, satellite, config)
 
-    def whole(view: np.ndarray, mask: np.ndarray) -> float:
+    def whole(view: np.ndarray, mask: np.ndarray, range_m: float = config.range_m) -> float:
         kernel = np.ones((2 * config.mask_margin_px + 1,) * 2, np.uint8)
         offsets = (np.stack([cols, rows], -1) - n / 2 + 0.5) * config.grid_mpp
-        used = ((cv2.erode(mask.astype(np.uint8), kernel) > 0) & (np.hypot(*offsets.transpose(2, 0, 1)) < config.range_m)).astype(np.float32)
+        used = ((cv2.erode(mask.astype(np.uint8), kernel) > 0) & (np.hypot(*offsets.transpose(2, 0, 1)) < range_m)).astype(np.float32)
         vx, vy = gradient_field(view, config.gradient_sigma_px)
         vx, vy = vx * used, vy * used
         product = cv2.matchTemplate(satellite.gx, vx, cv2.TM_CCORR) + cv2.matchTemplate(satellite.gy, vy, cv2.TM_CCORR)
@@ -138,6 +138,10 @@ def test_a_wedge_of_view_scores_as_the_whole_view_correlated_everywhere():
 
     expected = [whole(v, m) for v, m in zip(views, masks)]
     assert got == pytest.approx(expected, abs=1e-5)
+    # Read from the nearer cells only (the fine sweep's ``fine_range_m``): the direct form on those cells.
+    near = alignment_scores(views, masks, satellite, config, used_range_m=4.0)
+    assert near == pytest.approx([whole(v, m, 4.0) for v, m in zip(views, masks)], abs=1e-5)
+    assert np.abs(near - got).max() > 1e-3
     assert len(set(np.round(expected, 4))) == 3  # three different views, three different scores
     # Without the texture, windows of bare background hold only the DFT's round-off: still NCCs, at most 1.
     bare = SatelliteGradients(np.repeat((40 + scene[:p, :p] * 200).astype(np.uint8)[..., None], 3, 2), config)
@@ -249,6 +253,49 @@ def test_a_coarse_sweep_on_coarser_cells_finds_the_headings_the_full_resolution_
     assert np.median(np.abs(coarse_deg - full_deg)) <= 2 * full.step_deg, (full_deg.round(2), coarse_deg.round(2))
     with pytest.raises(ValueError, match="coarse_grid_mpp: 0.1; expected None or at least grid_mpp"):
         EdgeAlignmentConfig(coarse_grid_mpp=0.1)
+
+
+def test_the_fine_sweep_reads_its_own_range_and_span(town_frames, monkeypatch):
+    """``fine_range_m`` and ``fine_span_deg``: the coarse sweep reads the cells within ``range_m`` at every
+    coarse step, the fine sweep those within ``fine_range_m`` at every fine step within ``fine_span_deg`` of the
+    coarse sweep's best heading (by default +-``coarse_step_deg``, the cells within ``range_m``); the heading and
+    score returned are the fine sweep's. Off the synthetic drive, the fine sweep over nearer cells still lands
+    within 1 deg of the truth."""
+    import localizer.edge_alignment as ea
+    from localizer.data import body_height_m
+
+    calls = []
+    scores = ea.alignment_scores
+
+    def recording(views, masks, satellite, config, used_range_m=None):
+        got = scores(views, masks, satellite, config, used_range_m)
+        calls.append((len(views), used_range_m, got))
+        return got
+
+    monkeypatch.setattr(ea, "alignment_scores", recording)
+    frames, satellite = town_frames
+    frame = frames[1]
+    truth = frame.ground_truth
+    base = EdgeAlignmentConfig(gradient_power=0.0, min_score=0.1)
+    crop = satellite.cut_tile((truth.x_m + 4.0, truth.y_m - 3.0), base.tile_px, base.grid_mpp).image
+    start = truth.yaw_rad + math.radians(2.0)
+    args = (frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, crop)
+    default = align_heading(*args, base)
+    assert [(n, r) for n, r, _ in calls] == [(11, None), (9, None)]  # +-5 deg by 1, then +-1 deg by 0.25
+    split = dataclasses.replace(base, fine_range_m=20.0, fine_span_deg=2.0)
+    calls.clear()
+    result = align_heading(*args, split)
+    (n_coarse, r_coarse, coarse), (n_fine, r_fine, fine) = calls
+    assert (n_coarse, r_coarse, r_fine) == (11, None, 20.0)
+    best = -5 + int(np.argmax(coarse))  # the coarse heading, in degrees from the start
+    assert n_fine == len([d for d in np.arange(-8, 9) * 0.25 + best if abs(d) <= 5 + 1e-9])  # +-2 deg, inside the sweep
+    assert result.score == pytest.approx(float(fine.max()), abs=1e-12)
+    assert abs(math.degrees(math.remainder(result.aligned_yaw_rad - truth.yaw_rad, 2 * math.pi))) < 1.0
+    assert abs(math.degrees(math.remainder(default.aligned_yaw_rad - truth.yaw_rad, 2 * math.pi))) < 1.0
+    with pytest.raises(ValueError, match=r"fine_range_m: 40.0; expected None or a number in \(0, range_m = 35.0\]"):
+        EdgeAlignmentConfig(fine_range_m=40.0)
+    with pytest.raises(ValueError, match="fine_span_deg: 0; expected None or a positive number"):
+        EdgeAlignmentConfig(fine_span_deg=0)
 
 
 def test_the_start_heading_is_computed_only_where_the_prior_sweep_needs_it(town_frames):
