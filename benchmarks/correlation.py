@@ -18,13 +18,11 @@ import argparse
 
 import cv2
 import numpy as np
-from timing import best_of
 import torch
+from timing import best_of
 
 from localizer.allocator import keep_freed_memory
 from localizer.correlation import direct_weighted_ncc, weighted_ncc
-
-
 
 
 def opencv_ncc(sat: np.ndarray, kernels: np.ndarray, masks: np.ndarray) -> np.ndarray:

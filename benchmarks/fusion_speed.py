@@ -16,14 +16,12 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
-from timing import best_of
 from gtsam.symbol_shorthand import X
+from timing import best_of
 
 from fusion.graph import GraphConfig, fuse, measurement_factor, odometry_factor
 from fusion.odometry import kiss_icp_poses, read_odometry_file, relative_poses
 from fusion.simulate import RegistrationErrorModel, simulate_registrations
-
-
 
 
 def isam2_latencies(relative: np.ndarray, measured: dict, config: GraphConfig) -> np.ndarray:

@@ -28,24 +28,20 @@ import numpy as np
 import torch
 from timing import best_of
 
-from localizer.allocator import keep_freed_memory
-
 from fusion.measurement import MeasurementRules, measurement_from_registration
+from localizer.allocator import keep_freed_memory
 from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig, cpu_config, paper_config
 from localizer.correlation import subpixel_peak
-from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.edge_alignment import SWEEPS, heading_within_prior_rad, resample_tile
-from localizer.structure_heading import structure_heading_rad
+from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.registration import Localizer, Registration
+from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose
 from sequences.geotiff import write_geotiff
 from sequences.local_frame import LocalFrame
 from sequences.satellite_map import GeoTiffMap
-
-
-
 
 NOT_IN_TOTAL = " (fallback; not in the total)"
 

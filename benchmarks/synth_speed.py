@@ -26,7 +26,7 @@ def main() -> None:
         first_frame: dict[str, float] = {}
         started = time.perf_counter()
 
-        def progress(step: str, done: int, total: int) -> None:
+        def progress(step: str, done: int, total: int, first_frame: dict[str, float] = first_frame) -> None:
             first_frame.setdefault("t", time.perf_counter())
 
         with tempfile.TemporaryDirectory() as tmp:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fusion.refine import RefineConfig, refine
+from fusion.pipeline.refine import RefineConfig, refine
 from sequences.synthetic.synth import synthesize
 
 

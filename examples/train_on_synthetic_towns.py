@@ -3,7 +3,7 @@
 Teaches: ``synthesize`` -> ``train("rotation")`` (self-supervised, satellite-satellite pairs) ->
 ``train("translation")`` (weakly supervised: noisy GPS labels only, contrastive loss) -> ``evaluate``.
 The defaults finish in a few minutes on two CPU cores; they show the mechanics, not the accuracy (for that,
-see docs/localizer-status.md and the exact commands that trained the shipped weights).
+see docs/results.md and weights/cpu/README.md, whose retrain.sh trains the shipped weights).
 
     python examples/train_on_synthetic_towns.py --out tiny/ [--rotation-steps 20 --translation-steps 20]
 """

@@ -5,8 +5,7 @@ the number of dimensions (2 for the position, 1 for the heading, 3 together).
 Table of contents:
 1. ``measurement_nees``: one frame's NEES, its position and heading parts and the joint one.
 2. ``fit_calibration``: robustly, on the core of the distribution, because many registrations that pass the
-   inlier rule are still gross failures (on validation town 202 more than half: the peak on the wrong stretch
-   of road, position NEES in the thousands; the factor graph's robust kernel is what handles those, and it can
+   inlier rule are still gross failures (the peak on the wrong stretch of road, position NEES in the thousands; the factor graph's robust kernel is what handles those, and it can
    only if the covariance of the right ones stays tight). The core is the frames whose position NEES lies
    within the chi-square 99.9 % bound. The temperature is the one, on a log grid refined by bisection, whose
    core median position NEES is the median of a chi-square with 2 DoF (a larger temperature flattens the
@@ -51,10 +50,7 @@ CHI2_MEDIAN = {1: 0.4549, 2: 1.3863, 3: 2.3660}  # medians of chi-square with 1,
 GROSS_NEES_3DOF = 16.27  # 99.9 % quantile of chi-square with 3 DoF
 GROSS_NEES_2DOF = 13.82  # and with 2 DoF
 HEADING_STEP_DEG = 2.0  # the heading lever is measured by re-projecting the ground features at +-this
-# Peak-ratio bins of the heading-frame tail variances. On the shipped weights' validation frames 1, 2, 4 and 8
-# bins all calibrate the mean NEES (2.94-2.95); with four the most confident quarter keeps a tight tail (added
-# sigma 7.1 m along, 0.39 m across, against 15-17 m and 3.5-4.2 m for the other three).
-TAIL_BINS = 4
+TAIL_BINS = 4  # peak-ratio bins of the heading-frame tail variances (how it was chosen: docs/results.md)
 
 
 @dataclass(frozen=True)
@@ -171,9 +167,8 @@ def fit_calibration(
     """Fit temperature and heading sigma on registered validation frames with their true poses (N, 3).
 
     ``scale_covariance``: also fit ``covariance_scale`` where the temperature cannot reach the target. Off by
-    default: on the shipped weights it calibrates the right registrations' NEES (factor 3.1 on town 202) but
-    the fused trajectory got worse with it (validation town 204: lateral within 1 m 53.7 -> 28.7 %,
-    docs/localizer-status.md), the wider covariances letting the robust kernel accept more wrong ones.
+    default: it calibrates the right registrations' NEES but the wider covariances let the robust kernel accept
+    more wrong ones, and the fused trajectory gets worse (docs/results.md).
     ``tail_bins``: the number of peak-ratio bins of the heading-frame tail variances (:func:`fit_heading_frame_tails`);
     0 fits none (the covariance is the mode's alone).
     """
@@ -250,8 +245,8 @@ def fit_heading_frame_tails(registrations: list[Registration], truths: np.ndarra
     """``rules`` with the variances added along and across the heading fitted, one pair per bin of the peak ratio.
 
     The right registrations' errors are about their mode's width, but a single frame's peak lands on another
-    stretch of similar road often (on the validation towns a quarter of the inliers more than 15 m along the
-    road, with the fourth session's weights), and more often the less the peak stands out. So the inliers are
+    stretch of similar road often (on the validation towns, a sizeable share of the inliers more than 15 m along
+    the road), and more often the less the peak stands out. So the inliers are
     split into ``bins`` equal shares by their peak ratio (fewer bins where a bin would hold fewer than
     ``min_per_bin``), and in each the variance along the heading and the one across it are the ones that make
     the mean squared error over the variance 1 on each axis: the error is the position's given the measured
@@ -320,11 +315,9 @@ def _right_registrations(registrations: list[Registration], truths: np.ndarray, 
 
 def fit_map_offset(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules, lever_m: float
                    ) -> tuple[float, float]:
-    """Where the maps put the body, off the truth, in the world: the second session's network put its peaks
-    0.6-0.9 m east and 0.5-1.0 m south of the truth on every town but one (about 1.5 satellite pixels right and
-    down: its features lie off the tile's pixel grid), the fourth session's fits (0.39, -0.76) m on the
-    validation towns, while raw pixels correlated the same way are unbiased (median offset 0.00 m east, -0.05 m
-    north on town 203). (A bias across the heading instead varied from town to town.)
+    """Where the maps put the body, off the truth, in the world: the network's features lie a fraction of a cell
+    off the tile's pixel grid, so its peaks sit a constant few tenths of a metre off the truth on every town, while
+    raw pixels correlated the same way are unbiased (docs/results.md).
 
     The world (east, north) offset of the right registrations' peaks from the truth, with each one's heading
     error's share removed from its lateral part (``lever_m`` times the error): the median east and the median
@@ -348,9 +341,38 @@ def _run_folder(run: Path) -> Path:
     return run.parent if run.is_file() else run
 
 
-def save_calibration(run: Path, calibration: Calibration) -> Path:
-    """Write ``calibration.json`` into a run folder (or beside a checkpoint file)."""
-    return atomic_write_text(_run_folder(run) / CALIBRATION_NAME, json.dumps(asdict(calibration), indent=2) + "\n")
+def check_calibration_target(run: Path, force: bool = False) -> None:
+    """Before a long fit: refuse a run folder that already has a calibration unless ``force`` (nothing is overwritten)."""
+    path = _run_folder(run) / CALIBRATION_NAME
+    if not Path(run).exists():
+        raise FileNotFoundError(f"{run}: no such checkpoint or run folder")
+    if path.is_file() and not force:
+        raise FileExistsError(f"{path}: a calibration is already there; pass --force to replace it (the previous one is kept "
+                              f"beside it as {PREVIOUS_PREFIX}N.json)")
+
+
+PREVIOUS_PREFIX = "calibration.previous."
+
+
+def _previous_path(folder: Path) -> Path:
+    """The first free ``calibration.previous.N.json`` in ``folder``."""
+    n = 1
+    while (folder / f"{PREVIOUS_PREFIX}{n}.json").exists():
+        n += 1
+    return folder / f"{PREVIOUS_PREFIX}{n}.json"
+
+
+def save_calibration(run: Path, calibration: Calibration, force: bool = False) -> tuple[Path, Path | None]:
+    """Write ``calibration.json`` into a run folder (or beside a checkpoint file) -> (its path, where the previous one
+    was kept or None). An existing calibration is replaced only with ``force``, and kept as ``calibration.previous.N.json``."""
+    folder = _run_folder(run)
+    path = folder / CALIBRATION_NAME
+    previous = None
+    if path.is_file():
+        check_calibration_target(run, force)
+        previous = _previous_path(folder)
+        previous.write_bytes(path.read_bytes())
+    return atomic_write_text(path, json.dumps(asdict(calibration), indent=2) + "\n"), previous
 
 
 def load_calibration(run: Path) -> Calibration:

@@ -15,16 +15,33 @@ from gtsam.symbol_shorthand import X
 
 from fusion.odometry import OdometryNoise, compose_relative
 
+ROBUST_KERNELS = ("gnc", "cauchy", "huber", "none")
+
 
 @dataclass(frozen=True)
 class GraphConfig:
-    robust_kernel: str = "cauchy"  # cauchy | huber | none | gnc (graduated non-convexity, batch only)
-    robust_k: float = 2.5  # in standard deviations of the whitened error
+    """The factor graph's noise models and robust kernel (how the defaults were chosen: docs/results.md)."""
+
+    robust_kernel: str = "gnc"  # gnc (graduated non-convexity, batch only) | cauchy | huber | none
+    robust_k: float = 2.5  # cauchy / huber width, in standard deviations of the whitened error
     odometry_noise: OdometryNoise = OdometryNoise()
-    # Which covariance a measurement's pose factor takes: core (the right registrations' scatter, where the
-    # measurement has it; the robust kernel stands for the wrong ones) or calibrated (the single Gaussian whose
-    # NEES averages 3, the heavy tail included). fusion.measurement_io.factor_covariance.
+    # A measurement factor's covariance: core (a right registration's scatter, where the measurement has it; the
+    # robust kernel stands for the wrong ones) or calibrated (the tail-widened Gaussian whose NEES averages 3).
     factor_covariance: str = "core"
+    gps_sigma_m: float = 3.0  # GPS/compass prior factors (refine --gps, the gps_odometry row): sigma per axis
+    gps_yaw_sigma_deg: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.robust_kernel not in ROBUST_KERNELS:
+            raise ValueError(f"GraphConfig.robust_kernel: {self.robust_kernel!r}; expected one of {', '.join(ROBUST_KERNELS)}")
+        if self.factor_covariance not in ("core", "calibrated"):
+            raise ValueError(f"GraphConfig.factor_covariance: {self.factor_covariance!r}; expected core or calibrated")
+        if not self.robust_k > 0 or not self.gps_sigma_m > 0 or not self.gps_yaw_sigma_deg > 0:
+            raise ValueError("GraphConfig: robust_k, gps_sigma_m and gps_yaw_sigma_deg must be positive")
+
+    def gps_covariance(self) -> np.ndarray:
+        """(3, 3) world covariance of a GPS/compass prior factor (x, y in metres, yaw in radians)."""
+        return np.diag([self.gps_sigma_m**2, self.gps_sigma_m**2, np.deg2rad(self.gps_yaw_sigma_deg) ** 2])
 
 
 @dataclass(frozen=True)
@@ -52,7 +69,7 @@ def _robust(base: gtsam.noiseModel.Base, config: GraphConfig) -> gtsam.noiseMode
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(config.robust_k), base)
     if config.robust_kernel in ("none", "gnc"):  # GNC weighs plain Gaussian factors itself
         return base
-    raise ValueError(f"unknown robust kernel {config.robust_kernel!r}; expected cauchy, huber, none or gnc")
+    raise ValueError(f"unknown robust kernel {config.robust_kernel!r}; expected one of {', '.join(ROBUST_KERNELS)}")
 
 
 def odometry_factor(i: int, step: np.ndarray, config: GraphConfig) -> gtsam.BetweenFactorPose2:
@@ -144,6 +161,12 @@ def fuse_sequences(
         covs = np.stack([_to_world(marginals.marginalCovariance(X(start + i)), poses[i, 2]) for i in range(n)])
         out.append(FusionResult(poses, covs))
     return out
+
+
+def gps_odometry_poses(relative: np.ndarray, gps_poses: np.ndarray, config: GraphConfig) -> np.ndarray:
+    """The usual alternative without a satellite: a GPS/compass prior factor on every pose, with odometry -> (N, 3)."""
+    cov = config.gps_covariance()
+    return fuse(relative, {i: (p, cov) for i, p in enumerate(gps_poses)}, config).poses
 
 
 GNC_INLIER_PROBABILITY = 0.99  # a measurement factor counts as inlier below this chi-square quantile (3 DoF)

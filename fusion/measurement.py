@@ -96,7 +96,7 @@ class PoseMeasurement:
     mode_mass: float
     inlier: bool
     # (3, 3) the same without the tail: how a right registration scatters (its map's mode). The factor graph's
-    # robust factor uses this one by default (``fusion.refine.RefineConfig.factor_covariance``), its robust
+    # robust factor uses this one by default (``fusion.pipeline.refine.RefineConfig.factor_covariance``), its robust
     # kernel standing for the tail; None where it is not known (a measurement file without it).
     core_cov: np.ndarray | None = None
 

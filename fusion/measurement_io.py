@@ -19,7 +19,6 @@ import numpy as np
 from sequences.errors import DataError
 from sequences.files import atomic_write_text
 
-
 FACTOR_COVARIANCES = ("core", "calibrated")
 
 
@@ -61,7 +60,7 @@ def read_measurements(path: Path) -> tuple[list[MeasurementRecord], tuple[float,
         lines = path.read_text().splitlines()
     except OSError as e:
         raise DataError(path, f"cannot read measurements ({e.strerror})") from None
-    records, origin = [], None
+    records, origin, seen = [], None, {}
     for number, line in enumerate(lines, start=1):
         if not line.strip():
             continue
@@ -70,20 +69,43 @@ def read_measurements(path: Path) -> tuple[list[MeasurementRecord], tuple[float,
             obj = json.loads(line)
         except json.JSONDecodeError as e:
             raise DataError(where, f"not JSON ({e.msg})") from None
+        if not isinstance(obj, dict):
+            raise DataError(where, "expected a JSON object per line")
         if "local_frame" in obj:
-            origin = (float(obj["local_frame"]["lat"]), float(obj["local_frame"]["lon"]))
+            origin = _origin(obj["local_frame"], where)
             continue
         missing = [k for k in ("frame", "t", "x", "y", "yaw", "cov") if k not in obj]
         if missing:
             raise DataError(where, f"missing fields {missing}")
-        pose = np.array([obj["x"], obj["y"], obj["yaw"]], dtype=float)
-        if not np.all(np.isfinite(pose)) or not np.isfinite(float(obj["t"])):
+        frame = obj["frame"]
+        if isinstance(frame, bool) or not isinstance(frame, int) or frame < 0:
+            raise DataError(where, f"'frame' must be a non-negative integer (the pose's 0-based index), got {frame!r}")
+        if frame in seen:
+            raise DataError(where, f"frame {frame} appears twice (first on line {seen[frame]}); one measurement per frame")
+        seen[frame] = number
+        try:
+            pose = np.array([obj["x"], obj["y"], obj["yaw"]], dtype=float)
+            t = float(obj["t"])
+        except (TypeError, ValueError):
+            raise DataError(where, "expected numbers for t, x, y, yaw") from None
+        if not np.all(np.isfinite(pose)) or not np.isfinite(t):
             raise DataError(where, "expected finite t, x, y, yaw")
         cov = _covariance(obj, "cov", where)
         cov_core = _covariance(obj, "cov_core", where) if "cov_core" in obj else None
         quality = {k: v for k, v in obj.items() if k not in ("frame", "t", "x", "y", "yaw", "cov", "cov_core")}
-        records.append(MeasurementRecord(int(obj["frame"]), float(obj["t"]), pose, cov, quality, cov_core))
+        records.append(MeasurementRecord(frame, t, pose, cov, quality, cov_core))
     return records, origin
+
+
+def _origin(value: object, where: str) -> tuple[float, float]:
+    """The local frame's origin (lat, lon degrees) of a ``{"local_frame": {"lat": .., "lon": ..}}`` line."""
+    try:
+        lat, lon = float(value["lat"]), float(value["lon"])  # type: ignore[index]
+    except (TypeError, KeyError, ValueError):
+        raise DataError(where, "expected {\"local_frame\": {\"lat\": degrees, \"lon\": degrees}}") from None
+    if not (-90 < lat < 90 and -180 <= lon <= 180):
+        raise DataError(where, f"local frame origin out of range: lat {lat}, lon {lon}")
+    return lat, lon
 
 
 def _covariance(obj: dict, name: str, where: str) -> np.ndarray:

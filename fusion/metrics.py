@@ -1,10 +1,10 @@
-"""Trajectory metrics: the paper's lateral/longitudinal/yaw figures, ATE RMSE, NEES."""
+"""Trajectory metrics: the paper's lateral/longitudinal/yaw figures, ATE (unaligned RMSE), NEES, and the comparison table."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from localizer.metrics import paper_metrics
+from localizer.metrics import RECALL_HEADER, paper_metrics, recall_cells
 from sequences.geometry import wrap_angle_rad
 
 
@@ -27,3 +27,23 @@ def trajectory_metrics(estimate: np.ndarray, ground_truth: np.ndarray, covarianc
     if covariances is not None:
         out["nees_mean"] = float(np.mean(nees(estimate, covariances, ground_truth)))
     return out
+
+
+def comparison_rows(estimates: dict[str, np.ndarray], gt: np.ndarray, fused_covariances: np.ndarray) -> dict[str, dict[str, float]]:
+    """The comparison table's figures for each row of ``estimates`` ((N, 3), NaN where a row has no estimate);
+    the ``fused`` row also gets the NEES of its covariances."""
+    rows = {}
+    for name, est in estimates.items():
+        ok = np.all(np.isfinite(est), axis=1)
+        rows[name] = trajectory_metrics(est[ok], gt[ok], fused_covariances[ok] if name == "fused" else None)
+    return rows
+
+
+def format_table(rows: dict[str, dict[str, float]]) -> str:
+    """The comparison table; ATE is the unaligned RMSE of the position error, recalls in %."""
+    lines = [f"{'row':14} {'ATE m':>7} {RECALL_HEADER} {'NEES':>7}"]
+    for name, m in rows.items():
+        nees_cell = f"{m['nees_mean']:7.2f}" if "nees_mean" in m else f"{'-':>7}"
+        lines.append(f"{name:14} {m['ate_rmse_m']:7.2f} {recall_cells(m)} {nees_cell}")
+    lines.append("(ATE: RMSE of the position error, unaligned; lat / lon / yaw: % of frames within 1 / 3 / 5 m or deg)")
+    return "\n".join(lines)

@@ -85,7 +85,7 @@ def read_odometry_file(path: Path, kitti_camera_convention: bool = True, timesta
     return Odometry(planar, traj.timestamps_s)
 
 
-def oxts_dead_reckoning(log: "KittiRawLog") -> Odometry:
+def oxts_dead_reckoning(log: KittiRawLog) -> Odometry:
     """Integrate the OXTS forward speed ``vf`` and yaw rate ``wu`` (midpoint rule) -> planar odometry from (0, 0, 0)."""
     o, t = log.oxts_values, log.timestamps_s
     vf, wu = o[:, OXTS_INDEX["vf"]], o[:, OXTS_INDEX["wu"]]
@@ -130,7 +130,7 @@ def kiss_icp_poses(
     return np.stack(out)
 
 
-def kiss_icp_odometry(log: "KittiRawLog", ground_band_m: float | None = None, frames: int | None = None) -> Odometry:
+def kiss_icp_odometry(log: KittiRawLog, ground_band_m: float | None = None, frames: int | None = None) -> Odometry:
     """KISS-ICP over a log's velodyne scans (the first ``frames``, or all), in the body frame, each scan read once;
     a log without lidar, or a frame without its scan, is an error naming it."""
     if not log.has_lidar:

@@ -38,9 +38,8 @@ def keep_freed_memory(reserve_mb: int = 1024, every_block: bool = False) -> bool
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     # Blocks up to 32 MB (glibc's largest threshold) from the heap, where freed ones are reused, not from mmap,
-    # which returns them at every free. Larger ones stay with mmap: taking every block from the heap
-    # (M_MMAP_MAX = 0) was 15 % faster on the contrastive batch but let a 2,000-frame refine's peak memory
-    # grow from 513 MB to 626-724 MB (fragmentation by the scans' and images' varying sizes).
+    # which returns them at every free. Larger ones stay with mmap, except for training (every_block): taking
+    # every block from the heap speeds the contrastive batch but fragments a long refine's heap (docs/benchmarks.md).
     ok = mallopt(_M_MMAP_MAX, 0) if every_block else mallopt(_M_MMAP_THRESHOLD, 32 << 20)
     ok &= mallopt(_M_TRIM_THRESHOLD, int(reserve_mb) << 20)  # hand memory back only past this much free at the top
     ok &= mallopt(_M_TOP_PAD, 64 << 20)  # grow the heap in steps of 64 MB

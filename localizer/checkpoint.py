@@ -12,7 +12,14 @@ import torch
 from localizer.config import LocalizerConfig
 from sequences.files import atomic_write_bytes
 
-CHECKPOINT_VERSION = 1
+#: Format 2: the config's defaults are the shipped values (heading "edges", the aligned heading's shipped constants).
+CHECKPOINT_VERSION = 2
+#: The config defaults of format-1 checkpoints that format 2 changed: a format-1 config that lacks a key meant these.
+FORMAT_1_DEFAULTS: dict[str, Any] = {
+    "heading": "regressor",
+    "edge_alignment": {"gradient_power": 1.0, "sweep": "start", "coarse_grid_mpp": None, "fine_range_m": None,
+                       "fine_span_deg": None},
+}
 CHECKPOINT_NAME = "checkpoint.pt"
 #: The weights that ship with the project (a translation-stage run folder with its calibration).
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "cpu"
@@ -33,8 +40,24 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> Path:
     return atomic_write_bytes(Path(path), buffer.getvalue())
 
 
+def migrate_config(config: dict[str, Any], version: int) -> dict[str, Any]:
+    """A checkpoint's config dict as the current format reads it: keys a format-1 config lacks get format 1's defaults."""
+    if version == CHECKPOINT_VERSION:
+        return config
+    migrated = {k: (dict(v) if isinstance(v, dict) else v) for k, v in config.items()}
+    for key, default in FORMAT_1_DEFAULTS.items():
+        if isinstance(default, dict):
+            section = migrated.setdefault(key, {})
+            for name, value in default.items():
+                section.setdefault(name, value)
+        else:
+            migrated.setdefault(key, default)
+    return migrated
+
+
 def load_checkpoint(path: Path) -> dict[str, Any]:
-    """A checkpoint file, or a run folder holding one; refuses other versions with a clear message."""
+    """A checkpoint file, or a run folder holding one, in the current format (format-1 files migrate on load);
+    refuses other versions with a clear message."""
     path = Path(path)
     if path.is_dir():
         path = path / CHECKPOINT_NAME
@@ -44,47 +67,58 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many kinds for a bad file
         raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("version") != CHECKPOINT_VERSION:
-        found = ckpt.get("version") if isinstance(ckpt, dict) else None
-        raise ValueError(f"{path}: checkpoint version {found!r}, this code reads version {CHECKPOINT_VERSION}")
+    found = ckpt.get("version") if isinstance(ckpt, dict) else None
+    if found not in (1, CHECKPOINT_VERSION):
+        raise ValueError(f"{path}: checkpoint version {found!r}, this code reads versions 1 and {CHECKPOINT_VERSION}")
+    if "config" in ckpt:
+        ckpt["config"] = migrate_config(ckpt["config"], found)
+    ckpt["version"] = CHECKPOINT_VERSION
     return ckpt
 
 
-#: The config sections an export may change: how the heading is found, which no network weight depends on.
+#: The config sections no network weight depends on: how the heading is found. An export sets them to the code's defaults.
 INFERENCE_SECTIONS = ("heading", "structure_heading", "edge_alignment")
 
 
-def with_inference_settings(config: dict[str, Any], inference: dict[str, Any], source: str) -> dict[str, Any]:
-    """A checkpoint's config dict with the ``INFERENCE_SECTIONS`` of ``inference`` merged in (a section's keys
-    replace its keys one by one); refuses any other section, which would change what the weights mean."""
-    other = sorted(set(inference) - set(INFERENCE_SECTIONS))
+def with_default_inference_settings(config: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's config dict with its ``INFERENCE_SECTIONS`` at the code's defaults (the shipped values)."""
+    defaults = LocalizerConfig().to_dict()
+    return LocalizerConfig.from_dict({**config, **{k: defaults[k] for k in INFERENCE_SECTIONS}}).to_dict()
+
+
+def with_inference_overrides(config: dict[str, Any], overrides: dict[str, Any], source: str) -> dict[str, Any]:
+    """A checkpoint's config dict with the ``INFERENCE_SECTIONS`` of ``overrides`` merged in (a section's keys replace
+    its keys one by one); refuses any other section, which would change what the weights mean."""
+    other = sorted(set(overrides) - set(INFERENCE_SECTIONS))
     if other:
         raise ValueError(f"{source}: an export may change only {', '.join(INFERENCE_SECTIONS)}; not {', '.join(other)} "
                          "(they change what the weights were trained for: retrain instead)")
     merged = {k: (dict(v) if isinstance(v, dict) else v) for k, v in config.items()}
-    for name, value in inference.items():
-        if isinstance(value, dict):
-            merged[name] = {**merged.get(name, {}), **value}
-        else:
-            merged[name] = value
+    for name, value in overrides.items():
+        merged[name] = {**merged.get(name, {}), **value} if isinstance(value, dict) else value
     try:
         return LocalizerConfig.from_dict(merged).to_dict()
     except (TypeError, ValueError) as e:
         raise ValueError(f"{source}: the inference settings do not make a valid config ({e})") from None
 
 
-def export_weights(run: Path, out: Path, half: bool = True, inference: dict[str, Any] | None = None) -> Path:
+def export_weights(run: Path, out: Path, half: bool = True, keep_run_heading: bool = False,
+                   inference_overrides: dict[str, Any] | None = None) -> Path:
     """A translation-stage run -> a small inference checkpoint in ``out`` (no optimizer state, no loss history;
     float16 weights when ``half``; loaded back into float32 modules). The run's ``calibration.json`` comes along.
 
-    ``inference``: settings of ``INFERENCE_SECTIONS`` to store instead of the run's (say
-    ``{"edge_alignment": {"range_m": 35.0}}``): constants of the no-learning heading chosen after training.
+    The heading sections (``INFERENCE_SECTIONS``, which no weight depends on) take the code's defaults, the shipped
+    values, unless ``keep_run_heading``: a run trains at its own heading settings, which need not be the best at
+    inference. ``inference_overrides`` (experiments only, say ``{"edge_alignment": {"min_score": 0.1}}``) changes
+    keys of those sections on top.
     """
     ckpt = load_checkpoint(Path(run))
     if ckpt.get("stage") != "translation" or "rotation" not in ckpt:
         raise ValueError(f"{run}: not a translation-stage checkpoint (it holds {ckpt.get('stage')!r}); export the translation run")
-    if inference:
-        ckpt["config"] = with_inference_settings(ckpt["config"], inference, str(run))
+    if not keep_run_heading:
+        ckpt["config"] = with_default_inference_settings(ckpt["config"])
+    if inference_overrides:
+        ckpt["config"] = with_inference_overrides(ckpt["config"], inference_overrides, str(run))
 
     def shrink(state: dict) -> dict:
         # Tensors shared between modules (one extractor for ground and satellite) stay shared: one copy on disk.

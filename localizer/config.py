@@ -12,10 +12,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from localizer.edge_alignment import EdgeAlignmentConfig
 from localizer.feature_extractor import FeatureExtractorConfig
 from localizer.pose_regressor import PoseRegressorConfig
 from localizer.rotation_pairs import PriorRange
-from localizer.edge_alignment import EdgeAlignmentConfig
 from localizer.structure_heading import StructureHeadingConfig
 from sequences.files import atomic_write_text
 
@@ -85,12 +85,9 @@ class LocalizerConfig:
     prior: PriorRange = field(default_factory=PriorRange)
     satellite_norm: str = "masked"  # "box" (Eq. 2 as printed) or "masked" (normalise over the camera's view)
     training: TrainingConfig = field(default_factory=TrainingConfig)
-    # Where the translation stage's heading comes from: "regressor" (the paper's rotation stage),
-    # "structure" (edge orientations of the ground view against the tile, localizer.structure_heading; not
-    # the paper's) or "edges" (the heading whose edges align best in place, swept about the structure heading
-    # or over the prior's range, localizer.edge_alignment; not the paper's either). Checkpoints written before
-    # this field existed read as "regressor".
-    heading: str = "regressor"
+    # The translation stage's heading: "regressor" (the paper's rotation stage), "structure" (edge orientations,
+    # localizer.structure_heading) or "edges" (those aligned in place, localizer.edge_alignment; the shipped one).
+    heading: str = "edges"
     structure_heading: StructureHeadingConfig = field(default_factory=StructureHeadingConfig)
     edge_alignment: EdgeAlignmentConfig = field(default_factory=EdgeAlignmentConfig)
 
@@ -102,29 +99,31 @@ class LocalizerConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "LocalizerConfig":
-        return _from_dict(cls, data)
+    def from_dict(cls, data: dict[str, Any]) -> LocalizerConfig:
+        return from_dict(cls, data)
 
     def save(self, path: Path) -> None:
         atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def load(cls, path: Path) -> "LocalizerConfig":
+    def load(cls, path: Path) -> LocalizerConfig:
         return cls.from_dict(json.loads(Path(path).read_text()))
 
 
-def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+def from_dict(cls: type, data: dict[str, Any]) -> Any:
     """Build a (nested) frozen dataclass from a dict; unknown keys are an error naming them."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__}: expected a JSON object of its fields, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
     kwargs = {}
     for name, value in data.items():
-        factory = fields[name].default_factory
-        default = factory() if factory is not dataclasses.MISSING else None
+        f = fields[name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
         if dataclasses.is_dataclass(default) and isinstance(value, dict):
-            kwargs[name] = _from_dict(type(default), value)
+            kwargs[name] = from_dict(type(default), value)
         else:
             kwargs[name] = tuple(value) if isinstance(value, list) else value
     return cls(**kwargs)

@@ -14,12 +14,12 @@ import numpy as np
 import torch
 
 from localizer.config import GeometryConfig
+from sequences.cross_view import tile_map_for_log
 from sequences.drive_log import Frame
 from sequences.geometry import wrap_angle_rad
 from sequences.images import resize_rgb
 from sequences.kitti_calib import scale_intrinsics
 from sequences.kitti_raw import NOISY_OXTS, KittiRawLog, KittiRawOptions, find_drives
-from sequences.cross_view import tile_map_for_log
 from sequences.satellite_map import GeoTiffMap, SatelliteMap, SatelliteTile, TileGrid
 
 
@@ -50,7 +50,7 @@ def ground_at_model_size(frame: Frame, geometry: GeometryConfig) -> tuple[np.nda
 
 
 def frame_to_sample(
-    frame: Frame, item: "LogWithMap", geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False,
+    frame: Frame, item: LogWithMap, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False,
     prior_offset: np.ndarray | None = None,
 ) -> Sample:
     """Tensors for one frame; ``tile_px`` cuts a larger tile (the rotation stage's pseudo pairs need margin).
@@ -133,7 +133,7 @@ def open_datasets(
         source = prior
         if source == "auto":
             source = "file" if (drives[0] / NOISY_OXTS).is_dir() else "uniform"
-        def options(k: int) -> KittiRawOptions:  # a prior stream of its own for every drive
+        def options(k: int, area: int = area, source: str = source) -> KittiRawOptions:  # a prior stream per drive
             seed = prior_seed * 1_000_000 + area * 1000 + k
             return KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh), prior=source, prior_seed=seed)
 

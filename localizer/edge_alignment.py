@@ -29,9 +29,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -40,67 +40,27 @@ import torch
 from localizer.projection import OverheadGrid, project_to_overhead
 from localizer.structure_heading import batch_image_rgb, gray_image, parabola_offset
 
-
 SWEEPS = ("start", "prior")  # EdgeAlignmentConfig.sweep
 
 
 @dataclass(frozen=True)
 class EdgeAlignmentConfig:
-    """Constants of the dense edge alignment (chosen on validation towns 204, 206, 207)."""
+    """Constants of the dense edge alignment; the defaults are the shipped weights' (how they were chosen: docs/results.md)."""
 
-    grid_mpp: float = 0.2  # metres per cell of the views and of the satellite crop (the orthophoto's own: 0.4 loses detail)
-    # Ground-view cells used: within this distance of the body. Validation towns 204/206/207 (every 2nd frame),
-    # within 1 deg, with min_score near the right alignments' 5th-percentile score at each range: 15 -> fewer than
-    # at 20; 20 -> 81.4 %, 25 -> 85.5, 30 -> 85.5, 35 -> 87.8, 40 -> 86.1, 45 -> 85.2 (town 202: 20 -> 82, 35 -> 89 %).
-    # Further cells are coarser in the image but add the road's far edges; the scores fall with the range.
-    # On generator version 2 with gradient directions only (gradient_power 0) and the prior sweep the balance moves
-    # back for the last degree, presumably because a far cell, smeared over metres along its ray by the 128-px
-    # image, then weighs as much as a sharp near one (its gradient's faintness no longer discounts it). Validation
-    # 204/206/207 (every 2nd frame), within 1 deg: 20 -> 91.6 %, 22.5 -> 95.4, 25 -> 94.8, 27.5 -> 93.6, 30 -> 93.3,
-    # 35 -> 91.0; but 25 m alone misses the right degree more often elsewhere (same-area drive: 99.3 -> 90.0 %
-    # within 3 deg). The shipped weights sweep coarsely over 35 m and finely over 25 m (fine_range_m, below).
-    range_m: float = 35.0
+    grid_mpp: float = 0.2  # metres per cell of the views and of the satellite crop
+    range_m: float = 35.0  # ground-view cells used by the coarse sweep: within this distance of the body
     search_m: float = 28.0  # translations searched, +- this per axis around the prior
-    span_deg: float = 5.0  # headings searched: +- this around the edge-orientation heading (3: fewer within 1 deg)
-    coarse_step_deg: float = 1.0
-    step_deg: float = 0.25
-    gradient_sigma_px: float = 0.5  # of the Gaussian derivative, in cells (1 and 2 blur the evidence away)
+    span_deg: float = 5.0  # sweep "start": headings searched, +- this around the edge-orientation heading
+    coarse_step_deg: float = 1.0  # heading step of the coarse sweep
+    step_deg: float = 0.25  # heading step of the fine sweep
+    gradient_sigma_px: float = 0.5  # of the Gaussian derivative, in cells
     mask_margin_px: int = 3  # view cells this close to the edge of the camera's view are left out
-    # Below this best score the start heading is kept. At range_m 35 right alignments on the validation towns
-    # score 0.14 (5th percentile) to 0.29 (median); 0 / 0.12 / 0.14 / 0.16 / 0.2 -> 88.4 / 88.1 / 87.8 / 85.8 / 82.0 %
-    # within 1 deg there. (At range_m 20: 0.29 to 0.51; 0 / 0.25 / 0.3 -> 80.6 / 81.2 / 80.0 %, 0.25 was used.)
-    # The score is the fine sweep's, so with fine_range_m it is read over the nearer cells, where it runs higher:
-    # the shipped weights' 0.1 at 35 m became 0.14 with fine_range_m 25 (the right alignments' 5th percentile on
-    # validation 0.136 -> 0.189; the same ratio).
-    min_score: float = 0.14
-    # Each gradient is rescaled to magnitude |g| ** gradient_power (same direction): below 1, faint edges weigh
-    # nearly as much as strong ones, so the alignment depends less on how bright the camera sees each material
-    # against the satellite (``sequences.synthetic.ground_appearance``; lane markings worn, asphalt brighter).
-    # 1: the plain gradient (the default, as checkpoints before this field were made). The shipped weights use 0
-    # (directions only), chosen on validation towns of generator version 2: docs/localizer-status.md.
-    gradient_power: float = 1.0
-    # Where the headings swept lie. "start": +-span_deg about the edge-orientation heading (the default, as
-    # checkpoints before this field were made). "prior": the prior's whole yaw range, +-(max_yaw_deg +
-    # coarse_step_deg) about the prior's heading, so a histogram heading 3.9-19.9 deg off (7.5 % of validation frames
-    # on generator version 2) no longer drags the sweep away from the truth: validation towns 204/206/207 84.3 ->
-    # 91.9 % within 1 deg (docs/localizer-status.md). The shipped weights use "prior".
-    sweep: str = "start"
-    # Metres per cell of the coarse sweep's views and crop; None: grid_mpp (the default, as checkpoints before this
-    # field were made). Coarser cells make the coarse sweep, most of the headings tried, cheaper; the fine
-    # sweep about its best heading stays at grid_mpp, and so does the score that decides whether it is trusted.
-    # Validation towns 204/206/207 (every 2nd frame, the prior sweep): 0.4 halves the alignment's time (442 ->
-    # 212 ms a frame) for 91.0 -> 90.7 % within 1 deg and 99.7 -> 98.8 % within 3; the shipped weights keep None.
-    coarse_grid_mpp: float | None = None
-    # The fine sweep (and the score its trust test reads) over the view's cells within this distance of the body
-    # instead of range_m; None: range_m (the default, as checkpoints before this field were made). The coarse sweep
-    # over far ground finds the right degree robustly; far cells, smeared along their rays, bias the last degree.
-    # The fine sweep covers +-fine_span_deg about the coarse sweep's best heading; None: coarse_step_deg (the
-    # default, as before): wider, because the coarse peak over 35 m may lie 1-2 deg from the fine one over 25 m.
-    # Validation towns 202/204/206/207 (every 2nd frame, 447, the prior sweep, /tmp script), within 1 deg:
-    # range_m 35 alone 93.1 %, 25 alone 95.7, fine_range_m 25 94.9, with fine_span_deg 2 96.0 (shipped; 538 ms a
-    # frame against 429 for 35 m alone).
-    fine_range_m: float | None = None
-    fine_span_deg: float | None = None
+    min_score: float = 0.14  # below this best (fine-sweep) score the start heading is kept; 0: always trust the sweep
+    gradient_power: float = 0.0  # each gradient rescaled to |g| ** power: 0 directions only, 1 the plain gradient
+    sweep: str = "prior"  # "prior": the prior's whole yaw range about its heading; "start": +-span_deg about the histogram's
+    coarse_grid_mpp: float | None = None  # metres per cell of the coarse sweep (faster when coarser); None: grid_mpp
+    fine_range_m: float | None = 25.0  # the fine sweep (and its score) read the cells within this range; None: range_m
+    fine_span_deg: float | None = 2.0  # the fine sweep covers +- this about the coarse best; None: coarse_step_deg
 
     def __post_init__(self) -> None:
         if self.sweep not in SWEEPS:
@@ -135,7 +95,7 @@ class EdgeAlignmentConfig:
         """Side of the satellite crop (at ``grid_mpp``) the alignment reads, centred on the prior."""
         return self.view_cells + 2 * self.search_cells
 
-    def coarse_level(self) -> "EdgeAlignmentConfig":
+    def coarse_level(self) -> EdgeAlignmentConfig:
         """The constants of the coarse sweep: these, at ``coarse_grid_mpp`` if set (the view's margin kept in metres)."""
         if self.coarse_grid_mpp is None or self.coarse_grid_mpp == self.grid_mpp:
             return self
@@ -214,7 +174,7 @@ def alignment_scores(
             return 0.0
         # Only the camera's wedge of the view is non-zero: correlate its bounding box against the same box of
         # the crop grown by the search on each side. The same sums over the same translations on a smaller
-        # template, which keeps OpenCV's matchTemplate fast (at range_m 35: 224 -> 145 ms a frame, /tmp, town 204).
+        # template, which keeps OpenCV's matchTemplate fast.
         rows, cols = box_of(used)
         s = 2 * config.search_cells
         sat_rows, sat_cols = slice(rows.start, rows.stop + s), slice(cols.start, cols.stop + s)

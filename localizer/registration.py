@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -21,8 +21,8 @@ from localizer.checkpoint import load_checkpoint
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
 from localizer.correlation import CorrelationGrid, subpixel_peak
 from localizer.data import body_height_m, ground_at_model_size
-from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.edge_alignment import heading_within_prior_rad, resample_tile
+from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame
 from sequences.geometry import PlanarPose, wrap_angle_rad
@@ -41,7 +41,7 @@ class Registration:
     yaw_rad: float  # estimated heading
     regressor_pose: PlanarPose | None  # the rotation stage's own (coarse) translation and heading; None: not run
     pose: PlanarPose  # the similarity map's peak (sub-cell) with the estimated heading
-    views: "RegistrationViews | None" = None  # what the network saw, for inspection (rerun); kept on request
+    views: RegistrationViews | None = None  # what the network saw, for inspection (rerun); kept on request
     # -d(lateral peak)/d(heading) in metres per radian, measured on request (Localizer.register(heading_step_deg=)):
     # the similarity map is conditional on the heading it was computed at.
     heading_lever_m: float | None = None
@@ -86,7 +86,7 @@ class Localizer:
         self.translation = translation.eval()
 
     @classmethod
-    def from_checkpoint(cls, path: Path, heading: str | None = None) -> "Localizer":
+    def from_checkpoint(cls, path: Path, heading: str | None = None) -> Localizer:
         """A translation-stage run folder (or its checkpoint file), which records its rotation stage.
 
         ``heading``: where the translation stage's heading comes from ("regressor", "structure" or "edges",
@@ -253,7 +253,7 @@ class Localizer:
                                         pixels, self.config.prior.max_yaw_deg, ea)
 
     def _similarity_at(
-        self, feats: torch.Tensor, conf: torch.Tensor, camera: "_Camera", yaw_rad: float, sat_feats: torch.Tensor
+        self, feats: torch.Tensor, conf: torch.Tensor, camera: _Camera, yaw_rad: float, sat_feats: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Ground features projected at ``yaw_rad`` against the satellite features: the (h, w) similarity map,
         the projected confidence (1, 1, n, n) and the projected features (1, C, n, n)."""
@@ -263,7 +263,7 @@ class Localizer:
         return self.translation.similarity(kernels, mask, sat_feats)[0, 0], proj_conf, projected
 
     def _heading_lever(
-        self, feats: torch.Tensor, conf: torch.Tensor, camera: "_Camera", yaw_rad: float, sat_feats: torch.Tensor, step_rad: float
+        self, feats: torch.Tensor, conf: torch.Tensor, camera: _Camera, yaw_rad: float, sat_feats: torch.Tensor, step_rad: float
     ) -> float:
         """-d(lateral peak offset)/d(heading), metres per radian, by central differences at +-``step_rad``.
 

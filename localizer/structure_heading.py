@@ -2,7 +2,7 @@
 
 Not the paper's method (the paper regresses the rotation with the self-supervised network of
 ``localizer.model.RotationEstimator``); offered because, trained on a CPU, that regressor barely moves the
-prior (``docs/localizer-status.md``). The orientation of edges -- road borders, lane markings, kerbs,
+prior (``docs/results.md``). The orientation of edges -- road borders, lane markings, kerbs,
 building outlines -- does not change when the view is moved, only when it is turned. So:
 
 1. the ground image is projected to the overhead view at the prior heading (the same ground-plane
@@ -16,8 +16,8 @@ building outlines -- does not change when the view is moved, only when it is tur
    when the true heading is the prior's plus ``delta``.
 
 The peak is refined below one bin by a parabola. The estimate does not depend on the translation, so it
-works with a +-20 m prior; its precision is what the overhead view of a 128-px-high image allows (about
-0.7 deg median, 61 % within 1 deg, on the synthetic validation towns under the +-10 deg prior).
+works with a +-20 m prior; its precision is what the overhead view of a 128-px-high image allows
+(docs/results.md).
 """
 
 from __future__ import annotations
@@ -35,22 +35,16 @@ from localizer.projection import OverheadGrid, project_to_overhead
 
 @dataclass(frozen=True)
 class StructureHeadingConfig:
-    """Constants of the edge-orientation heading (chosen on validation towns 204, 206, 207)."""
+    """Constants of the edge-orientation heading (how they were chosen: docs/results.md)."""
 
-    grid_mpp: float = 0.1  # metres per cell of the projected ground view (0.2: 47 % within 1 deg instead of 60 %)
+    grid_mpp: float = 0.1  # metres per cell of the projected ground view
     query_range_m: float = 20.0  # ground-view cells used: within this distance of the camera
     reference_radius_m: float = 50.0  # satellite pixels used: within this distance of the tile centre
-    # The tile is resampled to this many metres per pixel before its edges are taken, whatever the model's tile
-    # (the constants were chosen at 0.4 m; a 0.2-m tile's 3x3 derivatives see finer texture: validation towns
-    # 204/206/207 read 55.9 % within 1 deg from 0.2-m tiles, 60.3 % from 0.4-m ones). None: the tile as given.
-    reference_mpp: float | None = 0.4
-    bin_deg: float = 0.25
+    reference_mpp: float | None = 0.4  # the tile is resampled to this before its edges are taken; None: as given
+    bin_deg: float = 0.25  # histogram bin
     smooth_deg: float = 1.0  # sigma of the circular Gaussian smoothing of each histogram
     mask_margin_m: float = 1.0  # cells this close to the edge of the camera's view are dropped (the view's border is an edge)
-    # Ground-view edges within about this angle of the camera's ray through them are down-weighted (weight
-    # 1 - exp(-a^2 / 2 sigma^2)): the streaks of things above the road. 0 keeps them. Validation towns 204/206/207,
-    # within 1 / 3 deg: 0 -> 57.7 / 81.2 %, 2 -> 62.6 / 86.7, 3 -> 61.2 / 87.5, 4 -> 60.9 / 87.5.
-    radial_sigma_deg: float = 3.0
+    radial_sigma_deg: float = 3.0  # edges within about this angle of the camera's ray are down-weighted; 0: kept
 
 
 def edge_normals(gray: np.ndarray, used: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

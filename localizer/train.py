@@ -33,15 +33,15 @@ import torch
 import torch.distributed as dist
 
 from localizer.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
-from localizer.correlation import CorrelationGrid
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
+from localizer.correlation import CorrelationGrid
 from localizer.data import FrameIndex, collate, draw_separated_batches, open_datasets
+from localizer.edge_alignment import edge_alignment_batch
 from localizer.losses import rotation_l1_loss, translation_loss
 from localizer.model import RotationEstimator, TranslationEstimator
-from localizer.rotation_pairs import make_pseudo_pairs
-from localizer.edge_alignment import edge_alignment_batch
-from localizer.structure_heading import structure_heading_batch
 from localizer.projection import OverheadGrid
+from localizer.rotation_pairs import make_pseudo_pairs
+from localizer.structure_heading import structure_heading_batch
 from sequences.files import atomic_write_text
 
 log = logging.getLogger(__name__)

@@ -30,7 +30,7 @@ class PlanarPose:
         return np.array([self.x_m, self.y_m, self.yaw_rad], dtype=np.float64)
 
     @classmethod
-    def from_array(cls, xyyaw: np.ndarray) -> "PlanarPose":
+    def from_array(cls, xyyaw: np.ndarray) -> PlanarPose:
         x, y, yaw = (float(v) for v in np.asarray(xyyaw, dtype=np.float64).reshape(3))
         return cls(x, y, yaw)
 

@@ -7,6 +7,7 @@ pixel (row r, col c) is at (c + 0.5, r + 0.5). ``affine_crs_from_px`` maps [col,
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,6 +94,8 @@ def read_geotiff_pixels(path: Path) -> np.ndarray:
     path = Path(path)
     try:
         image = tifffile.imread(path)
+    except (zlib.error, EOFError, IndexError, OSError) as e:  # a truncated or damaged file
+        raise DataError(path, f"GeoTIFF pixels do not decode ({e}); the file may be truncated") from None
     except (ValueError, tifffile.TiffFileError):  # a codec tifffile lacks (JPEG): libtiff in OpenCV has it
         previous = cv2.utils.logging.getLogLevel()
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # libtiff warns about GeoTIFF tags
@@ -101,7 +104,7 @@ def read_geotiff_pixels(path: Path) -> np.ndarray:
         finally:
             cv2.utils.logging.setLogLevel(previous)
         if bgr is None:
-            raise DataError(path, "GeoTIFF pixels do not decode") from None
+            raise DataError(path, "GeoTIFF pixels do not decode; the file may be truncated or use a codec neither tifffile nor OpenCV reads") from None
         image = bgr if bgr.ndim == 2 else cv2.cvtColor(bgr[:, :, :3], cv2.COLOR_BGR2RGB)
     if image.dtype != np.uint8:
         raise DataError(path, f"expected 8-bit pixels, found {image.dtype}")

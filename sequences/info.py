@@ -10,6 +10,7 @@ import numpy as np
 
 from sequences.errors import DataError
 from sequences.kitti_raw import KittiRawLog
+from sequences.local_frame import write_local_frame
 from sequences.trajectory_io import planar_to_poses, write_tum_trajectory
 
 
@@ -17,7 +18,7 @@ def describe_log(log: KittiRawLog) -> str:
     """A few lines: frames, time span, sensors, image size, the local frame's origin, path length."""
     t = log.timestamps_s
     gt = log.ground_truth_poses()
-    start = _dt.datetime.fromtimestamp(float(t[0]), tz=_dt.timezone.utc).isoformat()
+    start = _dt.datetime.fromtimestamp(float(t[0]), tz=_dt.UTC).isoformat()
     lines = [
         f"log            {log.name}  ({log.drive_dir})",
         f"frames         {len(log)}",
@@ -36,8 +37,12 @@ def describe_log(log: KittiRawLog) -> str:
 
 
 def write_log_trajectory(log: KittiRawLog, out: Path, source: Literal["gt", "prior"]) -> Path:
-    """Write the log's ground-truth or prior poses in the local frame as a TUM file."""
+    """Write the log's ground-truth or prior poses in the local frame as a TUM file, with the frame's origin beside
+    it (``NAME.local_frame.json``)."""
     poses = log.ground_truth_poses() if source == "gt" else log.prior_poses()
     if poses is None:
         raise DataError(log.drive_dir, f"the log has no {source} poses")
-    return write_tum_trajectory(out, planar_to_poses(poses), log.timestamps_s)
+    out = Path(out)
+    path = write_tum_trajectory(out, planar_to_poses(poses), log.timestamps_s)
+    write_local_frame(out.with_name(out.stem + ".local_frame.json"), log.local_frame)
+    return path

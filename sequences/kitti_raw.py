@@ -48,8 +48,22 @@ def _sorted_files(folder: Path, suffix: str) -> list[Path]:
     return sorted(p for p in folder.glob(f"*{suffix}") if p.is_file())
 
 
+def check_consecutive_frames(folder: Path, paths: list[Path]) -> None:
+    """KITTI raw names frame k ``%010d`` (0000000000.png, ...): a gap in the numbers is a missing file, named."""
+    if not paths or not all(p.stem.isdigit() for p in paths):
+        return
+    numbers = [int(p.stem) for p in paths]
+    expected = range(numbers[0], numbers[0] + len(numbers))
+    if numbers != list(expected):
+        missing = next(k for k in range(numbers[0], numbers[-1] + 1) if k not in set(numbers))
+        width = len(paths[0].stem)
+        raise DataError(folder / f"{missing:0{width}d}{paths[0].suffix}",
+                        f"missing: frame {missing - numbers[0]} of the drive (frames {numbers[0]} to {numbers[-1]} are "
+                        f"numbered consecutively, {len(numbers)} files found); restore the file or cut the drive before it")
+
+
 def _read_oxts_folder(folder: Path, stems: list[str]) -> np.ndarray:
-    """(N, 30) OXTS values for the frames named by ``stems``."""
+    """(N, 30) OXTS values for the frames named by ``stems``; the folder must hold exactly one record per frame."""
     if not folder.is_dir():
         raise DataError(folder, "OXTS folder not found (expected <drive>/oxts/data/<frame>.txt)")
     out = np.empty((len(stems), len(OXTS_INDEX)))
@@ -58,6 +72,9 @@ def _read_oxts_folder(folder: Path, stems: list[str]) -> np.ndarray:
         if not path.is_file():
             raise DataError(path, f"OXTS file for frame {i} missing")
         out[i] = read_oxts_file(path)
+    records = _sorted_files(folder, ".txt")
+    if len(records) != len(stems):
+        raise DataError(folder, f"{len(records)} OXTS records for {len(stems)} camera images; a KITTI raw drive has one per frame")
     return out
 
 
@@ -79,6 +96,7 @@ class KittiRawLog(DriveLog):
         self._image_paths = _sorted_files(self.drive_dir / self.camera / "data", ".png")
         if not self._image_paths:
             raise DataError(self.drive_dir / self.camera / "data", "no PNG images found")
+        check_consecutive_frames(self.drive_dir / self.camera / "data", self._image_paths)
         stems = [p.stem for p in self._image_paths]
         # A log may lack ground truth (oxts/) when it has a prior (oxts_noisy/): what a deployed car records.
         self.has_ground_truth = (self.drive_dir / "oxts").is_dir() or not (self.drive_dir / NOISY_OXTS).is_dir()
@@ -109,9 +127,9 @@ class KittiRawLog(DriveLog):
             path = self.drive_dir / folder / "timestamps.txt"
             if path.is_file():
                 stamps = read_kitti_timestamps(path)
-                if len(stamps) < n:
-                    raise DataError(path, f"{len(stamps)} timestamps for {n} frames")
-                return stamps[:n]
+                if len(stamps) != n:
+                    raise DataError(path, f"{len(stamps)} timestamps for {n} frames; expected one line per frame")
+                return stamps
         raise DataError(self.drive_dir, f"no timestamps.txt in {self.camera}/ or oxts/")
 
     def _oxts_to_poses(self, oxts: np.ndarray) -> np.ndarray:

@@ -9,7 +9,6 @@ import numpy as np
 from sequences.errors import DataError
 from sequences.files import atomic_write_bytes
 
-
 #: More points than any one sweep of a spinning lidar holds (an HDL-64E gives about 120,000, a 128-beam sensor
 #: some 260,000): a larger file is a concatenation or a corrupt write, refused before it is read into memory.
 MAX_SCAN_POINTS = 4_000_000

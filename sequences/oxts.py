@@ -104,7 +104,7 @@ def parse_kitti_timestamp(text: str, where: str | Path) -> float:
     text = text.strip()
     try:
         whole, _, fraction = text.partition(".")
-        stamp = _dt.datetime.strptime(whole, _TIME_FORMAT).replace(tzinfo=_dt.timezone.utc)
+        stamp = _dt.datetime.strptime(whole, _TIME_FORMAT).replace(tzinfo=_dt.UTC)
         return stamp.timestamp() + (float("0." + fraction) if fraction else 0.0)
     except ValueError:
         raise DataError(where, f"expected a timestamp like '2011-09-26 13:02:25.964389445', got {text!r}") from None
@@ -125,7 +125,7 @@ def format_kitti_timestamp(seconds: float) -> str:
     nanos = int(round((seconds - whole) * 1e9))
     if nanos >= 1_000_000_000:
         whole, nanos = whole + 1, nanos - 1_000_000_000
-    stamp = _dt.datetime.fromtimestamp(whole, tz=_dt.timezone.utc)
+    stamp = _dt.datetime.fromtimestamp(whole, tz=_dt.UTC)
     return f"{stamp.strftime(_TIME_FORMAT)}.{nanos:09d}"
 
 

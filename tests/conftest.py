@@ -1,4 +1,5 @@
-"""Shared fixtures: the real data samples in ``../shared/data`` (skipped, saying why, when absent)."""
+"""Shared fixtures: one tiny synthetic town for the whole suite, and the real data samples in ``../shared/data``
+(skipped, saying why, when absent). Tests marked ``slow`` are left out of the fast loop: ``pytest -m "not slow"``."""
 
 from __future__ import annotations
 
@@ -37,3 +38,43 @@ def kitti_odometry_00() -> Path:
 @pytest.fixture(scope="session")
 def vienna_geotiff() -> Path:
     return _sample("orthophoto_vienna/44_2_op_2023_30cm.tif")
+
+
+TINY_TOWN_FRAMES = 24
+
+
+@pytest.fixture(scope="session")
+def tiny_town(tmp_path_factory):
+    """The suite's one small synthetic town (what ``g2s synth`` writes): a 400-m town, one 24-frame drive,
+    cross-view tiles and split files. Read it; tests that damage a drive copy it first (``drive_copy``)."""
+    from sequences.synthetic.synth import synthesize
+
+    return synthesize(tmp_path_factory.mktemp("tiny") / "town", seed=77, frames=TINY_TOWN_FRAMES, drives=1,
+                      town_size_m=400, cross_view_tiles=True)
+
+
+@pytest.fixture(scope="session")
+def town_frames(tiny_town):
+    """(frame, satellite map) of every 3rd frame of the tiny town's drive, at the CPU preset's image size."""
+    from localizer.config import cpu_config
+    from sequences.kitti_raw import KittiRawLog, KittiRawOptions
+    from sequences.maps import open_map
+
+    g = cpu_config().geometry
+    log = KittiRawLog(tiny_town.drives[0], KittiRawOptions(image_size_wh=tuple(g.ground_size_wh)))
+    satellite = open_map(tiny_town.out / "map" / "orthophoto.tif", log)
+    return [log[i] for i in range(0, len(log), 3)], satellite
+
+
+@pytest.fixture
+def drive_copy(tiny_town, tmp_path) -> Path:
+    """A copy of the tiny town's drive (with its date folder's calibration files) that a test may damage."""
+    import shutil
+
+    drive = tiny_town.drives[0]
+    date = tmp_path / "copy" / drive.parent.name
+    date.mkdir(parents=True)
+    for calib in drive.parent.glob("calib_*.txt"):
+        shutil.copy(calib, date)
+    shutil.copytree(drive, date / drive.name)
+    return date / drive.name

@@ -63,7 +63,7 @@ class GroundAppearance:
     sheen: float  # added 0..1 brightness at the horizon looking into the sun
 
     @staticmethod
-    def identity() -> "GroundAppearance":
+    def identity() -> GroundAppearance:
         return GroundAppearance(np.ones((len(Label), 3), dtype=np.float32), 0.0)
 
     def as_dict(self) -> dict:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .raycast import Scene, build_scene, cast_rays
 from .labels import Label
+from .raycast import Scene, build_scene, cast_rays
 from .town import Town
 
 # base reflectance per label (index = Label value)

@@ -15,8 +15,7 @@ from .lanes import RoadGraph
 from .objects import Building, Canopy, Car, CarVisibility, MovingCar, Tree, make_car
 from .rasters import SHIFT_BITS, SHIFT_SCALE, cv_points, fill_polygons
 from .road_network import RoadTopology, fillet_polygons
-from .shapes import (OrientedBox, band_polygon, counter_clockwise, frame_rect, path_yaw, polyline_cumlength,
-                     polyline_sample, rot90, unit)
+from .shapes import OrientedBox, band_polygon, counter_clockwise, frame_rect, path_yaw, polyline_cumlength, polyline_sample, rot90, unit
 from .town_config import RGB, Palette, TownConfig, jitter_rgb
 
 # --------------------------------------------------------------------------- occupancy

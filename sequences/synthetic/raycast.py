@@ -297,9 +297,13 @@ def _candidate_pairs(ri: _RayIndex, centre: np.ndarray, disk_r: np.ndarray, sphe
     # split intervals that wrap around +-pi
     iv_id, iv_lo, iv_hi = [ids], [np.maximum(lo, -np.pi)], [np.minimum(hi, np.pi)]
     wl = lo < -np.pi
-    iv_id.append(ids[wl]); iv_lo.append(lo[wl] + 2 * np.pi); iv_hi.append(np.full(int(wl.sum()), np.pi))
+    iv_id.append(ids[wl])
+    iv_lo.append(lo[wl] + 2 * np.pi)
+    iv_hi.append(np.full(int(wl.sum()), np.pi))
     wh = hi > np.pi
-    iv_id.append(ids[wh]); iv_lo.append(np.full(int(wh.sum()), -np.pi)); iv_hi.append(hi[wh] - 2 * np.pi)
+    iv_id.append(ids[wh])
+    iv_lo.append(np.full(int(wh.sum()), -np.pi))
+    iv_hi.append(hi[wh] - 2 * np.pi)
     iv_id_a = np.concatenate(iv_id)
     iv_lo_a, iv_hi_a = np.concatenate(iv_lo), np.concatenate(iv_hi)
     keep = alive[iv_id_a]

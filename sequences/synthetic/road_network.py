@@ -178,7 +178,7 @@ def _largest_component(n_nodes: int, edges: list[tuple[int, int]]) -> set[int]:
         if ra != rb:
             parent[ra] = rb
     counts: dict[int, int] = {}
-    for a, b in edges:
+    for a, _ in edges:
         counts[find(a)] = counts.get(find(a), 0) + 1
     if not counts:
         return set()

@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 GENERATOR_VERSION = 2  # 2: each drive's ground appearance (sequences/synthetic/ground_appearance.py)
 UTM_32N_EPSG = 32632
 SYNTH_DATE = "2030_06_01"
-START_EPOCH_S = _dt.datetime(2030, 6, 1, 10, 0, 0, tzinfo=_dt.timezone.utc).timestamp()
+START_EPOCH_S = _dt.datetime(2030, 6, 1, 10, 0, 0, tzinfo=_dt.UTC).timestamp()
 Progress = Callable[[str, int, int], None]
 
 

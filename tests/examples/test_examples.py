@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 
 from fusion.viz import entity_paths
 from sequences.synthetic.synth import synthesize
@@ -18,6 +19,7 @@ def _run(script: str, *args: str, timeout: float = 600) -> str:
     return done.stdout
 
 
+@pytest.mark.slow
 def test_factor_graph_experiments_compare_kernels_and_spacing(kitti_odometry_00):
     out = _run("factor_graph_experiments.py", "--data", str(kitti_odometry_00), "--frames", "600", "--outlier-rate", "0.3",
                "--outlier-max-m", "30")
@@ -28,12 +30,14 @@ def test_factor_graph_experiments_compare_kernels_and_spacing(kitti_odometry_00)
         assert rows[(kernel, 1)] < rows[("none", 1)]
 
 
+@pytest.mark.slow
 def test_refine_drive_log_runs_the_whole_pipeline(tmp_path):
     out = _run("refine_drive_log.py", "--out", str(tmp_path), "--frames", "16", "--odometry", "oxts", "--every", "2")
     assert "poses refined" in out and "fused" in out and "gps_odometry" in out
     assert (tmp_path / "refined" / "fused.tum").is_file()
 
 
+@pytest.mark.slow
 def test_rerun_timeline_logs_each_frame(tmp_path):
     town = synthesize(tmp_path / "town", seed=79, frames=4, drives=1, town_size_m=400)
     rrd = tmp_path / "t.rrd"
@@ -44,6 +48,7 @@ def test_rerun_timeline_logs_each_frame(tmp_path):
         assert entity in paths
 
 
+@pytest.mark.slow
 def test_train_on_synthetic_towns_trains_both_stages_and_evaluates(tmp_path):
     out = _run("train_on_synthetic_towns.py", "--out", str(tmp_path), "--rotation-steps", "4", "--translation-steps", "4",
                "--frames", "6")

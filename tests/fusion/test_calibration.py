@@ -52,6 +52,7 @@ def test_fitted_calibration_brings_the_nees_to_the_number_of_dimensions():
     assert fresh == pytest.approx(3.0, abs=0.8)
 
 
+@pytest.mark.slow
 def test_a_few_gross_failures_do_not_move_the_core_fit_and_the_tail_covers_them():
     regs, truths = _frames(80, sigma_m=1.5, yaw_sigma_deg=0.8)
     clean = fit_calibration(regs, truths)
@@ -71,7 +72,7 @@ def test_a_few_gross_failures_do_not_move_the_core_fit_and_the_tail_covers_them(
 def test_calibration_is_stored_beside_the_checkpoint_and_a_missing_one_is_named(tmp_path):
     regs, truths = _frames(20, sigma_m=1.0, yaw_sigma_deg=0.5)
     cal = fit_calibration(regs, truths, source="unit test")
-    path = save_calibration(tmp_path, cal)
+    path, _ = save_calibration(tmp_path, cal)
     assert path.name == CALIBRATION_NAME and json.loads(path.read_text())["source"] == "unit test"
     assert load_calibration(tmp_path) == cal
     with pytest.raises(FileNotFoundError, match="calibration.json"):
@@ -98,7 +99,7 @@ def test_the_heading_lever_is_the_median_of_the_right_registrations_own():
 
 def test_a_calibration_file_from_before_the_heading_lever_loads_with_none(tmp_path):
     regs, truths = _frames(20, sigma_m=1.0, yaw_sigma_deg=0.5)
-    data = json.loads(save_calibration(tmp_path, fit_calibration(regs, truths)).read_text())
+    data = json.loads(save_calibration(tmp_path, fit_calibration(regs, truths))[0].read_text())
     del data["heading_lever_m"], data["map_offset_en_m"]
     (tmp_path / CALIBRATION_NAME).write_text(json.dumps(data))
     old = load_calibration(tmp_path)
@@ -127,6 +128,7 @@ def _offset_frames(n: int, offset_en: tuple[float, float], lever_m: float, seed:
     return regs, np.array(truths)
 
 
+@pytest.mark.slow
 def test_the_maps_world_offset_is_fitted_with_the_heading_share_removed_and_subtracted():
     import dataclasses
 
@@ -171,6 +173,7 @@ def _tail_frames(n: int, seed: int = 0, wrong_every: int = 4):
     return regs, np.array(truths)
 
 
+@pytest.mark.slow
 def test_the_tail_is_fitted_along_the_heading_in_the_low_peak_ratio_bin_and_stays_calibrated_on_fresh_frames():
     regs, truths = _tail_frames(120)
     base = MeasurementRules()
@@ -208,7 +211,7 @@ def test_a_heading_with_a_heavy_tail_gets_its_added_variance_in_the_calibrated_c
     """Headings right to 0.8 deg on nine frames in ten and 6 deg off on the tenth (what the edge-orientation
     heading does): the heading sigma stays the right ones' (the core covariance), the calibrated covariance adds
     the variance that makes the mean heading NEES 1, and the fit is stored and read back."""
-    from fusion.calibration import fit_heading_tail, _inlier_nees
+    from fusion.calibration import _inlier_nees, fit_heading_tail
 
     regs, truths = _frames(100, sigma_m=1.5, yaw_sigma_deg=0.8)
     for k in range(0, 100, 10):
@@ -228,6 +231,6 @@ def test_a_heading_with_a_heavy_tail_gets_its_added_variance_in_the_calibrated_c
     # Without the tail the heading alone would be over-confident by far.
     assert float(np.mean(yaw_err[flags] ** 2)) / rules.yaw_sigma_rad**2 > 4.0
     assert fit_heading_tail(regs, truths, rules).heading_tail_var_rad2 == pytest.approx(rules.heading_tail_var_rad2)
-    assert load_calibration(save_calibration(tmp_path, cal).parent).heading_tail_var_rad2 == cal.heading_tail_var_rad2
+    assert load_calibration(save_calibration(tmp_path, cal)[0].parent).heading_tail_var_rad2 == cal.heading_tail_var_rad2
     with pytest.raises(ValueError, match="heading_tail_var_rad2 must be >= 0"):
         MeasurementRules(heading_tail_var_rad2=-1.0)

@@ -6,10 +6,10 @@ import pytest
 from typer.testing import CliRunner
 
 from fusion.cli import app
-from fusion.fuse import fuse_files
 from fusion.graph import GraphConfig, _to_body, _to_world, fuse
 from fusion.measurement_io import MeasurementRecord, read_measurements, write_measurements
 from fusion.odometry import compose_relative, relative_poses
+from fusion.pipeline.fuse_files import fuse_files
 from fusion.simulate import RegistrationErrorModel, write_simulated_measurements
 from sequences.errors import DataError
 
@@ -35,6 +35,7 @@ def test_world_covariance_goes_into_the_body_frame_as_gtsam_expects():
     np.testing.assert_allclose(_to_world(body, np.pi / 2), cov_world, atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("odometry, seed", [("KITTI_00_ORB.txt", 0), ("KITTI_00_SPTAM.txt", 1), ("KITTI_00_ORB.txt", 7)])
 def test_kitti_00_targets(kitti_odometry_00, tmp_path, odometry, seed):
     gt = kitti_odometry_00 / "KITTI_00_gt.txt"
@@ -50,6 +51,7 @@ def test_kitti_00_targets(kitti_odometry_00, tmp_path, odometry, seed):
     assert (tmp_path / "out" / "fused.tum").is_file() and np.load(tmp_path / "out" / "covariances.npy").shape == (4541, 3, 3)
 
 
+@pytest.mark.slow
 def test_more_outliers_still_hold_with_the_robust_kernel_and_break_without(kitti_odometry_00, tmp_path):
     gt = kitti_odometry_00 / "KITTI_00_gt.txt"
     meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(outlier_rate=0.2), 3)
@@ -88,12 +90,14 @@ def test_isam2_ends_where_batch_levenberg_marquardt_does(kitti_odometry_00):
     odo = read_odometry_file(kitti_odometry_00 / "KITTI_00_ORB.txt").poses[:800]
     sim = simulate_registrations(gt, RegistrationErrorModel(), np.random.default_rng(4))
     measured = {i: (sim.poses[i], sim.covariances[i]) for i in range(3, 800, 5)}  # every 5th frame, none at first
-    batch = fuse(relative_poses(odo), measured, GraphConfig())
-    incremental = fuse_incremental(relative_poses(odo), measured, GraphConfig())
+    cauchy = GraphConfig(robust_kernel="cauchy")  # GNC is batch only
+    batch = fuse(relative_poses(odo), measured, cauchy)
+    incremental = fuse_incremental(relative_poses(odo), measured, cauchy)
     assert np.abs(batch.poses[:, :2] - incremental.poses[:, :2]).max() < 0.05
     np.testing.assert_allclose(incremental.covariances[400], batch.covariances[400], rtol=0.05, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_gnc_holds_against_30_percent_confident_outliers(kitti_odometry_00, tmp_path):
     gt = kitti_odometry_00 / "KITTI_00_gt.txt"
     meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(outlier_rate=0.3, outlier_max_m=30.0), 5)
@@ -118,14 +122,15 @@ def test_several_sequences_in_one_call_each_match_their_own_solution(kitti_odome
         write_kitti_trajectory(g, planar_to_kitti_camera_poses(gt[a:b]))
         write_kitti_trajectory(o, planar_to_kitti_camera_poses(read_odometry_file(kitti_odometry_00 / "KITTI_00_ORB.txt").poses[a:b]))
         paths.append((o, write_simulated_measurements(g, tmp_path / f"m{k}.jsonl", RegistrationErrorModel(), k), g))
-    args = ["fuse", "--out", str(tmp_path / "both")]
+    # An M-estimator: the joint solution is each one's exactly (GNC's schedule runs over the whole graph).
+    args = ["fuse", "--out", str(tmp_path / "both"), "--robust", "cauchy"]
     for o, m, g in paths:
         args += ["--odometry", str(o), "--measurements", str(m), "--gt", str(g)]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "== odo0" in result.output and "== odo1" in result.output
     for k, (o, m, g) in enumerate(paths):
-        alone = fuse_files(o, m, tmp_path / f"alone{k}", g).metrics["fused"]
+        alone = fuse_files(o, m, tmp_path / f"alone{k}", g, GraphConfig(robust_kernel="cauchy")).metrics["fused"]
         together = np.load(tmp_path / "both" / f"odo{k}" / "covariances.npy")
         np.testing.assert_allclose(together, np.load(tmp_path / f"alone{k}" / "covariances.npy"), rtol=1e-6, atol=1e-9)
         assert (tmp_path / "both" / f"odo{k}" / "metrics.json").is_file() and alone["ate_rmse_m"] < 1.0
@@ -166,7 +171,7 @@ def test_a_measurement_files_core_covariance_is_read_back_and_is_what_the_robust
     np.testing.assert_allclose(core, np.loadtxt(fuse_files(odo, only_tight, tmp_path / "c", config=config).out / "fused.tum"), atol=1e-9)
     np.testing.assert_allclose(calibrated, np.loadtxt(fuse_files(odo, only_loose, tmp_path / "d", config=config).out / "fused.tum"), atol=1e-9)
     assert np.abs(core[:, 1:3] - calibrated[:, 1:3]).max() > 0.1
-    with pytest.raises(ValueError, match="factor_covariance must be one of"):
+    with pytest.raises(ValueError, match="factor_covariance"):
         fuse_files(odo, both, tmp_path / "e", config=GraphConfig(factor_covariance="tight"))
     bad = tmp_path / "bad_core.jsonl"
     bad.write_text('{"frame": 0, "t": 0, "x": 0, "y": 0, "yaw": 0, "cov": [[1,0,0],[0,1,0],[0,0,1]], "cov_core": [[1,0],[0,1]]}\n')

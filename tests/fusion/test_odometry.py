@@ -42,6 +42,7 @@ def synthetic_drive(tmp_path_factory):
     return KittiRawLog(town.drives[0])
 
 
+@pytest.mark.slow
 def test_kiss_icp_tracks_a_synthetic_drive_with_the_ground_dropped(synthetic_drive):
     # On this town's perfectly flat road the raw scans hold KISS-ICP near zero motion (the rings of ground
     # returns look alike from every pose); without the ground band it tracks the drive.

@@ -79,7 +79,8 @@ def test_a_drive_computes_each_block_once():
 def _localizer(tmp_path):
     cfg = cpu_config()
     feats = FeatureExtractorConfig(backbone="small", out_channels=16, small_width=8)
-    cfg = dataclasses.replace(cfg, geometry=_geometry(), rotation_features=feats, translation_features=feats)
+    # The rotation stage's heading: it reads the features alone, which is what per-area features serve.
+    cfg = dataclasses.replace(cfg, geometry=_geometry(), rotation_features=feats, translation_features=feats, heading="regressor")
     torch.manual_seed(0)
     save_checkpoint(tmp_path / "checkpoint.pt", {"stage": "translation", "config": cfg.to_dict(), "step": 1,
                                                  "rotation": RotationEstimator(cfg).state_dict(),

@@ -5,7 +5,6 @@ import pytest
 
 from localizer.config import cpu_config
 from localizer.data import FrameIndex, draw_separated_batches, open_datasets
-from sequences.synthetic.synth import synthesize
 
 
 def test_batches_keep_their_members_apart():
@@ -24,8 +23,8 @@ def test_batches_keep_their_members_apart():
 
 
 @pytest.fixture(scope="module")
-def town(tmp_path_factory):
-    return synthesize(tmp_path_factory.mktemp("d") / "town", seed=4, frames=6, town_size_m=400, cross_view_tiles=True)
+def town(tiny_town):
+    return tiny_town
 
 
 def test_synthetic_town_and_cross_view_layout_both_open(town, tmp_path):
@@ -39,7 +38,7 @@ def test_synthetic_town_and_cross_view_layout_both_open(town, tmp_path):
     items = open_datasets([kitti_like], g, prior_seed=1)
     assert len(items) == 1 and items[0].tiles_may_reach_outside
     index = FrameIndex(items, g, g.satellite_px)
-    assert len(index) == 6
+    assert len(index) == 24
     sample = index.sample(2, g, with_ground_truth=True)
     assert sample.satellite.shape == (3, g.satellite_px, g.satellite_px)
     shift = np.hypot(*(sample.prior[:2] - sample.ground_truth[:2]).numpy())

@@ -24,6 +24,15 @@ from localizer.edge_alignment import (
 from localizer.structure_heading import structure_heading_rad
 
 
+#: The alignment's mechanism as these tests take it: plain gradients, the sweep about the start heading, one
+#: range (the defaults of checkpoint format 1; the shipped defaults set gradient_power 0, sweep "prior", fine 25 m).
+MECHANISM = dict(gradient_power=1.0, sweep="start", fine_range_m=None, fine_span_deg=None)
+
+
+def _mechanism(**changes) -> EdgeAlignmentConfig:
+    return EdgeAlignmentConfig(**{**MECHANISM, **changes})
+
+
 def test_the_gradient_of_a_ramp_is_its_slope():
     """I = 0.3 col - 0.1 row: d/dcol = 0.3 and d/drow = -0.1 away from the border, whatever the sigma."""
     rows, cols = np.mgrid[0:40, 0:50].astype(np.float32)
@@ -39,7 +48,7 @@ def test_the_gradient_power_keeps_each_direction_and_compresses_the_magnitude():
     image = np.zeros((30, 60), np.float32)
     image[:, 20:] += 0.1
     image[:, 40:] += 0.4
-    plain = EdgeAlignmentConfig()
+    plain = _mechanism()
     gx, gy = edge_field(image, plain)
     for power in (0.5, 0.0):
         hx, hy = edge_field(image, dataclasses.replace(plain, gradient_power=power))
@@ -87,7 +96,7 @@ def test_the_view_that_matches_the_map_scores_highest_wherever_it_lies():
     lies in the search window, scores highest, and its score is an NCC (1 for the exact crop)."""
     import cv2
 
-    config = EdgeAlignmentConfig(range_m=6.0, search_m=3.0, grid_mpp=0.1)  # 120-px views, 30-px search each way
+    config = _mechanism(range_m=6.0, search_m=3.0, grid_mpp=0.1)  # 120-px views, 30-px search each way
     scene = _scene()
     p = config.tile_px
     tile = np.repeat((scene[:p, :p] * 255).astype(np.uint8)[..., None], 3, 2)
@@ -111,7 +120,7 @@ def test_a_wedge_of_view_scores_as_the_whole_view_correlated_everywhere():
     against the whole crop (the direct form), must give the same best score to 1e-5."""
     import cv2
 
-    config = EdgeAlignmentConfig(range_m=6.0, search_m=3.0, grid_mpp=0.1, mask_margin_px=1)
+    config = _mechanism(range_m=6.0, search_m=3.0, grid_mpp=0.1, mask_margin_px=1)
     scene = _scene(seed=1)
     p, n = config.tile_px, config.view_cells
     textured = 40 + scene[:p, :p] * 200 + np.random.default_rng(4).normal(0, 4, (p, p))  # no black (all on the map), no flat window
@@ -152,20 +161,21 @@ def test_bad_settings_and_crops_are_refused_naming_them():
     with pytest.raises(ValueError, match="EdgeAlignmentConfig.grid_mpp: 0"):
         EdgeAlignmentConfig(grid_mpp=0)
     with pytest.raises(ValueError, match="satellite crop is 100x100 px; expected 630x630 px at 0.2 m/px"):
-        SatelliteGradients(np.zeros((100, 100, 3), np.uint8), EdgeAlignmentConfig())
+        SatelliteGradients(np.zeros((100, 100, 3), np.uint8), _mechanism())
     with pytest.raises(ValueError, match="EdgeAlignmentConfig.sweep: 'wide'; expected one of start, prior"):
         EdgeAlignmentConfig(sweep="wide")
     with pytest.raises(ValueError, match="expected one of regressor, structure, edges"):
         dataclasses.replace(cpu_config(), heading="compass")
 
 
+@pytest.mark.slow
 def test_on_a_synthetic_drive_the_alignment_recovers_a_start_degrees_off(town_frames):
     """Starts 3 deg off the true heading (either way; the histogram's errors on hard frames) and priors 12 m
     off its position: the alignment lands within 1 deg on most frames, median under 0.6 deg."""
     from localizer.data import body_height_m
 
     frames, satellite = town_frames
-    config = EdgeAlignmentConfig()
+    config = _mechanism()
     errors_deg, accepted = [], []
     for k, frame in enumerate(frames):
         truth = frame.ground_truth
@@ -189,18 +199,19 @@ def test_a_weak_or_edge_of_sweep_alignment_keeps_the_start(town_frames):
     frames, satellite = town_frames
     frame = frames[1]
     truth = frame.ground_truth
-    narrow = EdgeAlignmentConfig(span_deg=1.0, coarse_step_deg=0.5)
+    narrow = _mechanism(span_deg=1.0, coarse_step_deg=0.5)
     fine = satellite.cut_tile((truth.x_m, truth.y_m), narrow.tile_px, narrow.grid_mpp)
     start = truth.yaw_rad + math.radians(4.0)
     at_end = align_heading(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, fine.image, narrow)
     assert not at_end.accepted and at_end.yaw_rad == start
     assert math.degrees(at_end.aligned_yaw_rad - start) == pytest.approx(-1.0, abs=0.2)  # pulled to the sweep's end
-    strict = EdgeAlignmentConfig(min_score=0.99)
+    strict = _mechanism(min_score=0.99)
     fine = satellite.cut_tile((truth.x_m, truth.y_m), strict.tile_px, strict.grid_mpp)
     weak = align_heading(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, fine.image, strict)
     assert not weak.accepted and weak.yaw_rad == start and 0 < weak.score < 0.99
 
 
+@pytest.mark.slow
 def test_a_sweep_over_the_prior_range_finds_a_heading_the_start_sweep_cannot_reach(town_frames):
     """A start 12 deg off the truth (the histogram's gross errors; the prior 6 deg off): +-5 deg about it never
     reaches the truth and the start stands, while ``sweep="prior"`` (+-11 deg about the prior) lands within
@@ -215,7 +226,7 @@ def test_a_sweep_over_the_prior_range_finds_a_heading_the_start_sweep_cannot_rea
         sign = 1.0 if k % 2 else -1.0
         prior_yaw, start = truth.yaw_rad + math.radians(6.0 * sign), truth.yaw_rad + math.radians(12.0 * sign)
         args = (frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw, start)
-        config = EdgeAlignmentConfig(gradient_power=0.0, min_score=0.1)
+        config = _mechanism(gradient_power=0.0, min_score=0.1)
         fine = satellite.cut_tile((truth.x_m + 7.0, truth.y_m - 5.0), config.tile_px, config.grid_mpp).image
         for sweep, errors in (("start", near_start), ("prior", near_prior)):
             yaw = heading_within_prior_rad(*args, fine, 10.0, dataclasses.replace(config, sweep=sweep))
@@ -227,6 +238,7 @@ def test_a_sweep_over_the_prior_range_finds_a_heading_the_start_sweep_cannot_rea
     assert np.mean(np.array(near_prior) <= 1.0) >= 0.75 and np.median(near_prior) < 0.6, np.round(near_prior, 2)
 
 
+@pytest.mark.slow
 def test_a_coarse_sweep_on_coarser_cells_finds_the_headings_the_full_resolution_one_finds(town_frames):
     """``coarse_grid_mpp`` 0.4 (the coarse sweep's views and crop at twice the cell size, the fine sweep as
     before): on priors 6 deg and 7-9 m off, as many frames land within 1 deg, and each heading stays within
@@ -234,7 +246,7 @@ def test_a_coarse_sweep_on_coarser_cells_finds_the_headings_the_full_resolution_
     from localizer.data import body_height_m
 
     frames, satellite = town_frames
-    full = EdgeAlignmentConfig(gradient_power=0.0, min_score=0.1, sweep="prior")
+    full = _mechanism(gradient_power=0.0, min_score=0.1, sweep="prior")
     coarse = dataclasses.replace(full, coarse_grid_mpp=0.4)
     level = coarse.coarse_level()
     assert (level.grid_mpp, level.mask_margin_px, level.search_m, level.tile_px) == (0.4, 2, full.search_m, full.tile_px // 2)
@@ -276,7 +288,7 @@ def test_the_fine_sweep_reads_its_own_range_and_span(town_frames, monkeypatch):
     frames, satellite = town_frames
     frame = frames[1]
     truth = frame.ground_truth
-    base = EdgeAlignmentConfig(gradient_power=0.0, min_score=0.1)
+    base = _mechanism(gradient_power=0.0, min_score=0.1)
     crop = satellite.cut_tile((truth.x_m + 4.0, truth.y_m - 3.0), base.tile_px, base.grid_mpp).image
     start = truth.yaw_rad + math.radians(2.0)
     args = (frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, crop)
@@ -313,7 +325,7 @@ def test_the_start_heading_is_computed_only_where_the_prior_sweep_needs_it(town_
         return truth.yaw_rad + math.radians(2.0)
 
     args = (frame.image, frame.K, frame.T_cam_body, body_height_m(frame), truth.yaw_rad + math.radians(3.0), start)
-    config = EdgeAlignmentConfig(gradient_power=0.0, min_score=0.1, sweep="prior")
+    config = _mechanism(gradient_power=0.0, min_score=0.1, sweep="prior")
     crop = satellite.cut_tile((truth.x_m, truth.y_m), config.tile_px, config.grid_mpp).image
     trusted = heading_within_prior_rad(*args, crop, 10.0, config)
     assert not calls and abs(math.degrees(math.remainder(trusted - truth.yaw_rad, 2 * math.pi))) < 1.0
@@ -328,7 +340,7 @@ def test_the_batch_form_aligns_each_frame_against_its_own_resampled_tile(town_fr
     from localizer.data import body_height_m
 
     frames, satellite = town_frames
-    g, config = cpu_config().geometry, EdgeAlignmentConfig()
+    g, config = cpu_config().geometry, _mechanism()
     frames = frames[:2]
     priors = [f.ground_truth.yaw_rad + math.radians(d) for f, d in zip(frames, (4.0, -3.0))]
     tiles = [satellite.cut_tile((f.ground_truth.x_m - 6.0, f.ground_truth.y_m), g.satellite_px, g.satellite_mpp) for f in frames]
@@ -348,6 +360,7 @@ def test_the_batch_form_aligns_each_frame_against_its_own_resampled_tile(town_fr
     assert batched.numpy() == pytest.approx(np.array(one_by_one), abs=1e-4)
 
 
+@pytest.mark.slow
 def test_the_localizer_registers_at_the_aligned_heading(town_frames):
     """``heading="edges"`` (the shipped weights' config): the registration's heading is the histogram's estimate
     aligned against the detail tile; without one, against the tile resampled; a detail tile of the wrong size

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from localizer.checkpoint import save_checkpoint
-from localizer.config import cpu_config
+from localizer.config import LocalizerConfig, cpu_config
 from localizer.feature_extractor import FeatureExtractorConfig
 from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.registration import Localizer
@@ -79,19 +79,20 @@ def test_a_checkpoint_of_another_version_is_refused(tmp_path):
     buffer = io.BytesIO()
     torch.save({"version": 0, "stage": "translation"}, buffer)
     (tmp_path / "checkpoint.pt").write_bytes(buffer.getvalue())
-    with pytest.raises(ValueError, match="checkpoint version 0, this code reads version 1"):
+    with pytest.raises(ValueError, match="checkpoint version 0, this code reads versions 1 and 2"):
         Localizer.from_checkpoint(tmp_path)
     (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable checkpoint"):
         Localizer.from_checkpoint(tmp_path)
 
 
+@pytest.mark.slow
 def test_registering_at_a_given_heading_and_the_peak_moving_across_the_road_with_it(tiny_town):
     """The shipped model on a synthetic drive: the map is computed at the heading asked for, and turning that
     heading moves the peak the other way across the road by about the distance of what the camera sees."""
-    from fusion.refine import open_map
     from localizer.checkpoint import SHIPPED_WEIGHTS
     from sequences.kitti_raw import KittiRawLog, KittiRawOptions
+    from sequences.maps import open_map
 
     localizer = Localizer.from_checkpoint(SHIPPED_WEIGHTS)
     g = localizer.config.geometry
@@ -112,22 +113,68 @@ def test_registering_at_a_given_heading_and_the_peak_moving_across_the_road_with
     assert 5.0 < float(np.median(levers)) < 30.0
 
 
-def test_an_export_keeps_the_weights_and_may_change_only_the_heading_settings(tmp_path):
-    from localizer.checkpoint import export_weights, load_checkpoint
+def test_an_export_keeps_the_weights_and_sets_the_heading_sections_to_the_code_defaults(tmp_path):
+    from localizer.checkpoint import INFERENCE_SECTIONS, export_weights, load_checkpoint
 
     run = tmp_path / "run"
     run.mkdir()
-    _save(run, _config())
+    trained = dataclasses.replace(_config(), heading="structure",
+                                  edge_alignment=dataclasses.replace(_config().edge_alignment, range_m=30.0, sweep="start"))
+    _save(run, trained)
     out = tmp_path / "export"
-    export_weights(run, out, half=False, inference={"edge_alignment": {"range_m": 35.0, "min_score": 0.14}})
+    export_weights(run, out, half=False)
     a, b = load_checkpoint(run), load_checkpoint(out)
     assert all(np.array_equal(a["translation"][k].numpy(), b["translation"][k].numpy()) for k in a["translation"])
     config = Localizer.from_checkpoint(out).config
-    assert (config.edge_alignment.range_m, config.edge_alignment.min_score) == (35.0, 0.14)
-    assert config.edge_alignment.step_deg == _config().edge_alignment.step_deg  # the keys not named are the run's
-    assert dataclasses.replace(config, edge_alignment=_config().edge_alignment) == _config()
+    defaults = LocalizerConfig()
+    assert all(getattr(config, name) == getattr(defaults, name) for name in INFERENCE_SECTIONS)
+    assert dataclasses.replace(config, **{n: getattr(trained, n) for n in INFERENCE_SECTIONS}) == trained  # the rest: the run's
+    export_weights(run, tmp_path / "kept", half=False, keep_run_heading=True)
+    assert Localizer.from_checkpoint(tmp_path / "kept").config == trained
+    export_weights(run, tmp_path / "tried", half=False, inference_overrides={"edge_alignment": {"min_score": 0.1}})
+    tried = Localizer.from_checkpoint(tmp_path / "tried").config.edge_alignment
+    assert tried == dataclasses.replace(defaults.edge_alignment, min_score=0.1)
     with pytest.raises(ValueError, match="may change only .*not geometry"):
-        export_weights(run, tmp_path / "bad", inference={"geometry": {"satellite_mpp": 0.3}})
+        export_weights(run, tmp_path / "bad", inference_overrides={"geometry": {"satellite_mpp": 0.3}})
     with pytest.raises(ValueError, match="do not make a valid config.*range_m"):
-        export_weights(run, tmp_path / "bad", inference={"edge_alignment": {"range_m": -1.0}})
+        export_weights(run, tmp_path / "bad", inference_overrides={"edge_alignment": {"range_m": -1.0}})
     assert not (tmp_path / "bad").exists()
+
+
+def test_the_shipped_weights_heading_sections_are_the_code_defaults():
+    """The code's defaults are the shipped values: nothing but the checkpoint's config knows them otherwise."""
+    from localizer.checkpoint import INFERENCE_SECTIONS, SHIPPED_WEIGHTS, load_checkpoint
+
+    shipped = LocalizerConfig.from_dict(load_checkpoint(SHIPPED_WEIGHTS)["config"])
+    defaults = LocalizerConfig()
+    for name in INFERENCE_SECTIONS:
+        assert getattr(shipped, name) == getattr(defaults, name), name
+
+
+def test_a_format_1_checkpoint_migrates_with_the_defaults_it_was_written_under(tmp_path):
+    """Format 1 predates the heading defaults of format 2: a key it lacks meant format 1's default."""
+    import torch
+
+    from localizer.checkpoint import CHECKPOINT_VERSION, FORMAT_1_DEFAULTS, load_checkpoint
+
+    run = tmp_path / "old"
+    run.mkdir()
+    _save(run, _config())
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    config = ckpt["config"]
+    del config["heading"]
+    for key in ("sweep", "gradient_power", "fine_range_m", "fine_span_deg", "coarse_grid_mpp"):
+        del config["edge_alignment"][key]
+    ckpt["version"] = 1
+    torch.save(ckpt, run / "checkpoint.pt")
+    loaded = load_checkpoint(run)
+    assert loaded["version"] == CHECKPOINT_VERSION == 2
+    migrated = Localizer.from_checkpoint(run).config
+    assert migrated.heading == "regressor" != LocalizerConfig().heading
+    ea = migrated.edge_alignment
+    assert (ea.sweep, ea.gradient_power, ea.fine_range_m, ea.fine_span_deg) == ("start", 1.0, None, None)
+    assert {k: getattr(ea, k) for k in FORMAT_1_DEFAULTS["edge_alignment"]} == FORMAT_1_DEFAULTS["edge_alignment"]
+    ckpt["version"] = 7
+    torch.save(ckpt, run / "checkpoint.pt")
+    with pytest.raises(ValueError, match="checkpoint version 7, this code reads versions 1 and 2"):
+        load_checkpoint(run)

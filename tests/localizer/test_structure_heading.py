@@ -88,10 +88,13 @@ def test_mismatched_inputs_are_refused_naming_the_shapes():
         histogram_rotation_deg(np.zeros(720), np.zeros(360), 10.0, 0.25)
 
 
-def test_the_heading_setting_is_checked_and_old_configs_read_as_the_regressor():
+def test_the_heading_setting_is_checked_and_format_1_configs_without_it_read_as_the_regressor():
+    from localizer.checkpoint import migrate_config
+
     old = cpu_config().to_dict()
     del old["heading"], old["structure_heading"]
-    assert LocalizerConfig.from_dict(old).heading == "regressor"
+    assert LocalizerConfig.from_dict(migrate_config(old, version=1)).heading == "regressor"  # what format 1 meant
+    assert LocalizerConfig.from_dict(old).heading == "edges"  # today's default, the shipped weights' heading
     with pytest.raises(ValueError, match="LocalizerConfig.heading: 'compass'; expected one of regressor, structure"):
         dataclasses.replace(cpu_config(), heading="compass")
 
@@ -181,6 +184,7 @@ def test_the_localizer_registers_at_the_structure_heading_when_asked(town_frames
         regressor.register(frame, None, prior=prior, features=features)
 
 
+@pytest.mark.slow
 def test_the_papers_table_takes_the_baseline_at_the_methods_heading_only_where_that_learns_nothing(tiny_town):
     """``g2s evaluate``'s rows: with the structure heading the raw-pixel baseline registers at it (its yaw figures
     are the method's); with the rotation stage's, at the prior heading (its yaw figures are the prior's)."""

@@ -15,6 +15,8 @@ from localizer.config import cpu_config
 from localizer.train import train
 from sequences.synthetic.synth import synthesize
 
+pytestmark = pytest.mark.slow  # trains networks on synthetic towns
+
 
 @pytest.fixture(scope="module")
 def towns(tmp_path_factory):
@@ -144,7 +146,7 @@ def test_two_processes_under_torchrun_train_what_one_process_averaging_two_batch
     a, b = load_checkpoint(single.run_dir)[stage], two[stage]
     assert a.keys() == b.keys()
     for name in a:
-        torch.testing.assert_close(b[name], a[name], atol=1e-5, rtol=1e-4, msg=lambda m: f"{name}: {m}")
+        torch.testing.assert_close(b[name], a[name], atol=1e-5, rtol=1e-4, msg=lambda m, name=name: f"{name}: {m}")
     # The schedule really was split: one process taking one batch per step trains something else.
     alone = train(stage, towns, tmp_path / "alone", cfg, rotation_run if stage == "translation" else None)
     assert alone.losses[1:] != pytest.approx(single.losses[1:], abs=1e-5)

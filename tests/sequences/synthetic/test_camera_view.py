@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from sequences.synthetic.camera_view import render_camera
-from sequences.synthetic.raycast import build_scene
 from sequences.synthetic.labels import Label
 from sequences.synthetic.rasters import town_grid
+from sequences.synthetic.raycast import build_scene
 from sequences.synthetic.town import TownConfig, flat_town, generate_town
 
 SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),

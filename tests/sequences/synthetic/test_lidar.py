@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from sequences.synthetic.lidar import cast_lidar
 from sequences.synthetic.labels import Label
+from sequences.synthetic.lidar import cast_lidar
 from sequences.synthetic.rasters import town_grid
 from sequences.synthetic.town import TownConfig, flat_town, generate_town
 

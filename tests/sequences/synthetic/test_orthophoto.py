@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from sequences.synthetic.orthophoto import orthophoto_grid, render_orthophoto
 from sequences.synthetic.labels import Label
 from sequences.synthetic.objects import CarVisibility
+from sequences.synthetic.orthophoto import orthophoto_grid, render_orthophoto
 from sequences.synthetic.rasters import fill_polygons
 from sequences.synthetic.town import TownConfig, generate_town
 

@@ -7,10 +7,21 @@ import math
 import numpy as np
 import pytest
 
-from sequences.synthetic.raycast import (HIT_BOX, HIT_ELLIPSOID, HIT_GROUND, HIT_SKY, BoxSet, EllipsoidSet,
-                                         GroundTexture, Scene, cast_rays, intersect_boxes, intersect_ellipsoids)
 from sequences.synthetic.labels import Label
 from sequences.synthetic.rasters import town_grid
+from sequences.synthetic.raycast import (
+    HIT_BOX,
+    HIT_ELLIPSOID,
+    HIT_GROUND,
+    HIT_SKY,
+    BoxSet,
+    EllipsoidSet,
+    GroundTexture,
+    Scene,
+    cast_rays,
+    intersect_boxes,
+    intersect_ellipsoids,
+)
 
 
 def _boxes(spec: list[tuple[float, float, float, float, float, float, float]]) -> BoxSet:

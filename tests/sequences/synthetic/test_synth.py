@@ -36,6 +36,7 @@ def _labels(log_, i):
     return read_rgb(log_.drive_dir / "semantic_02" / "data" / f"{i:010d}.png")[:, :, 0]
 
 
+@pytest.mark.slow
 def test_the_readers_load_what_synth_wrote(town, log):
     assert find_drives(town.out) == town.drives
     assert len(log) == 15
@@ -122,6 +123,7 @@ def _tree_digest(root: Path) -> dict[str, str]:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_other_town(tmp_path):
     a = synthesize(tmp_path / "a", seed=11, frames=3, town_size_m=200)
     b = synthesize(tmp_path / "b", seed=11, frames=3, town_size_m=200)
@@ -131,6 +133,7 @@ def test_same_seed_same_bytes_other_seed_other_town(tmp_path):
     assert da["map/orthophoto.tif"] != dc["map/orthophoto.tif"]
 
 
+@pytest.mark.slow
 def test_the_ground_appearance_changes_the_camera_images_and_nothing_else(tmp_path):
     """Each drive's ground appearance (recorded in town.json) is the camera's alone: the orthophoto, the labels,
     the poses, the GPS and the lidar are the same bytes without it, so the rotation stage (trained on the
@@ -156,6 +159,7 @@ def test_existing_output_is_never_overwritten(tmp_path):
     assert (out / "keep.txt").read_text() == "precious" and len(list(out.iterdir())) == 1
 
 
+@pytest.mark.slow
 def test_interrupted_run_leaves_nothing_behind(tmp_path, monkeypatch):
     calls = {"n": 0}
     real = synth_module.render_camera

@@ -37,6 +37,7 @@ def test_town_grid_convention():
     np.testing.assert_allclose(g32.corners_en()[2], [62.0, -62.0])
 
 
+@pytest.mark.slow
 def test_same_seed_identical_different_seed_different(town):
     again = generate_town(0, SMALL)
     np.testing.assert_array_equal(town.ground_albedo, again.ground_albedo)
@@ -50,6 +51,7 @@ def test_same_seed_identical_different_seed_different(town):
     assert other.palette.asphalt != town.palette.asphalt or other.palette.roofs != town.palette.roofs
 
 
+@pytest.mark.slow
 def test_grid_is_rotated_and_has_t_junctions():
     for seed in range(3):
         t = generate_town(seed, SMALL)

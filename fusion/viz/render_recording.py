@@ -7,11 +7,14 @@ the trajectories (static line strips) with the current poses. The layout follows
 
 from __future__ import annotations
 
+import os
+import warnings
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from sequences.errors import DataError
 from sequences.files import atomic_write_bytes
 
 _COLOUR_MODEL_CHANNELS = {1: 1, 2: 3, 3: 4}  # rerun's L, RGB, RGBA
@@ -21,12 +24,33 @@ def _rgba(packed: int) -> tuple[int, int, int]:
     return (packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255
 
 
-def read_frame(rrd: Path, frame: int) -> dict[str, dict]:
-    """{entity path suffix (after the log name): latest row at or before ``frame`` (static rows too)} as Python values."""
+def _chunks(rrd: Path) -> list:
+    """Every chunk of a saved recording (a DataError naming the file where it does not read: truncated, not an .rrd)."""
+    os.environ.setdefault("RUST_LOG", "error")  # rerun's reader would warn on stderr before the error below
     import rerun.chunk as rc
 
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return list(rc.RrdReader(str(rrd)).store().stream().to_chunks())
+    except Exception as e:  # noqa: BLE001 - rerun raises its own kinds for a damaged file
+        raise DataError(rrd, f"not a readable rerun recording ({str(e).splitlines()[0] if str(e) else type(e).__name__}); it may be truncated") from None
+
+
+def recording_frames(rrd: Path) -> tuple[int, int] | None:
+    """The first and last frame on the recording's ``frame`` timeline (None where it has none)."""
+    frames = []
+    for chunk in _chunks(rrd):
+        batch = chunk.to_record_batch()
+        if "frame" in batch.schema.names:
+            frames += [f for f in batch.column("frame").to_pylist() if f is not None]
+    return (min(frames), max(frames)) if frames else None
+
+
+def read_frame(rrd: Path, frame: int) -> dict[str, dict]:
+    """{entity path suffix (after the log name): latest row at or before ``frame`` (static rows too)} as Python values."""
     best: dict[str, tuple[int, dict]] = {}
-    for chunk in rc.RrdReader(str(rrd)).store().stream().to_chunks():
+    for chunk in _chunks(rrd):
         path = str(chunk.entity_path).lstrip("/")
         suffix = path.split("/", 1)[1] if "/" in path else path
         batch = chunk.to_record_batch()
@@ -76,7 +100,7 @@ def _trajectories(rows: dict[str, dict], size: int = 512, margin_m: float = 10.0
     def px(p: np.ndarray) -> np.ndarray:
         return np.stack([(p[:, 0] - lo[0]) * scale, (hi[1] - p[:, 1]) * scale], 1).round().astype(np.int32)
 
-    for name, v in strips.items():
+    for v in strips.values():
         colour = _rgba(v["LineStrips3D:colors"][0])[::-1] if v.get("LineStrips3D:colors") else (0, 0, 0)
         for s in v["LineStrips3D:strips"]:
             cv2.polylines(canvas, [px(np.array(s, float)).reshape(-1, 1, 2)], False, colour, 2, cv2.LINE_AA)
@@ -130,6 +154,12 @@ def render_frame(rrd: Path, frame: int) -> np.ndarray:
 
 
 def write_frame_png(rrd: Path, frame: int, out: Path) -> Path:
+    """Render ``frame`` of the recording to a PNG; a frame outside the recording's timeline is a DataError saying its range."""
+    span = recording_frames(rrd)
+    if span is None:
+        raise DataError(rrd, "the recording has no frame timeline to render")
+    if not span[0] <= frame <= span[1]:
+        raise DataError(rrd, f"frame {frame} is not in the recording (its frames: {span[0]} to {span[1]})")
     ok, data = cv2.imencode(".png", render_frame(rrd, frame))
     if not ok:
         raise ValueError(f"{out}: could not encode the rendering")

@@ -1,4 +1,4 @@
-"""``g2s fuse``: odometry + measurements -> refined trajectory, covariances, and the comparison table.
+"""``g2s fuse``: odometry + measurements files -> refined trajectory, covariances, and the comparison table.
 
 Table of contents of :func:`fuse_files`: read odometry -> read measurements -> fuse in the factor graph
 -> write ``fused.tum``, ``fused.kitti``, ``covariances.npy`` -> with ground truth, the comparison rows
@@ -15,20 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.graph import FusionResult, GraphConfig, fuse, fuse_incremental, fuse_sequences
+from fusion.graph import FusionResult, GraphConfig, fuse_incremental, fuse_sequences, gps_odometry_poses
 from fusion.measurement_io import FACTOR_COVARIANCES, factor_covariance, read_measurements
-from fusion.metrics import trajectory_metrics
-from localizer.metrics import RECALL_HEADER, recall_cells
+from fusion.metrics import comparison_rows
 from fusion.odometry import compose_relative, read_odometry_file, relative_poses
 from sequences.errors import DataError
 from sequences.files import atomic_write_bytes, atomic_write_text
 from sequences.geometry import wrap_angle_rad
+from sequences.local_frame import LocalFrame, local_frame_beside, write_local_frame
 from sequences.priors import GpsNoiseModel, gps_prior
 from sequences.trajectory_io import planar_to_kitti_camera_poses, planar_to_poses, write_kitti_trajectory, write_tum_trajectory
 
 ROWS = ("odometry", "gps_odometry", "per_frame", "fused")
-GPS_SIGMA_M = 3.0  # the GPS prior factors' claimed standard deviation per axis
-GPS_YAW_SIGMA_DEG = 3.0
 
 
 @dataclass(frozen=True)
@@ -37,25 +35,9 @@ class FuseOutputs:
     metrics: dict[str, dict[str, float]] | None
 
 
-def gps_odometry_poses(relative: np.ndarray, gps_poses: np.ndarray, config: GraphConfig) -> np.ndarray:
-    """The usual alternative without a satellite: a GPS/compass prior factor on every pose, with odometry."""
-    cov = np.diag([GPS_SIGMA_M**2, GPS_SIGMA_M**2, np.deg2rad(GPS_YAW_SIGMA_DEG) ** 2])
-    return fuse(relative, {i: (p, cov) for i, p in enumerate(gps_poses)}, config).poses
-
-
 def _gps_row(relative: np.ndarray, gt: np.ndarray, times_s: np.ndarray, config: GraphConfig, seed: int) -> np.ndarray:
     """For logs without GPS: priors drawn from the realistic GPS model around the ground truth."""
     return gps_odometry_poses(relative, gps_prior(gt, times_s, GpsNoiseModel(), np.random.default_rng(seed)), config)
-
-
-def comparison_rows(estimates: dict[str, np.ndarray], gt: np.ndarray, fused_covariances: np.ndarray) -> dict[str, dict[str, float]]:
-    """The comparison table's figures for each row of ``estimates`` ((N, 3), NaN where a row has no estimate);
-    the ``fused`` row also gets the NEES of its covariances."""
-    rows = {}
-    for name, est in estimates.items():
-        ok = np.all(np.isfinite(est), axis=1)
-        rows[name] = trajectory_metrics(est[ok], gt[ok], fused_covariances[ok] if name == "fused" else None)
-    return rows
 
 
 TIME_TOLERANCE_S = 0.05  # a measurement's t and its odometry pose's timestamp may differ by this much
@@ -84,14 +66,6 @@ def _rejections(records: list, poses: np.ndarray, covariances: np.ndarray) -> di
     return out
 
 
-def format_table(rows: dict[str, dict[str, float]]) -> str:
-    lines = [f"{'row':14} {'ATE m':>7} {RECALL_HEADER} {'NEES':>7}"]
-    for name, m in rows.items():
-        nees = f"{m['nees_mean']:7.2f}" if "nees_mean" in m else f"{'-':>7}"
-        lines.append(f"{name:14} {m['ate_rmse_m']:7.2f} {recall_cells(m)} {nees}")
-    return "\n".join(lines)
-
-
 @dataclass(frozen=True)
 class SequenceFiles:
     """One sequence's inputs to ``g2s fuse``."""
@@ -110,12 +84,37 @@ class _Sequence:
     accepted: dict
     times_s: np.ndarray
     gt: np.ndarray | None
+    local_frame: LocalFrame | None  # the frame the measurements (and so the fused poses) are in, where known
+
+
+ORIGIN_TOLERANCE_DEG = 1e-9  # two local frames whose origins differ by more are different frames
+
+
+def _local_frame(files: SequenceFiles, origin: tuple[float, float] | None) -> LocalFrame | None:
+    """The sequence's local frame: the measurements' origin line, which the trajectories' ``local_frame.json``
+    (where they have one) must agree with; a DataError naming both files where they do not."""
+    frame = LocalFrame(*origin) if origin is not None else None
+    for path in (files.odometry, files.ground_truth):
+        beside = local_frame_beside(path) if path is not None else None
+        if beside is None:
+            continue
+        if frame is None:
+            frame = beside
+        elif max(abs(beside.origin_lat_deg - frame.origin_lat_deg), abs(beside.origin_lon_deg - frame.origin_lon_deg)) > ORIGIN_TOLERANCE_DEG:
+            raise DataError(files.measurements, f"measurements in the local frame at lat {frame.origin_lat_deg:.9f}, lon "
+                                                f"{frame.origin_lon_deg:.9f}, but {path} is in the one at lat "
+                                                f"{beside.origin_lat_deg:.9f}, lon {beside.origin_lon_deg:.9f}: "
+                                                "both must be in the same local frame")
+    return frame
 
 
 def _read_sequence(files: SequenceFiles, factor_cov: str = "core") -> _Sequence:
     """Read and check one sequence before anything is solved or written."""
     odo = read_odometry_file(files.odometry, timestamps=files.times)
-    records, _ = read_measurements(files.measurements)
+    records, origin = read_measurements(files.measurements)
+    if not records:
+        raise DataError(files.measurements, "no measurements (expected one JSON object per line with frame, t, x, y, yaw, cov)")
+    local_frame = _local_frame(files, origin)
     n = len(odo.poses)
     bad = [r.frame for r in records if not 0 <= r.frame < n]
     if bad:
@@ -133,7 +132,7 @@ def _read_sequence(files: SequenceFiles, factor_cov: str = "core") -> _Sequence:
         gt = read_odometry_file(files.ground_truth).poses
         if len(gt) != n:
             raise DataError(files.ground_truth, f"{len(gt)} ground-truth poses for {n} odometry poses in {files.odometry}")
-    return _Sequence(files, relative_poses(odo.poses), records, accepted, times, gt)
+    return _Sequence(files, relative_poses(odo.poses), records, accepted, times, gt, local_frame)
 
 
 def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: GraphConfig, seed: int) -> FuseOutputs:
@@ -142,6 +141,8 @@ def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: Gra
     buffer = io.BytesIO()
     np.save(buffer, result.covariances)
     atomic_write_bytes(out / "covariances.npy", buffer.getvalue())
+    if seq.local_frame is not None:
+        write_local_frame(out / "local_frame.json", seq.local_frame)
     if seq.gt is None:
         return FuseOutputs(out, None)
     n, relative = len(seq.gt), seq.relative
@@ -180,6 +181,8 @@ def fuse_sequence_files(
     iSAM2: one after another), then each is written into its own folder of ``outs``."""
     if solver not in ("lm", "isam2"):
         raise ValueError(f"unknown solver {solver!r}; expected lm or isam2")
+    if solver == "isam2" and config.robust_kernel == "gnc":
+        raise ValueError("--solver isam2 takes --robust cauchy, huber or none (GNC is a batch method)")
     if config.factor_covariance not in FACTOR_COVARIANCES:
         raise ValueError(f"factor_covariance must be one of {FACTOR_COVARIANCES}, got {config.factor_covariance!r}")
     if len(outs) != len(sequences):

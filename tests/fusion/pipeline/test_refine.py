@@ -16,9 +16,9 @@ import pytest
 from typer.testing import CliRunner
 
 from fusion.cli import app
-from fusion.plots import cumulative_share
-from fusion.refine import FRAME_COLUMNS, RefineConfig, refine
+from fusion.pipeline.refine import FRAME_COLUMNS, RefineConfig, refine
 from fusion.viz import RerunRecorder, entity_paths
+from fusion.viz.plots import cumulative_share
 from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.registration import Localizer
 from sequences.errors import DataError
@@ -28,8 +28,9 @@ FRAMES = 24
 
 
 @pytest.fixture(scope="module")
-def town(tmp_path_factory):
-    return synthesize(tmp_path_factory.mktemp("refine") / "town", seed=77, frames=FRAMES, drives=1, town_size_m=400)
+def town(tiny_town):
+    assert tiny_town.frames_per_drive == FRAMES
+    return tiny_town
 
 
 def _drive(summary):
@@ -45,6 +46,7 @@ def refined(town, tmp_path_factory):
     return result, drive, ortho, rrd
 
 
+@pytest.mark.slow
 def test_refine_writes_the_trajectory_table_csv_plots_and_maps(refined):
     result, _, _, _ = refined
     out = result.out
@@ -65,6 +67,7 @@ def test_refine_writes_the_trajectory_table_csv_plots_and_maps(refined):
     assert result.table.splitlines()[0].startswith("row")
 
 
+@pytest.mark.slow
 def test_the_recording_holds_every_entity_and_a_blueprint(refined):
     import rerun.chunk as rc
 
@@ -81,6 +84,7 @@ def test_the_recording_holds_every_entity_and_a_blueprint(refined):
     assert not rrd.with_name(rrd.name + ".partial").exists()
 
 
+@pytest.mark.slow
 def test_a_frame_of_the_recording_renders_headless(refined, tmp_path):
     _, _, _, rrd = refined
     result = CliRunner().invoke(app, ["view", str(rrd), "--png", str(tmp_path / "frame.png"), "--frame", "4"])
@@ -89,6 +93,7 @@ def test_a_frame_of_the_recording_renders_headless(refined, tmp_path):
     assert image is not None and image.shape[1] > 1000 and image.std() > 20
 
 
+@pytest.mark.slow
 def test_a_second_run_registers_nothing_again_and_another_config_is_refused(refined):
     result, drive, ortho, _ = refined
     again = refine(drive, ortho, result.out, None, RefineConfig(keyframe_every=2))
@@ -98,6 +103,7 @@ def test_a_second_run_registers_nothing_again_and_another_config_is_refused(refi
         refine(drive, ortho, result.out, None, RefineConfig(keyframe_every=2, robust_kernel="huber"))
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumes_without_registering_twice(town, tmp_path):
     drive, ortho = _drive(town)
 
@@ -112,6 +118,7 @@ def test_an_interrupted_run_resumes_without_registering_twice(town, tmp_path):
     assert resumed.registered_now == FRAMES - 5
 
 
+@pytest.mark.slow
 def test_bad_inputs_name_what_is_wrong(town, tmp_path):
     drive, ortho = _drive(town)
     no_lidar = tmp_path / "no_lidar" / drive.name
@@ -130,6 +137,7 @@ def test_bad_inputs_name_what_is_wrong(town, tmp_path):
     assert not any((tmp_path / name).exists() for name in ("a", "b", "c"))
 
 
+@pytest.mark.slow
 def test_demo_prints_the_table_and_where_it_wrote(tmp_path):
     result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--frames", "20"])
     assert result.exit_code == 0, result.output
@@ -160,6 +168,7 @@ def _limit_file_size(max_bytes):
     return limit
 
 
+@pytest.mark.slow
 def test_writes_the_kernel_refuses_leave_the_earlier_results_whole(refined, tmp_path):
     """A second `g2s refine` in a process that may write no file over 4 KB (the kernel refuses the writes, as a
     full disk does): it exits with an error naming the file, and every earlier output is byte for byte intact."""
@@ -188,6 +197,7 @@ def small_disk(tmp_path):
         subprocess.run(["umount", "-l", str(mount_point)], check=False)
 
 
+@pytest.mark.slow
 def test_a_full_disk_and_a_read_only_folder_leave_the_earlier_results_whole(refined, small_disk):
     result, drive, ortho, _ = refined
     out = small_disk / "out"
@@ -213,6 +223,7 @@ def test_a_full_disk_and_a_read_only_folder_leave_the_earlier_results_whole(refi
     assert _digests(out) == before
 
 
+@pytest.mark.slow
 def test_per_area_satellite_features_register_every_keyframe_at_a_lattice_point_near_its_prior(town, tmp_path):
     drive, ortho = _drive(town)
     result = refine(drive, ortho, tmp_path / "out", None, RefineConfig(keyframe_every=4, odometry="oxts", satellite_features="per-area"))
@@ -229,17 +240,32 @@ def test_per_area_satellite_features_register_every_keyframe_at_a_lattice_point_
         refine(drive, ortho, tmp_path / "bad", None, RefineConfig(satellite_features="per-block"))
 
 
+@pytest.mark.slow
 def test_the_heading_floor_follows_the_heading_the_registrations_take(refined):
     """``min_heading_sigma_deg=None``: the shipped weights' aligned heading gets a 2-deg floor on the core
-    covariance's heading sigma (its calibrated sigma is 0.48 deg), every heading source has one."""
+    covariance's heading sigma (its calibrated sigma is below a degree), the other headings 5 deg."""
     import json
     import math
 
-    from fusion.refine import HEADING_FLOOR_DEG
-    from localizer.config import HEADINGS
-
-    assert set(HEADING_FLOOR_DEG) == set(HEADINGS)
+    config = RefineConfig()
+    assert config.heading_floor_deg("edges") == config.aligned_heading_floor_deg == 2.0
+    assert config.heading_floor_deg("regressor") == config.heading_floor_deg("structure") == config.other_heading_floor_deg
+    assert RefineConfig(min_heading_sigma_deg=1.5).heading_floor_deg("edges") == 1.5
     result, _, _, _ = refined
     lines = (result.out / "measurements.jsonl").read_text().splitlines()[1:]
     sigmas_deg = [math.degrees(math.sqrt(json.loads(line)["cov_core"][2][2])) for line in lines]
-    assert len(sigmas_deg) > 0 and np.allclose(sigmas_deg, HEADING_FLOOR_DEG["edges"])
+    assert len(sigmas_deg) > 0 and np.allclose(sigmas_deg, config.aligned_heading_floor_deg)
+
+
+def test_a_truncated_cache_entry_is_computed_again(town, tmp_path):
+    drive, ortho = _drive(town)
+    config = RefineConfig(odometry="oxts", max_frames=4)
+    first = refine(drive, ortho, tmp_path / "out", None, config)
+    entry = tmp_path / "out" / "registrations" / "frame_000002.npz"
+    entry.write_bytes(entry.read_bytes()[:1000])
+    odometry = tmp_path / "out" / "odometry.tum"
+    odometry.write_bytes(odometry.read_bytes()[:200])
+    (tmp_path / "out" / "config.json").unlink()
+    again = refine(drive, ortho, tmp_path / "out", None, config)
+    assert again.registered_now == 1
+    np.testing.assert_allclose(again.poses, first.poses, atol=1e-6)

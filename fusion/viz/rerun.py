@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from fusion.measurement import PoseMeasurement
-from fusion.plots import ROW_COLOURS
+from fusion.viz.plots import ROW_COLOURS
 from localizer.config import GeometryConfig
 from localizer.metrics import heading_frame_errors
 from localizer.registration import Registration

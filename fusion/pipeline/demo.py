@@ -12,8 +12,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from fusion.refine import RefineConfig, RefineResult, refine
-from fusion.viz import NullRecorder, RerunRecorder
+from fusion.pipeline.refine import RefineConfig, RefineResult, refine
+from fusion.viz.rerun import NullRecorder, RerunRecorder
 from sequences.synthetic.synth import synthesize
 
 DEMO_SEED = 4242  # no shipped model was trained or calibrated on this town
@@ -44,5 +44,5 @@ def run_demo(out: Path = Path("g2s-demo"), frames: int = 300, seed: int = DEMO_S
     town = drive.parents[2]
     recorder = RerunRecorder(save=Path(out) / "demo.rrd") if record else NullRecorder()
     result = refine(drive, town / "map" / "orthophoto.tif", Path(out) / "refined", checkpoint,
-                    RefineConfig(odometry="kiss-icp"), progress=progress, recorder=recorder)
+                    RefineConfig(), progress=progress, recorder=recorder)
     return DemoResult(town, result, time.perf_counter() - started, town_seconds)
