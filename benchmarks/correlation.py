@@ -87,11 +87,15 @@ def main() -> None:
     s_np, k_np, m_np = sat.numpy(), kernels.numpy(), mask.numpy()
     ref = opencv_ncc(s_np, k_np, m_np)
     t_cv = best_of(lambda: opencv_ncc(s_np, k_np, m_np), max(1, args.repeats // 3))
-    print(f"B={args.batch} ({args.batch ** 2} maps), C={args.channels}, satellite {args.size}x{args.size}, "
-          f"kernel {args.kernel}x{args.kernel}, torch threads {torch.get_num_threads()}")
+    print(
+        f"B={args.batch} ({args.batch**2} maps), C={args.channels}, satellite {args.size}x{args.size}, "
+        f"kernel {args.kernel}x{args.kernel}, torch threads {torch.get_num_threads()}"
+    )
     print(f"{'method':28} {'s per batch':>12} {'FFT speed-up':>13} {'max |diff| vs FFT':>18}")
     print(f"{'FFT, default malloc':28} {t_fft_default:12.4f} {t_fft_default / t_fft:13.1f} {0.0:18.2e}")
-    print(f"{'FFT, blocks <= 32 MB reused':28} {t_fft_heap32:12.4f} {t_fft_heap32 / t_fft:13.1f} {0.0:18.2e}  (g2s refine; tuning took: {tuned})")
+    print(
+        f"{'FFT, blocks <= 32 MB reused':28} {t_fft_heap32:12.4f} {t_fft_heap32 / t_fft:13.1f} {0.0:18.2e}  (g2s refine; tuning took: {tuned})"
+    )
     print(f"{'FFT, every block reused':28} {t_fft:12.4f} {1.0:13.1f} {0.0:18.2e}  (g2s train)")
     print(f"{'direct conv2d':28} {t_direct:12.4f} {t_direct / t_fft:13.1f} {float((direct - fft).abs().max()):18.2e}")
     print(f"{'OpenCV matchTemplate':28} {t_cv:12.4f} {t_cv / t_fft:13.1f} {float(np.abs(ref - fft.numpy()).max()):18.2e}")

@@ -76,7 +76,9 @@ def machine_conv_gflops(repeats: int) -> float:
     return 2.0 * 64 * 9 * 64 * 256 * 256 / t / 1e9
 
 
-def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int, peak_gflops: float) -> list[tuple[str, float, float | None]]:
+def bench(
+    name: str, config: LocalizerConfig, weights: Path | None, repeats: int, peak_gflops: float
+) -> list[tuple[str, float, float | None]]:
     g = config.geometry
     torch.manual_seed(0)
     rot, tr = RotationEstimator(config).eval(), TranslationEstimator(config).eval()
@@ -94,15 +96,40 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     rows: list[tuple[str, float, float | None]] = []
     with torch.no_grad():
         if config.heading == "regressor":  # otherwise a registration does not run the rotation stage
-            rows.append(("rotation stage (extractor x2 + regressor)", best_of(lambda: rot.forward_ground(ground, K, T, hb, yaw, sat), repeats, warm_up=True),
-                         conv_flops(rot.extractor, ground) + conv_flops(rot.extractor, sat)))
+            rows.append(
+                (
+                    "rotation stage (extractor x2 + regressor)",
+                    best_of(lambda: rot.forward_ground(ground, K, T, hb, yaw, sat), repeats, warm_up=True),
+                    conv_flops(rot.extractor, ground) + conv_flops(rot.extractor, sat),
+                )
+            )
         feats, conf = tr.ground_extractor(ground)
-        rows.append(("ground features", best_of(lambda: tr.ground_extractor(ground), repeats, warm_up=True), conv_flops(tr.ground_extractor, ground)))
-        rows.append(("satellite features", best_of(lambda: tr.satellite_features(sat), repeats, warm_up=True), conv_flops(tr.satellite_extractor, sat)))
+        rows.append(
+            (
+                "ground features",
+                best_of(lambda: tr.ground_extractor(ground), repeats, warm_up=True),
+                conv_flops(tr.ground_extractor, ground),
+            )
+        )
+        rows.append(
+            (
+                "satellite features",
+                best_of(lambda: tr.satellite_features(sat), repeats, warm_up=True),
+                conv_flops(tr.satellite_extractor, sat),
+            )
+        )
         sat_feats = tr.satellite_features(sat)
-        rows.append(("projection (homography, grid_sample)", best_of(lambda: tr.kernels_from_features(feats, conf, (h, w), K, T, hb, yaw), repeats, warm_up=True), None))
+        rows.append(
+            (
+                "projection (homography, grid_sample)",
+                best_of(lambda: tr.kernels_from_features(feats, conf, (h, w), K, T, hb, yaw), repeats, warm_up=True),
+                None,
+            )
+        )
         kernels, mask, _, _ = tr.kernels_from_features(feats, conf, (h, w), K, T, hb, yaw)
-        rows.append(("correlation (FFT weighted NCC)", best_of(lambda: tr.similarity(kernels, mask, sat_feats), repeats, warm_up=True), None))
+        rows.append(
+            ("correlation (FFT weighted NCC)", best_of(lambda: tr.similarity(kernels, mask, sat_feats), repeats, warm_up=True), None)
+        )
         sim = tr.similarity(kernels, mask, sat_feats)[0, 0]
         rows.append(("sub-cell peak", best_of(lambda: subpixel_peak(sim), repeats, warm_up=True), None))
     if config.heading in HEADINGS_FROM_TILE_PIXELS:  # a no-learning heading replaces the regressor's (numpy and OpenCV)
@@ -110,17 +137,40 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
         tile_u8 = (sat[0].permute(1, 2, 0) * 255).to(torch.uint8).numpy()
         # With the prior sweep the histogram heading is only the fallback, computed where the alignment fails.
         fallback_only = config.heading == "edges" and config.edge_alignment.sweep == "prior"
-        rows.append((f"structure heading (edge orientations){NOT_IN_TOTAL if fallback_only else ''}", best_of(lambda: structure_heading_rad(
-            image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, tile_u8, g.satellite_mpp, config.prior.max_yaw_deg,
-            config.structure_heading), repeats, warm_up=True), None))
+        rows.append(
+            (
+                f"structure heading (edge orientations){NOT_IN_TOTAL if fallback_only else ''}",
+                best_of(
+                    lambda: structure_heading_rad(
+                        image_u8,
+                        K[0].numpy(),
+                        T[0].numpy(),
+                        0.93,
+                        0.3,
+                        tile_u8,
+                        g.satellite_mpp,
+                        config.prior.max_yaw_deg,
+                        config.structure_heading,
+                    ),
+                    repeats,
+                    warm_up=True,
+                ),
+                None,
+            )
+        )
     if config.heading == "edges":  # the sweep of dense edge alignments (its acceptance does not change the work)
         ea = config.edge_alignment
         crop = resample_tile(tile_u8, g.satellite_mpp, ea.tile_px, ea.grid_mpp)
 
         def sweep_seconds(sweep: str, coarse_grid_mpp: float | None) -> float:
             swept = dataclasses.replace(ea, sweep=sweep, coarse_grid_mpp=coarse_grid_mpp)
-            return best_of(lambda: heading_within_prior_rad(image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, 0.3, crop,
-                                                            config.prior.max_yaw_deg, swept), repeats, warm_up=True)
+            return best_of(
+                lambda: heading_within_prior_rad(
+                    image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, 0.3, crop, config.prior.max_yaw_deg, swept
+                ),
+                repeats,
+                warm_up=True,
+            )
 
         # Side by side: each sweep at the config's cells, and the coarse sweep on cells twice the size; the
         # config's own goes into the total.
@@ -136,7 +186,13 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
         print("edge alignment per sweep (ms): " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in sweeps.items()))
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
-    rows.append(("measurement covariance", best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True), None))
+    rows.append(
+        (
+            "measurement covariance",
+            best_of(lambda: measurement_from_registration(reg, 0.0, MeasurementRules()), repeats, warm_up=True),
+            None,
+        )
+    )
     total = sum(t for part, t, _ in rows if not part.endswith(NOT_IN_TOTAL))
     print(f"\n== {name}: ground {w}x{h}, satellite {g.satellite_px} px, encoder {config.translation_features.backbone}")
     width = max(42, *(len(part) for part, _, _ in rows))
@@ -144,8 +200,11 @@ def bench(name: str, config: LocalizerConfig, weights: Path | None, repeats: int
     for part, t, flops in rows:
         extra = f"{flops / 1e9:8.2f} {flops / t / 1e9:8.1f} {flops / t / 1e9 / peak_gflops:7.0%}" if flops else f"{'':8} {'':8} {'':8}"
         print(f"{part:{width}} {1e3 * t:9.1f} {t / total:7.1%} {extra}")
-    beyond = sum(t for part, t, _ in rows if part not in ("ground features", "satellite features") and not part.startswith("rotation")
-                 and not part.endswith(NOT_IN_TOTAL))
+    beyond = sum(
+        t
+        for part, t, _ in rows
+        if part not in ("ground features", "satellite features") and not part.startswith("rotation") and not part.endswith(NOT_IN_TOTAL)
+    )
     print(f"{'total per frame':{width}} {1e3 * total:9.1f}")
     print(f"beyond the feature extractors: {beyond / total:.1%} of the frame (target <= 15 %)")
     return rows
@@ -159,8 +218,13 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
     side = int(2 * (frames + 200) / g.satellite_mpp)
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
-        path = write_geotiff(Path(tmp) / "map.tif", rng.integers(0, 255, (side, side, 3), dtype=np.uint8), 32632,
-                             (origin[0] - side * g.satellite_mpp / 2, origin[1] + side * g.satellite_mpp / 2), g.satellite_mpp)
+        path = write_geotiff(
+            Path(tmp) / "map.tif",
+            rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
+            32632,
+            (origin[0] - side * g.satellite_mpp / 2, origin[1] + side * g.satellite_mpp / 2),
+            g.satellite_mpp,
+        )
         satellite = GeoTiffMap(path, frame_ll)
     w, h = g.ground_size_wh
     fx = w / 2 / np.tan(np.radians(41))
@@ -169,8 +233,18 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
     drive = []
     for k in range(frames):  # a metre apart, gently curving
         yaw = 0.4 * math.sin(k / 40)
-        drive.append(Frame(k, 0.1 * k, rng.integers(0, 255, (h, w, 3), dtype=np.uint8), K, T, 1.65,
-                           PlanarPose(k - frames / 2, 10 * math.sin(k / 40), yaw), None))
+        drive.append(
+            Frame(
+                k,
+                0.1 * k,
+                rng.integers(0, 255, (h, w, 3), dtype=np.uint8),
+                K,
+                T,
+                1.65,
+                PlanarPose(k - frames / 2, 10 * math.sin(k / 40), yaw),
+                None,
+            )
+        )
     localizer.register(drive[0], satellite.cut_tile((drive[0].prior.x_m, drive[0].prior.y_m), g.satellite_px, g.satellite_mpp))
     # The two modes frame by frame in turn, so that the machine's drift during the run falls on both alike; the
     # per-area mode's blocks are computed as the drive reaches them, inside its own timings.
@@ -185,14 +259,19 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
         middle = time.perf_counter()
         features = area.tile((f.prior.x_m, f.prior.y_m), rotation=localizer.config.heading == "regressor")
         # The no-learning headings read the tile's pixels: cut at the features' lattice point, as g2s refine does.
-        tile = (satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
-                if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS else None)
+        tile = (
+            satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
+            if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS
+            else None
+        )
         localizer.register(f, tile, features=features, detail_tile=None if tile is None else localizer.detail_tile(satellite, tile))
         per_pair += middle - start
         per_area += time.perf_counter() - middle
     per_pair, per_area = per_pair / frames, per_area / frames
-    print(f"\n== {name}: a drive log of {frames} frames a metre apart (satellite features once per map area: "
-          f"{area.blocks_computed} blocks of {area.block_side_m:.0f} m)")
+    print(
+        f"\n== {name}: a drive log of {frames} frames a metre apart (satellite features once per map area: "
+        f"{area.blocks_computed} blocks of {area.block_side_m:.0f} m)"
+    )
     print(f"{'mode':52} {'ms per frame':>12} {'of per pair':>12}")
     print(f"{'per pair (each tile through the extractors)':52} {1e3 * per_pair:12.1f} {1.0:12.0%}")
     print(f"{'satellite features once per map area':52} {1e3 * per_area:12.1f} {per_area / per_pair:12.0%}")
@@ -219,8 +298,9 @@ def main() -> None:
             bench(name, cpu_config(), None, args.repeats, peak)
             if args.drive_frames:
                 torch.manual_seed(0)
-                drive_log_cost(name, Localizer(cpu_config(), RotationEstimator(cpu_config()), TranslationEstimator(cpu_config())),
-                               args.drive_frames)
+                drive_log_cost(
+                    name, Localizer(cpu_config(), RotationEstimator(cpu_config()), TranslationEstimator(cpu_config())), args.drive_frames
+                )
         elif name == "paper":
             bench(name, paper_config(), None, args.repeats, peak)
         elif name == "shipped":

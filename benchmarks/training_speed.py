@@ -24,8 +24,14 @@ from sequences.synthetic.synth import synthesize
 def timed_steps(stage: str, data: list[Path], out: Path, config, steps: int, rotation_run: Path | None = None) -> float:
     """Seconds per step after the first."""
     stamps: list[float] = []
-    train(stage, data, out, dataclasses.replace(config, training=dataclasses.replace(config.training, steps=steps, checkpoint_every=steps)),
-          rotation_run=rotation_run, progress=lambda _s, done, _t: stamps.append(time.perf_counter()))
+    train(
+        stage,
+        data,
+        out,
+        dataclasses.replace(config, training=dataclasses.replace(config.training, steps=steps, checkpoint_every=steps)),
+        rotation_run=rotation_run,
+        progress=lambda _s, done, _t: stamps.append(time.perf_counter()),
+    )
     return (stamps[-1] - stamps[0]) / max(len(stamps) - 1, 1)
 
 

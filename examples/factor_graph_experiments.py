@@ -44,12 +44,16 @@ def main() -> None:
     gt = read_odometry_file(args.data / "KITTI_00_gt.txt").poses[: args.frames]
     odometry = read_odometry_file(args.data / args.odometry).poses[: args.frames]
     model = RegistrationErrorModel(outlier_rate=args.outlier_rate, outlier_max_m=args.outlier_max_m)
-    print(f"{len(gt)} poses, {args.odometry} as odometry, {args.outlier_rate:.0%} outliers up to {args.outlier_max_m:g} m, seed {args.seed}")
+    print(
+        f"{len(gt)} poses, {args.odometry} as odometry, {args.outlier_rate:.0%} outliers up to {args.outlier_max_m:g} m, seed {args.seed}"
+    )
     print(f"{'kernel':8} {'every':>5} {'ATE m':>7} {'lat<=1m':>8} {'lon<=1m':>8} {'yaw<=1deg':>9} {'NEES':>7} {'time s':>7}")
     for kernel, every in [("none", 1), ("huber", 1), ("cauchy", 1), ("gnc", 1), ("cauchy", 5), ("cauchy", 10), ("cauchy", 25)]:
         m = experiment(odometry, gt, kernel, every, model, args.seed)
-        print(f"{kernel:8} {every:5d} {m['ate_rmse_m']:7.2f} {100 * m['lateral_within_1m']:7.1f}% {100 * m['longitudinal_within_1m']:7.1f}% "
-              f"{100 * m['yaw_within_1deg']:8.1f}% {m['nees_mean']:7.2f} {m['seconds']:7.2f}")
+        print(
+            f"{kernel:8} {every:5d} {m['ate_rmse_m']:7.2f} {100 * m['lateral_within_1m']:7.1f}% {100 * m['longitudinal_within_1m']:7.1f}% "
+            f"{100 * m['yaw_within_1deg']:8.1f}% {m['nees_mean']:7.2f} {m['seconds']:7.2f}"
+        )
 
 
 if __name__ == "__main__":

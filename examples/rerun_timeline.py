@@ -52,8 +52,12 @@ def main() -> None:
         points = {"prior": p, "estimate": reg.pose, "ground truth": frame.ground_truth}
         names = [k for k, v in points.items() if v is not None]
         cols, rows = tile.grid.en_to_pixel(np.array([points[k].x_m for k in names]), np.array([points[k].y_m for k in names]))
-        rec.log("satellite/positions", rr.Points2D(np.column_stack([cols, rows]), labels=names, radii=3.0,
-                                                   colors=[(255, 165, 0), (0, 120, 255), (40, 200, 40)][: len(names)]))
+        rec.log(
+            "satellite/positions",
+            rr.Points2D(
+                np.column_stack([cols, rows]), labels=names, radii=3.0, colors=[(255, 165, 0), (0, 120, 255), (40, 200, 40)][: len(names)]
+            ),
+        )
         rec.log("similarity/peak", rr.Scalars([float(reg.similarity.max())]))
     rec.flush()
     print(f"logged {min(args.frames, len(log))} frames to {args.rrd}")

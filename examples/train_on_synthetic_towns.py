@@ -23,12 +23,15 @@ from sequences.synthetic.synth import synthesize
 def tiny_config(rotation_steps: int, translation_steps: int):
     cfg = cpu_config()
     geometry = dataclasses.replace(cfg.geometry, ground_size_wh=(256, 64), satellite_px=128, satellite_mpp=0.6)
-    training = dataclasses.replace(cfg.training, batch_size=3, learning_rate=1e-3, checkpoint_every=10,
-                                   min_negative_distance_m=20.0)  # tiny towns: 20 m stands in for the paper's 60 m
+    training = dataclasses.replace(
+        cfg.training, batch_size=3, learning_rate=1e-3, checkpoint_every=10, min_negative_distance_m=20.0
+    )  # tiny towns: 20 m stands in for the paper's 60 m
     prior = dataclasses.replace(cfg.prior, max_shift_m=10.0)
     base = dataclasses.replace(cfg, geometry=geometry, training=training, prior=prior)
-    return (dataclasses.replace(base, training=dataclasses.replace(training, steps=rotation_steps)),
-            dataclasses.replace(base, training=dataclasses.replace(training, steps=translation_steps)))
+    return (
+        dataclasses.replace(base, training=dataclasses.replace(training, steps=rotation_steps)),
+        dataclasses.replace(base, training=dataclasses.replace(training, steps=translation_steps)),
+    )
 
 
 def main() -> None:

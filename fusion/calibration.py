@@ -82,11 +82,19 @@ class Calibration:
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))  # JSON gives lists
 
     def rules(self, base: MeasurementRules = MeasurementRules()) -> MeasurementRules:
-        return replace(base, temperature=self.temperature, yaw_sigma_rad=self.yaw_sigma_rad, mode_delta_ncc=self.mode_delta_ncc,
-                       covariance_scale=self.covariance_scale, heading_lever_m=self.heading_lever_m,
-                       map_offset_en_m=self.map_offset_en_m, tail_peak_ratio_edges=self.tail_peak_ratio_edges,
-                       along_heading_var_m2=self.along_heading_var_m2, across_heading_var_m2=self.across_heading_var_m2,
-                       heading_tail_var_rad2=self.heading_tail_var_rad2)
+        return replace(
+            base,
+            temperature=self.temperature,
+            yaw_sigma_rad=self.yaw_sigma_rad,
+            mode_delta_ncc=self.mode_delta_ncc,
+            covariance_scale=self.covariance_scale,
+            heading_lever_m=self.heading_lever_m,
+            map_offset_en_m=self.map_offset_en_m,
+            tail_peak_ratio_edges=self.tail_peak_ratio_edges,
+            along_heading_var_m2=self.along_heading_var_m2,
+            across_heading_var_m2=self.across_heading_var_m2,
+            heading_tail_var_rad2=self.heading_tail_var_rad2,
+        )
 
 
 def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float, float, float]:
@@ -101,8 +109,9 @@ def measurement_nees(m: PoseMeasurement, truth_xyyaw: np.ndarray) -> tuple[float
     return pos, e[2] * e[2] / float(m.cov[2, 2]), joint
 
 
-def _inlier_nees(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _inlier_nees(
+    registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per frame: inlier flag, position NEES, heading error (rad) and joint 3-DoF NEES under ``rules``."""
     flags, pos, yaw_err, joint = [], [], [], []
     for reg, truth in zip(registrations, truths):
@@ -122,9 +131,13 @@ def nees_summary(registrations: list[Registration], truths: np.ndarray, rules: M
         return {"mean": math.nan, "median": math.nan, "mean_without_gross": math.nan, "gross": 0, "inliers": 0}
     total = joint[flags]
     ok = total <= GROSS_NEES_3DOF
-    return {"mean": float(total.mean()), "median": float(np.median(total)),
-            "mean_without_gross": float(total[ok].mean()) if ok.any() else math.nan, "gross": int((~ok).sum()),
-            "inliers": int(flags.sum())}
+    return {
+        "mean": float(total.mean()),
+        "median": float(np.median(total)),
+        "mean_without_gross": float(total[ok].mean()) if ok.any() else math.nan,
+        "gross": int((~ok).sum()),
+        "inliers": int(flags.sum()),
+    }
 
 
 def mean_nees(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules) -> tuple[float, float, int]:
@@ -160,8 +173,12 @@ def core_scale(position_nees: np.ndarray, iterations: int = 50) -> float:
 
 
 def fit_calibration(
-    registrations: list[Registration], truths: np.ndarray, base: MeasurementRules = MeasurementRules(),
-    temperature_range: tuple[float, float] = (1e-3, 10.0), source: str = "", scale_covariance: bool = False,
+    registrations: list[Registration],
+    truths: np.ndarray,
+    base: MeasurementRules = MeasurementRules(),
+    temperature_range: tuple[float, float] = (1e-3, 10.0),
+    source: str = "",
+    scale_covariance: bool = False,
     tail_bins: int = TAIL_BINS,
 ) -> Calibration:
     """Fit temperature and heading sigma on registered validation frames with their true poses (N, 3).
@@ -182,8 +199,9 @@ def fit_calibration(
     chosen = np.abs(yaw_err[flags] if flags.any() else yaw_err)
     yaw_sigma = max(float(np.median(chosen)) / math.sqrt(CHI2_MEDIAN[1]), math.radians(0.05))
     lever = fit_heading_lever(registrations, truths, base)
-    rules = replace(base, yaw_sigma_rad=yaw_sigma, heading_lever_m=lever,
-                    map_offset_en_m=fit_map_offset(registrations, truths, base, lever))
+    rules = replace(
+        base, yaw_sigma_rad=yaw_sigma, heading_lever_m=lever, map_offset_en_m=fit_map_offset(registrations, truths, base, lever)
+    )
 
     def position_nees(log_t: float) -> float:
         flags, pos, _, _ = _inlier_nees(registrations, truths, replace(rules, temperature=math.exp(log_t)))
@@ -217,15 +235,33 @@ def fit_calibration(
         rules = fit_heading_frame_tails(registrations, truths, rules, tail_bins)
         rules = fit_heading_tail(registrations, truths, rules)
     after = nees_summary(registrations, truths, rules)
-    return Calibration(rules.temperature, yaw_sigma, rules.mode_delta_ncc, len(registrations), after["inliers"], before["mean"], after["mean"],
-                       before["median"], after["median"], after["mean_without_gross"], after["gross"], source, rules.covariance_scale,
-                       rules.heading_lever_m, rules.map_offset_en_m, rules.tail_peak_ratio_edges, rules.along_heading_var_m2,
-                       rules.across_heading_var_m2, rules.heading_tail_var_rad2)
+    return Calibration(
+        rules.temperature,
+        yaw_sigma,
+        rules.mode_delta_ncc,
+        len(registrations),
+        after["inliers"],
+        before["mean"],
+        after["mean"],
+        before["median"],
+        after["median"],
+        after["mean_without_gross"],
+        after["gross"],
+        source,
+        rules.covariance_scale,
+        rules.heading_lever_m,
+        rules.map_offset_en_m,
+        rules.tail_peak_ratio_edges,
+        rules.along_heading_var_m2,
+        rules.across_heading_var_m2,
+        rules.heading_tail_var_rad2,
+    )
 
 
 def _added_variance(residual_m: np.ndarray, own_var_m2: np.ndarray) -> float:
     """The variance v >= 0 with mean(residual^2 / (own + v)) = 1 (0 where the own variances already cover the
     residuals): bisection, the mean falls as v grows."""
+
     def excess(v: float) -> float:
         return float(np.mean(residual_m**2 / (own_var_m2 + v))) - 1.0
 
@@ -240,8 +276,9 @@ def _added_variance(residual_m: np.ndarray, own_var_m2: np.ndarray) -> float:
     return 0.5 * (lo + hi)
 
 
-def fit_heading_frame_tails(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules,
-                            bins: int = 4, min_per_bin: int = 20) -> MeasurementRules:
+def fit_heading_frame_tails(
+    registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules, bins: int = 4, min_per_bin: int = 20
+) -> MeasurementRules:
     """``rules`` with the variances added along and across the heading fitted, one pair per bin of the peak ratio.
 
     The right registrations' errors are about their mode's width, but a single frame's peak lands on another
@@ -296,13 +333,13 @@ def fit_heading_lever(registrations: list[Registration], truths: np.ndarray, rul
     """The median heading lever (``Registration.heading_lever_m``) of the right registrations: the inliers
     whose peak lies within 3 m across and 5 m along the true heading (one on another stretch of road moves
     with the heading in its own way). 0 where no registration measured its lever."""
-    levers = [reg.heading_lever_m for reg, _, _, _ in _right_registrations(registrations, truths, rules)
-              if reg.heading_lever_m is not None]
+    levers = [reg.heading_lever_m for reg, _, _, _ in _right_registrations(registrations, truths, rules) if reg.heading_lever_m is not None]
     return float(np.median(levers)) if levers else 0.0
 
 
-def _right_registrations(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules
-                         ) -> list[tuple[Registration, np.ndarray, float, float]]:
+def _right_registrations(
+    registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules
+) -> list[tuple[Registration, np.ndarray, float, float]]:
     """(registration, truth, lateral error m, longitudinal error m) of the inliers whose peak lies within 3 m
     across and 5 m along the true heading: the ones on the right stretch of road."""
     errors = heading_frame_errors(np.array([r.pose.as_array() for r in registrations]), truths)
@@ -313,8 +350,7 @@ def _right_registrations(registrations: list[Registration], truths: np.ndarray, 
     return right
 
 
-def fit_map_offset(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules, lever_m: float
-                   ) -> tuple[float, float]:
+def fit_map_offset(registrations: list[Registration], truths: np.ndarray, rules: MeasurementRules, lever_m: float) -> tuple[float, float]:
     """Where the maps put the body, off the truth, in the world: the network's features lie a fraction of a cell
     off the tile's pixel grid, so its peaks sit a constant few tenths of a metre off the truth on every town, while
     raw pixels correlated the same way are unbiased (docs/results.md).
@@ -347,8 +383,10 @@ def check_calibration_target(run: Path, force: bool = False) -> None:
     if not Path(run).exists():
         raise FileNotFoundError(f"{run}: no such checkpoint or run folder")
     if path.is_file() and not force:
-        raise FileExistsError(f"{path}: a calibration is already there; pass --force to replace it (the previous one is kept "
-                              f"beside it as {PREVIOUS_PREFIX}N.json)")
+        raise FileExistsError(
+            f"{path}: a calibration is already there; pass --force to replace it (the previous one is kept "
+            f"beside it as {PREVIOUS_PREFIX}N.json)"
+        )
 
 
 PREVIOUS_PREFIX = "calibration.previous."
@@ -390,8 +428,15 @@ def load_calibration(run: Path) -> Calibration:
 
 
 def calibrate_checkpoint(
-    checkpoint: Path, data: list[Path], every: int = 1, prior: str = "uniform", prior_seed: int = 0,
-    max_frames: int | None = None, base: MeasurementRules = MeasurementRules(), progress=None, scale_covariance: bool = False,
+    checkpoint: Path,
+    data: list[Path],
+    every: int = 1,
+    prior: str = "uniform",
+    prior_seed: int = 0,
+    max_frames: int | None = None,
+    base: MeasurementRules = MeasurementRules(),
+    progress=None,
+    scale_covariance: bool = False,
     tail_bins: int = TAIL_BINS,
 ) -> Calibration:
     """Register validation frames of ``data`` (towns not trained on) and fit the calibration of ``checkpoint``."""
@@ -400,15 +445,17 @@ def calibrate_checkpoint(
 
     localizer = Localizer.from_checkpoint(Path(checkpoint))
     regs, truths = [], []
-    for item, frame, tile in frames_with_tiles(data, localizer.config.geometry, every, prior, prior_seed, max_frames,
-                                               progress, label="calibrate"):
-        regs.append(localizer.register(frame, tile, heading_step_deg=HEADING_STEP_DEG,
-                                       detail_tile=localizer.detail_tile(item.satellite, tile)))
+    for item, frame, tile in frames_with_tiles(
+        data, localizer.config.geometry, every, prior, prior_seed, max_frames, progress, label="calibrate"
+    ):
+        regs.append(
+            localizer.register(frame, tile, heading_step_deg=HEADING_STEP_DEG, detail_tile=localizer.detail_tile(item.satellite, tile))
+        )
         truths.append(frame.ground_truth.as_array())
     if not regs:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")
     # The data folders by name: where they lie on the fitting machine is no part of the weights' record.
-    source = (f"{', '.join(Path(d).name for d in data)}; every {every}; prior {prior} (seed {prior_seed}); "
-              f"heading {localizer.config.heading}")
-    return fit_calibration(regs, np.stack(truths), base, source=source, scale_covariance=scale_covariance,
-                           tail_bins=tail_bins)
+    source = (
+        f"{', '.join(Path(d).name for d in data)}; every {every}; prior {prior} (seed {prior_seed}); heading {localizer.config.heading}"
+    )
+    return fit_calibration(regs, np.stack(truths), base, source=source, scale_covariance=scale_covariance, tail_bins=tail_bins)

@@ -116,9 +116,7 @@ def fuse(
     return fuse_sequences([(relative, measured, extra or [])], config)[0]
 
 
-def fuse_sequences(
-    sequences: list[tuple], config: GraphConfig
-) -> list[FusionResult]:
+def fuse_sequences(sequences: list[tuple], config: GraphConfig) -> list[FusionResult]:
     """Several sequences (each: relative poses, measurements[, extra pose factors]) solved in one graph and one call; the poses of
     sequence k get keys X(offset_k + i). Sequences share no factor, so each result equals its own solution."""
     graph = gtsam.NonlinearFactorGraph()

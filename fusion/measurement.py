@@ -70,8 +70,10 @@ class MeasurementRules:
     def __post_init__(self) -> None:
         n = len(self.tail_peak_ratio_edges) + 1
         if len(self.along_heading_var_m2) != n or len(self.across_heading_var_m2) != n:
-            raise ValueError(f"MeasurementRules: {n - 1} peak-ratio edges need {n} along- and across-heading variances, "
-                             f"got {len(self.along_heading_var_m2)} and {len(self.across_heading_var_m2)}")
+            raise ValueError(
+                f"MeasurementRules: {n - 1} peak-ratio edges need {n} along- and across-heading variances, "
+                f"got {len(self.along_heading_var_m2)} and {len(self.across_heading_var_m2)}"
+            )
         if not self.heading_tail_var_rad2 >= 0.0:
             raise ValueError(f"MeasurementRules: heading_tail_var_rad2 must be >= 0, got {self.heading_tail_var_rad2}")
         if list(self.tail_peak_ratio_edges) != sorted(self.tail_peak_ratio_edges):
@@ -182,6 +184,16 @@ def measurement_from_registration(reg: Registration, t_s: float, rules: Measurem
 
     tail = with_heading_frame_variance(cov_xy, float(reg.yaw_rad), *rules.tail_variance_m2(peak_ratio))
     inlier = peak_ratio >= rules.min_peak_ratio and entropy <= rules.max_entropy
-    return PoseMeasurement(reg.frame_index, float(t_s), float(mean[0]), float(mean[1]), float(reg.yaw_rad),
-                           pose_covariance(tail, rules.heading_tail_var_rad2), peak_ratio, entropy, mass, bool(inlier),
-                           pose_covariance(cov_xy, 0.0))
+    return PoseMeasurement(
+        reg.frame_index,
+        float(t_s),
+        float(mean[0]),
+        float(mean[1]),
+        float(reg.yaw_rad),
+        pose_covariance(tail, rules.heading_tail_var_rad2),
+        peak_ratio,
+        entropy,
+        mass,
+        bool(inlier),
+        pose_covariance(cov_xy, 0.0),
+    )

@@ -46,8 +46,15 @@ def write_measurements(path: Path, records: list[MeasurementRecord], origin_lat_
     if origin_lat_lon is not None:
         lines.append(json.dumps({"local_frame": {"lat": origin_lat_lon[0], "lon": origin_lat_lon[1]}}))
     for r in records:
-        obj = {"frame": int(r.frame), "t": float(r.t_s), "x": float(r.pose[0]), "y": float(r.pose[1]),
-               "yaw": float(r.pose[2]), "cov": np.asarray(r.cov, dtype=float).tolist(), **r.quality}
+        obj = {
+            "frame": int(r.frame),
+            "t": float(r.t_s),
+            "x": float(r.pose[0]),
+            "y": float(r.pose[1]),
+            "yaw": float(r.pose[2]),
+            "cov": np.asarray(r.cov, dtype=float).tolist(),
+            **r.quality,
+        }
         if r.cov_core is not None:
             obj["cov_core"] = np.asarray(r.cov_core, dtype=float).tolist()
         lines.append(json.dumps(obj))
@@ -102,7 +109,7 @@ def _origin(value: object, where: str) -> tuple[float, float]:
     try:
         lat, lon = float(value["lat"]), float(value["lon"])  # type: ignore[index]
     except (TypeError, KeyError, ValueError):
-        raise DataError(where, "expected {\"local_frame\": {\"lat\": degrees, \"lon\": degrees}}") from None
+        raise DataError(where, 'expected {"local_frame": {"lat": degrees, "lon": degrees}}') from None
     if not (-90 < lat < 90 and -180 <= lon <= 180):
         raise DataError(where, f"local frame origin out of range: lat {lat}, lon {lon}")
     return lat, lon

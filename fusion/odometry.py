@@ -100,8 +100,11 @@ def oxts_dead_reckoning(log: KittiRawLog) -> Odometry:
 
 
 def kiss_icp_poses(
-    scans: Iterable[np.ndarray], T_lidar_body: np.ndarray, max_range_m: float | None = None,
-    ground_band_m: float | None = None, lidar_height_m: float = 1.73,
+    scans: Iterable[np.ndarray],
+    T_lidar_body: np.ndarray,
+    max_range_m: float | None = None,
+    ground_band_m: float | None = None,
+    lidar_height_m: float = 1.73,
 ) -> np.ndarray:
     """KISS-ICP over (N, 4) lidar scans -> (N, 3) planar body poses relative to the first body pose.
 

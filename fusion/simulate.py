@@ -57,8 +57,12 @@ def simulate_registrations(ground_truth: np.ndarray, model: RegistrationErrorMod
 
 
 def write_simulated_measurements(
-    ground_truth: Path, out: Path, model: RegistrationErrorModel = RegistrationErrorModel(), seed: int = 0,
-    every: int = 1, times: Path | None = None,
+    ground_truth: Path,
+    out: Path,
+    model: RegistrationErrorModel = RegistrationErrorModel(),
+    seed: int = 0,
+    every: int = 1,
+    times: Path | None = None,
 ) -> Path:
     """Simulate registrations for every ``every``-th pose of a trajectory file and write them as JSON Lines.
 

@@ -41,8 +41,15 @@ class TileFeatures:
 class BlockFeatures:
     """One extractor's features over a map, block by block, the most recently used blocks kept in memory."""
 
-    def __init__(self, extractor: Extractor, satellite: SatelliteMap, geometry: GeometryConfig,
-                 block_cells: int = 128, margin_cells: int = 8, max_blocks: int = 9) -> None:
+    def __init__(
+        self,
+        extractor: Extractor,
+        satellite: SatelliteMap,
+        geometry: GeometryConfig,
+        block_cells: int = 128,
+        margin_cells: int = 8,
+        max_blocks: int = 9,
+    ) -> None:
         if block_cells % 2 or block_cells < geometry.feature_cells:
             raise ValueError(f"block_cells must be even and at least the tile's {geometry.feature_cells} cells, got {block_cells}")
         self.extractor, self.satellite, self.geometry = extractor, satellite, geometry
@@ -94,8 +101,15 @@ class AreaFeatures:
     (:meth:`RotationEstimator.satellite_features`, :meth:`TranslationEstimator.satellite_features`).
     """
 
-    def __init__(self, rotation: Extractor, translation: Extractor, satellite: SatelliteMap, geometry: GeometryConfig,
-                 block_cells: int = 128, margin_cells: int = 8) -> None:
+    def __init__(
+        self,
+        rotation: Extractor,
+        translation: Extractor,
+        satellite: SatelliteMap,
+        geometry: GeometryConfig,
+        block_cells: int = 128,
+        margin_cells: int = 8,
+    ) -> None:
         if geometry.feature_cells % 2:
             raise ValueError(f"satellite tiles of {geometry.feature_cells} feature cells: per-area features need an even number")
         self.geometry = geometry
@@ -122,5 +136,6 @@ class AreaFeatures:
         f, n = self.geometry.feature_mpp, self.geometry.feature_cells
         a, b = round(centre_en[0] / f), round(centre_en[1] / f)
         row0, col0 = -b - n // 2, a - n // 2  # a tile centred on lattice point (a, b) spans n cells around it
-        return TileFeatures((a * f, b * f), self._rotation.cells(row0, col0, n) if rotation else None,
-                            self._translation.cells(row0, col0, n))
+        return TileFeatures(
+            (a * f, b * f), self._rotation.cells(row0, col0, n) if rotation else None, self._translation.cells(row0, col0, n)
+        )

@@ -17,8 +17,7 @@ CHECKPOINT_VERSION = 2
 #: The config defaults of format-1 checkpoints that format 2 changed: a format-1 config that lacks a key meant these.
 FORMAT_1_DEFAULTS: dict[str, Any] = {
     "heading": "regressor",
-    "edge_alignment": {"gradient_power": 1.0, "sweep": "start", "coarse_grid_mpp": None, "fine_range_m": None,
-                       "fine_span_deg": None},
+    "edge_alignment": {"gradient_power": 1.0, "sweep": "start", "coarse_grid_mpp": None, "fine_range_m": None, "fine_span_deg": None},
 }
 CHECKPOINT_NAME = "checkpoint.pt"
 #: The weights that ship with the project (a translation-stage run folder with its calibration).
@@ -91,8 +90,10 @@ def with_inference_overrides(config: dict[str, Any], overrides: dict[str, Any], 
     its keys one by one); refuses any other section, which would change what the weights mean."""
     other = sorted(set(overrides) - set(INFERENCE_SECTIONS))
     if other:
-        raise ValueError(f"{source}: an export may change only {', '.join(INFERENCE_SECTIONS)}; not {', '.join(other)} "
-                         "(they change what the weights were trained for: retrain instead)")
+        raise ValueError(
+            f"{source}: an export may change only {', '.join(INFERENCE_SECTIONS)}; not {', '.join(other)} "
+            "(they change what the weights were trained for: retrain instead)"
+        )
     merged = {k: (dict(v) if isinstance(v, dict) else v) for k, v in config.items()}
     for name, value in overrides.items():
         merged[name] = {**merged.get(name, {}), **value} if isinstance(value, dict) else value
@@ -102,8 +103,9 @@ def with_inference_overrides(config: dict[str, Any], overrides: dict[str, Any], 
         raise ValueError(f"{source}: the inference settings do not make a valid config ({e})") from None
 
 
-def export_weights(run: Path, out: Path, half: bool = True, keep_run_heading: bool = False,
-                   inference_overrides: dict[str, Any] | None = None) -> Path:
+def export_weights(
+    run: Path, out: Path, half: bool = True, keep_run_heading: bool = False, inference_overrides: dict[str, Any] | None = None
+) -> Path:
     """A translation-stage run -> a small inference checkpoint in ``out`` (no optimizer state, no loss history;
     float16 weights when ``half``; loaded back into float32 modules). The run's ``calibration.json`` comes along.
 
@@ -131,8 +133,13 @@ def export_weights(run: Path, out: Path, half: bool = True, keep_run_heading: bo
             out[k] = done[key]
         return out
 
-    payload = {"stage": "translation", "config": ckpt["config"], "step": ckpt["step"],
-               "rotation": shrink(ckpt["rotation"]), "translation": shrink(ckpt["translation"])}
+    payload = {
+        "stage": "translation",
+        "config": ckpt["config"],
+        "step": ckpt["step"],
+        "rotation": shrink(ckpt["rotation"]),
+        "translation": shrink(ckpt["translation"]),
+    }
     out = Path(out)
     path = save_checkpoint(out / CHECKPOINT_NAME, payload)
     # The model's config (no data paths: those belong to the training run, not to the weights).

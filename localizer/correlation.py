@@ -81,7 +81,7 @@ def channel_energy(x: torch.Tensor) -> torch.Tensor:
     here than ``(x * x).sum(1)``, which reduces across the strided channel axis)."""
     acc = x[:, :1] * x[:, :1]
     for ch in range(1, x.shape[1]):
-        acc = acc.addcmul(x[:, ch:ch + 1], x[:, ch:ch + 1])
+        acc = acc.addcmul(x[:, ch : ch + 1], x[:, ch : ch + 1])
     return acc
 
 
@@ -120,9 +120,7 @@ def _box_sum(x: torch.Tensor, kh: int, kw: int) -> torch.Tensor:
     return s.to(x.dtype)
 
 
-def direct_weighted_ncc(
-    satellite: torch.Tensor, ground_kernels: torch.Tensor, satellite_mask: torch.Tensor | None = None
-) -> torch.Tensor:
+def direct_weighted_ncc(satellite: torch.Tensor, ground_kernels: torch.Tensor, satellite_mask: torch.Tensor | None = None) -> torch.Tensor:
     """The same as :func:`weighted_ncc` by direct convolution (the paper's way): slow, for reference and benchmarks."""
     numerator = torch.nn.functional.conv2d(satellite, ground_kernels).transpose(0, 1)  # (B_g, B_s, h', w')
     energy = (satellite * satellite).sum(dim=1, keepdim=True)

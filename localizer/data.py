@@ -50,7 +50,11 @@ def ground_at_model_size(frame: Frame, geometry: GeometryConfig) -> tuple[np.nda
 
 
 def frame_to_sample(
-    frame: Frame, item: LogWithMap, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False,
+    frame: Frame,
+    item: LogWithMap,
+    geometry: GeometryConfig,
+    tile_px: int | None = None,
+    with_ground_truth: bool = False,
     prior_offset: np.ndarray | None = None,
 ) -> Sample:
     """Tensors for one frame; ``tile_px`` cuts a larger tile (the rotation stage's pseudo pairs need margin).
@@ -109,9 +113,7 @@ class LogWithMap:
         return self.satellite.cut_tile(centre_en, size_px, metres_per_pixel, allow_outside=self.tiles_may_reach_outside)
 
 
-def open_datasets(
-    folders: list[Path], geometry: GeometryConfig, prior: str = "auto", prior_seed: int = 0
-) -> list[LogWithMap]:
+def open_datasets(folders: list[Path], geometry: GeometryConfig, prior: str = "auto", prior_seed: int = 0) -> list[LogWithMap]:
     """Every drive of every folder, each with its satellite map; one folder is one area.
 
     A folder is either what ``g2s synth`` writes (``map/orthophoto.tif`` and ``raw/``) or a KITTI raw root
@@ -133,6 +135,7 @@ def open_datasets(
         source = prior
         if source == "auto":
             source = "file" if (drives[0] / NOISY_OXTS).is_dir() else "uniform"
+
         def options(k: int, area: int = area, source: str = source) -> KittiRawOptions:  # a prior stream per drive
             seed = prior_seed * 1_000_000 + area * 1000 + k
             return KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh), prior=source, prior_seed=seed)
@@ -173,8 +176,14 @@ class FrameIndex:
     def __len__(self) -> int:
         return len(self.entries)
 
-    def sample(self, j: int, geometry: GeometryConfig, tile_px: int | None = None, with_ground_truth: bool = False,
-               prior_offset: np.ndarray | None = None) -> Sample:
+    def sample(
+        self,
+        j: int,
+        geometry: GeometryConfig,
+        tile_px: int | None = None,
+        with_ground_truth: bool = False,
+        prior_offset: np.ndarray | None = None,
+    ) -> Sample:
         k, i = self.entries[j]
         item = self.logs[k]
         return frame_to_sample(item.log[i], item, geometry, tile_px, with_ground_truth, prior_offset)

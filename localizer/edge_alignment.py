@@ -66,16 +66,18 @@ class EdgeAlignmentConfig:
         if self.sweep not in SWEEPS:
             raise ValueError(f"EdgeAlignmentConfig.sweep: {self.sweep!r}; expected one of {', '.join(SWEEPS)}")
         if self.coarse_grid_mpp is not None and not self.coarse_grid_mpp >= self.grid_mpp:
-            raise ValueError(f"EdgeAlignmentConfig.coarse_grid_mpp: {self.coarse_grid_mpp}; expected None or at least "
-                             f"grid_mpp ({self.grid_mpp})")
+            raise ValueError(
+                f"EdgeAlignmentConfig.coarse_grid_mpp: {self.coarse_grid_mpp}; expected None or at least grid_mpp ({self.grid_mpp})"
+            )
         if not 0.0 <= self.gradient_power <= 1.0:
             raise ValueError(f"EdgeAlignmentConfig.gradient_power: {self.gradient_power}; expected a number in [0, 1]")
         for name in ("grid_mpp", "range_m", "coarse_step_deg", "step_deg", "gradient_sigma_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EdgeAlignmentConfig.{name}: {getattr(self, name)}; expected a positive number")
         if self.fine_range_m is not None and not 0 < self.fine_range_m <= self.range_m:
-            raise ValueError(f"EdgeAlignmentConfig.fine_range_m: {self.fine_range_m}; expected None or a number in "
-                             f"(0, range_m = {self.range_m}]")
+            raise ValueError(
+                f"EdgeAlignmentConfig.fine_range_m: {self.fine_range_m}; expected None or a number in (0, range_m = {self.range_m}]"
+            )
         if self.fine_span_deg is not None and not self.fine_span_deg > 0:
             raise ValueError(f"EdgeAlignmentConfig.fine_span_deg: {self.fine_span_deg}; expected None or a positive number")
         if self.search_m < 0 or self.span_deg < 0:
@@ -154,7 +156,10 @@ class SatelliteGradients:
 
 
 def alignment_scores(
-    views: np.ndarray, masks: np.ndarray, satellite: SatelliteGradients, config: EdgeAlignmentConfig,
+    views: np.ndarray,
+    masks: np.ndarray,
+    satellite: SatelliteGradients,
+    config: EdgeAlignmentConfig,
     used_range_m: float | None = None,
 ) -> np.ndarray:
     """Overhead views (N, S, S) float32 with their validity (N, S, S) bool -> the best normalised gradient
@@ -178,8 +183,9 @@ def alignment_scores(
         rows, cols = box_of(used)
         s = 2 * config.search_cells
         sat_rows, sat_cols = slice(rows.start, rows.stop + s), slice(cols.start, cols.stop + s)
-        product = (cv2.matchTemplate(satellite.gx[sat_rows, sat_cols], vx[rows, cols], cv2.TM_CCORR)
-                   + cv2.matchTemplate(satellite.gy[sat_rows, sat_cols], vy[rows, cols], cv2.TM_CCORR))
+        product = cv2.matchTemplate(satellite.gx[sat_rows, sat_cols], vx[rows, cols], cv2.TM_CCORR) + cv2.matchTemplate(
+            satellite.gy[sat_rows, sat_cols], vy[rows, cols], cv2.TM_CCORR
+        )
         window_energy = cv2.matchTemplate(satellite.energy[sat_rows, sat_cols], used[rows, cols], cv2.TM_CCORR)
         # A window of the crop with (next to) no edges, flat ground, holds only the round-off of OpenCV's DFT
         # in both sums, whose ratio can be anything: it scores 0.
@@ -201,15 +207,18 @@ def box_of(mask: np.ndarray) -> tuple[slice, slice]:
     return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
 
 
-def _project(gray: torch.Tensor, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaws_rad: np.ndarray,
-             config: EdgeAlignmentConfig) -> tuple[np.ndarray, np.ndarray]:
+def _project(
+    gray: torch.Tensor, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaws_rad: np.ndarray, config: EdgeAlignmentConfig
+) -> tuple[np.ndarray, np.ndarray]:
     grid, _ = _view_grid(config.view_cells, config.grid_mpp, config.range_m)
     n = len(yaws_rad)
     view, mask = project_to_overhead(
-        gray.expand(n, 1, -1, -1), grid,
+        gray.expand(n, 1, -1, -1),
+        grid,
         torch.from_numpy(np.asarray(K, np.float32))[None].expand(n, 3, 3),
         torch.from_numpy(np.asarray(T_cam_body, np.float32))[None].expand(n, 4, 4),
-        torch.full((n,), float(body_height_m)), torch.from_numpy(np.asarray(yaws_rad, np.float32)),
+        torch.full((n,), float(body_height_m)),
+        torch.from_numpy(np.asarray(yaws_rad, np.float32)),
     )
     return view[:, 0].numpy(), mask[:, 0].numpy() > 0
 
@@ -221,13 +230,21 @@ def resample_tile(tile_rgb: np.ndarray, tile_mpp: float, out_px: int, out_mpp: f
     scale = out_mpp / tile_mpp  # tile pixels per output pixel
     offset = size / 2 - 0.5 - (out_px / 2 - 0.5) * scale  # pixel-centre coordinates: output 0 -> tile offset
     A = np.array([[scale, 0, offset], [0, scale, offset]], np.float64)
-    return cv2.warpAffine(tile_rgb, A, (out_px, out_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.warpAffine(
+        tile_rgb, A, (out_px, out_px), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
 
 
 def edge_alignment_batch(
-    ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor, prior_yaw_rad: torch.Tensor,
-    start_yaw_rad: torch.Tensor, satellite: torch.Tensor, satellite_mpp: float, max_yaw_deg: float,
+    ground: torch.Tensor,
+    K: torch.Tensor,
+    T_cam_body: torch.Tensor,
+    body_height_m: torch.Tensor,
+    prior_yaw_rad: torch.Tensor,
+    start_yaw_rad: torch.Tensor,
+    satellite: torch.Tensor,
+    satellite_mpp: float,
+    max_yaw_deg: float,
     config: EdgeAlignmentConfig | None = None,
 ) -> torch.Tensor:
     """:func:`edge_alignment_heading_rad` for a training batch, against the batch's own tiles resampled to the
@@ -239,8 +256,19 @@ def edge_alignment_batch(
     yaws = []
     for b in range(ground.shape[0]):
         crop = resample_tile(rgb(satellite, b), satellite_mpp, config.tile_px, config.grid_mpp)
-        yaws.append(heading_within_prior_rad(rgb(ground, b), K[b].numpy(), T_cam_body[b].numpy(), float(body_height_m[b]),
-                                             float(prior_yaw_rad[b]), float(start_yaw_rad[b]), crop, max_yaw_deg, config))
+        yaws.append(
+            heading_within_prior_rad(
+                rgb(ground, b),
+                K[b].numpy(),
+                T_cam_body[b].numpy(),
+                float(body_height_m[b]),
+                float(prior_yaw_rad[b]),
+                float(start_yaw_rad[b]),
+                crop,
+                max_yaw_deg,
+                config,
+            )
+        )
     return torch.tensor(yaws, dtype=prior_yaw_rad.dtype)
 
 
@@ -261,8 +289,13 @@ class HeadingAlignment:
 
 
 def align_heading(
-    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, start_yaw_rad: float,
-    tile_rgb: np.ndarray, config: EdgeAlignmentConfig | None = None,
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    T_cam_body: np.ndarray,
+    body_height_m: float,
+    start_yaw_rad: float,
+    tile_rgb: np.ndarray,
+    config: EdgeAlignmentConfig | None = None,
 ) -> HeadingAlignment:
     """Sweep the headings within +-``span_deg`` of ``start_yaw_rad`` for the one whose overhead view's edges best
     align with the satellite crop's, at any translation within ``search_m``.
@@ -276,11 +309,15 @@ def align_heading(
     satellite = SatelliteGradients(tile_rgb, config)
     gray = torch.from_numpy(gray_image(image_rgb))[None, None]
     coarse_config = config.coarse_level()
-    coarse_satellite = satellite if coarse_config is config else SatelliteGradients(
-        resample_tile(tile_rgb, config.grid_mpp, coarse_config.tile_px, coarse_config.grid_mpp), coarse_config)
+    coarse_satellite = (
+        satellite
+        if coarse_config is config
+        else SatelliteGradients(resample_tile(tile_rgb, config.grid_mpp, coarse_config.tile_px, coarse_config.grid_mpp), coarse_config)
+    )
 
-    def sweep(offsets_deg: np.ndarray, level: EdgeAlignmentConfig, level_satellite: SatelliteGradients,
-              used_range_m: float | None = None) -> np.ndarray:
+    def sweep(
+        offsets_deg: np.ndarray, level: EdgeAlignmentConfig, level_satellite: SatelliteGradients, used_range_m: float | None = None
+    ) -> np.ndarray:
         views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), level)
         return alignment_scores(views, masks, level_satellite, level, used_range_m)
 
@@ -303,8 +340,13 @@ def align_heading(
 
 
 def edge_alignment_heading_rad(
-    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, start_yaw_rad: float,
-    tile_rgb: np.ndarray, config: EdgeAlignmentConfig | None = None,
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    T_cam_body: np.ndarray,
+    body_height_m: float,
+    start_yaw_rad: float,
+    tile_rgb: np.ndarray,
+    config: EdgeAlignmentConfig | None = None,
 ) -> float:
     """The heading (rad, CCW from east) of :func:`align_heading`: the aligned one, or the start where the
     alignment is not to be trusted."""
@@ -312,8 +354,14 @@ def edge_alignment_heading_rad(
 
 
 def heading_within_prior_rad(
-    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, prior_yaw_rad: float,
-    start_yaw_rad: float | Callable[[], float], tile_rgb: np.ndarray, max_yaw_deg: float,
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    T_cam_body: np.ndarray,
+    body_height_m: float,
+    prior_yaw_rad: float,
+    start_yaw_rad: float | Callable[[], float],
+    tile_rgb: np.ndarray,
+    max_yaw_deg: float,
     config: EdgeAlignmentConfig | None = None,
 ) -> float:
     """The "edges" heading (rad, CCW from east) of a frame whose prior heading is ``prior_yaw_rad`` +-

@@ -41,8 +41,15 @@ class PooledPixels(torch.nn.Module):
         return pooled - pooled.mean(dim=(2, 3), keepdim=True), None
 
 
-def raw_pixel_ncc(frame_image: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height: float, yaw_rad: float,
-                  tile: SatelliteTile, geometry: GeometryConfig) -> tuple[float, float]:
+def raw_pixel_ncc(
+    frame_image: np.ndarray,
+    K: np.ndarray,
+    T_cam_body: np.ndarray,
+    body_height: float,
+    yaw_rad: float,
+    tile: SatelliteTile,
+    geometry: GeometryConfig,
+) -> tuple[float, float]:
     """The no-learning baseline: (east, north) offset of the best raw-pixel NCC from the tile centre.
 
     The same homography projection, kernel crop, weighted NCC and peak as the method, on pooled pixels.
@@ -50,8 +57,13 @@ def raw_pixel_ncc(frame_image: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray
     pixels = PooledPixels()
     ground = torch.from_numpy(frame_image).permute(2, 0, 1)[None].float() / 255.0
     proj, _, mask = project_ground(
-        pixels, geometry, ground, torch.from_numpy(K)[None].float(), torch.from_numpy(T_cam_body)[None].float(),
-        torch.tensor([body_height]), torch.tensor([yaw_rad]),
+        pixels,
+        geometry,
+        ground,
+        torch.from_numpy(K)[None].float(),
+        torch.from_numpy(T_cam_body)[None].float(),
+        torch.tensor([body_height]),
+        torch.tensor([yaw_rad]),
     )
     sat, _ = pixels(torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0)
     sim = weighted_ncc(sat, central_crop(proj, geometry), central_crop(mask, geometry))[0, 0]
@@ -61,8 +73,14 @@ def raw_pixel_ncc(frame_image: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray
 
 
 def frames_with_tiles(
-    data: list[Path], geometry: GeometryConfig, every: int = 1, prior: str = "uniform", prior_seed: int = 0,
-    max_frames: int | None = None, progress: Progress | None = None, label: str = "evaluate",
+    data: list[Path],
+    geometry: GeometryConfig,
+    every: int = 1,
+    prior: str = "uniform",
+    prior_seed: int = 0,
+    max_frames: int | None = None,
+    progress: Progress | None = None,
+    label: str = "evaluate",
 ) -> Iterator[tuple[LogWithMap, Frame, SatelliteTile]]:
     """Every ``every``-th frame (with ground truth and a prior, its tile inside the map) of the towns in
     ``data``, with the tile cut around its prior.
@@ -89,8 +107,14 @@ def frames_with_tiles(
 
 
 def evaluate(
-    data: list[Path], checkpoint: Path, max_frames: int | None = None, every: int = 1, prior: str = "uniform",
-    prior_seed: int = 0, progress: Progress | None = None, heading: str | None = None,
+    data: list[Path],
+    checkpoint: Path,
+    max_frames: int | None = None,
+    every: int = 1,
+    prior: str = "uniform",
+    prior_seed: int = 0,
+    progress: Progress | None = None,
+    heading: str | None = None,
 ) -> dict[str, dict[str, float]]:
     """The paper's table over :func:`frames_with_tiles` of ``data``; ``heading`` overrides the checkpoint's
     ``LocalizerConfig.heading`` (the ``method`` row's heading)."""
@@ -123,8 +147,7 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     lines = [f"{'row':18} {RECALL_HEADER} {'lat med':>8} {'lon med':>8} {'yaw med':>8}"]
     for name, m in rows.items():
         lines.append(
-            f"{name:18} {recall_cells(m)}"
-            f" {m['lateral_median_m']:8.2f} {m['longitudinal_median_m']:8.2f} {m['yaw_median_deg']:8.2f}"
+            f"{name:18} {recall_cells(m)} {m['lateral_median_m']:8.2f} {m['longitudinal_median_m']:8.2f} {m['yaw_median_deg']:8.2f}"
         )
     lines.append(f"({int(next(iter(rows.values()))['frames'])} frames; recalls in %, medians in m and deg)")
     return "\n".join(lines)

@@ -50,8 +50,13 @@ def central_crop(overhead: torch.Tensor, geometry: GeometryConfig) -> torch.Tens
 
 
 def project_ground(
-    extractor: UNetFeatureExtractor, geometry: GeometryConfig, ground: torch.Tensor, K: torch.Tensor,
-    T_cam_body: torch.Tensor, body_height_m: torch.Tensor, yaw_rad: torch.Tensor,
+    extractor: UNetFeatureExtractor,
+    geometry: GeometryConfig,
+    ground: torch.Tensor,
+    K: torch.Tensor,
+    T_cam_body: torch.Tensor,
+    body_height_m: torch.Tensor,
+    yaw_rad: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """Ground images -> overhead features (B, C, n, n), projected confidence (B, 1, n, n) or None, mask (B, 1, n, n)."""
     feats, conf = extractor(ground)
@@ -59,8 +64,14 @@ def project_ground(
 
 
 def project_extracted(
-    feats: torch.Tensor, conf: torch.Tensor | None, geometry: GeometryConfig, image_hw: tuple[int, int], K: torch.Tensor,
-    T_cam_body: torch.Tensor, body_height_m: torch.Tensor, yaw_rad: torch.Tensor,
+    feats: torch.Tensor,
+    conf: torch.Tensor | None,
+    geometry: GeometryConfig,
+    image_hw: tuple[int, int],
+    K: torch.Tensor,
+    T_cam_body: torch.Tensor,
+    body_height_m: torch.Tensor,
+    yaw_rad: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """Ground features (B, C, Hf, Wf) and confidence (B, 1, Hf, Wf) or None of images of ``image_hw`` ->
     as :func:`project_ground`."""
@@ -102,8 +113,14 @@ class RotationEstimator(nn.Module):
         return self.from_overhead(q_feats, mask, satellite)
 
     def forward_ground(
-        self, ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor,
-        prior_yaw_rad: torch.Tensor, satellite: torch.Tensor | None, satellite_feats: torch.Tensor | None = None,
+        self,
+        ground: torch.Tensor,
+        K: torch.Tensor,
+        T_cam_body: torch.Tensor,
+        body_height_m: torch.Tensor,
+        prior_yaw_rad: torch.Tensor,
+        satellite: torch.Tensor | None,
+        satellite_feats: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Inference: the query is the ground image projected at the prior heading; against the satellite
         images (B, 3, S, S), or their features (B, C, n, n) where they were computed beforehand."""
@@ -146,8 +163,14 @@ class TranslationEstimator(nn.Module):
         return kernels, mask, projected_conf
 
     def kernels_from_features(
-        self, feats: torch.Tensor, conf: torch.Tensor, image_hw: tuple[int, int], K: torch.Tensor, T_cam_body: torch.Tensor,
-        body_height_m: torch.Tensor, yaw_rad: torch.Tensor,
+        self,
+        feats: torch.Tensor,
+        conf: torch.Tensor,
+        image_hw: tuple[int, int],
+        K: torch.Tensor,
+        T_cam_body: torch.Tensor,
+        body_height_m: torch.Tensor,
+        yaw_rad: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Extracted ground features -> kernels, kernel mask, projected confidence and the projected features (B, C, n, n)."""
         projected, projected_conf, mask = project_extracted(feats, conf, self.geometry, image_hw, K, T_cam_body, body_height_m, yaw_rad)
@@ -162,8 +185,13 @@ class TranslationEstimator(nn.Module):
         return weighted_ncc(sat_feats, kernels, kernel_mask if self.satellite_norm == "masked" else None)
 
     def forward(
-        self, ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor,
-        yaw_rad: torch.Tensor, satellite: torch.Tensor,
+        self,
+        ground: torch.Tensor,
+        K: torch.Tensor,
+        T_cam_body: torch.Tensor,
+        body_height_m: torch.Tensor,
+        yaw_rad: torch.Tensor,
+        satellite: torch.Tensor,
     ) -> torch.Tensor:
         """Every ground image of the batch against every satellite tile: (B, B, h, w)."""
         kernels, mask, _ = self.ground_kernels(ground, K, T_cam_body, body_height_m, yaw_rad)

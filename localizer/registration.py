@@ -97,22 +97,23 @@ class Localizer:
         if heading is not None:
             config = dataclasses.replace(config, heading=heading)
         if ckpt.get("stage") != "translation" or "rotation" not in ckpt:
-            raise ValueError(f"{path}: a {ckpt.get('stage')!r}-stage checkpoint; registration needs a translation-stage run "
-                             "(it holds both stages)")
+            raise ValueError(
+                f"{path}: a {ckpt.get('stage')!r}-stage checkpoint; registration needs a translation-stage run (it holds both stages)"
+            )
         rotation, translation = RotationEstimator(config), TranslationEstimator(config)
         for name, module in (("rotation", rotation), ("translation", translation)):
             try:
                 module.load_state_dict(ckpt[name])
             except RuntimeError as e:
                 first = str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
-                raise ValueError(f"{path}: the {name} weights do not fit the architecture of the checkpoint's own config "
-                                 f"({first[:300]})") from None
+                raise ValueError(
+                    f"{path}: the {name} weights do not fit the architecture of the checkpoint's own config ({first[:300]})"
+                ) from None
         return cls(config, rotation, translation)
 
     def area_features(self, satellite: SatelliteMap) -> AreaFeatures:
         """Satellite features of ``satellite`` computed once per map area (block by block) for both stages."""
-        return AreaFeatures(self.rotation.satellite_features, self.translation.satellite_features, satellite,
-                            self.config.geometry)
+        return AreaFeatures(self.rotation.satellite_features, self.translation.satellite_features, satellite, self.config.geometry)
 
     def detail_tile_spec(self) -> tuple[int, float] | None:
         """(side in px, m/px) of the fine satellite crop the "edges" heading reads (``register(detail_tile=)``),
@@ -128,10 +129,18 @@ class Localizer:
         return None if spec is None else satellite.cut_tile(tile.grid.centre_en, spec[0], spec[1], allow_outside=True)
 
     @torch.no_grad()
-    def register(self, frame: Frame, tile: SatelliteTile | None, prior: PlanarPose | None = None, keep_views: bool = False,
-                 features: TileFeatures | None = None, yaw_rad: float | None = None,
-                 heading_step_deg: float | None = None, regressor: bool | None = None,
-                 detail_tile: SatelliteTile | None = None) -> Registration:
+    def register(
+        self,
+        frame: Frame,
+        tile: SatelliteTile | None,
+        prior: PlanarPose | None = None,
+        keep_views: bool = False,
+        features: TileFeatures | None = None,
+        yaw_rad: float | None = None,
+        heading_step_deg: float | None = None,
+        regressor: bool | None = None,
+        detail_tile: SatelliteTile | None = None,
+    ) -> Registration:
         """Register one frame against a north-up tile centred on its prior (at the configured size and m/px).
 
         ``features``: the tile's satellite features computed beforehand (:meth:`area_features`); then the
@@ -155,8 +164,10 @@ class Localizer:
         if tile is None and features is None:
             raise ValueError(f"frame {frame.index}: register needs a satellite tile or its features")
         if tile is None and yaw_rad is None and self.config.heading in HEADINGS_FROM_TILE_PIXELS:
-            raise ValueError(f"frame {frame.index}: the {self.config.heading!r} heading reads the satellite tile's pixels; pass the tile "
-                             "with its features (cut at the features' centre)")
+            raise ValueError(
+                f"frame {frame.index}: the {self.config.heading!r} heading reads the satellite tile's pixels; pass the tile "
+                "with its features (cut at the features' centre)"
+            )
         if tile is not None and (
             tile.grid.size_hw != (geometry.satellite_px,) * 2 or abs(tile.grid.metres_per_pixel - geometry.satellite_mpp) > 1e-9
         ):
@@ -164,9 +175,11 @@ class Localizer:
                 f"frame {frame.index}: the tile is {tile.grid.size_hw} px at {tile.grid.metres_per_pixel} m/px; "
                 f"this model expects {geometry.satellite_px} px at {geometry.satellite_mpp} m/px"
             )
-        if tile is not None and features is not None and np.hypot(
-            tile.grid.centre_en[0] - features.centre_en[0], tile.grid.centre_en[1] - features.centre_en[1]
-        ) > 1e-6:
+        if (
+            tile is not None
+            and features is not None
+            and np.hypot(tile.grid.centre_en[0] - features.centre_en[0], tile.grid.centre_en[1] - features.centre_en[1]) > 1e-6
+        ):
             raise ValueError(f"frame {frame.index}: the tile and the satellite features given are not centred on the same point")
         cx, cy = features.centre_en if features is not None else tile.grid.centre_en
         offset_m = float(np.hypot(cx - prior.x_m, cy - prior.y_m))
@@ -178,8 +191,12 @@ class Localizer:
         image, K = ground_at_model_size(frame, geometry)
         ground = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
         sat = None if tile is None else torch.from_numpy(tile.image).permute(2, 0, 1)[None].float() / 255.0
-        camera = _Camera(torch.from_numpy(K)[None].float(), torch.from_numpy(frame.T_cam_body)[None].float(),
-                         torch.tensor([body_height_m(frame)]), ground.shape[-2:])
+        camera = _Camera(
+            torch.from_numpy(K)[None].float(),
+            torch.from_numpy(frame.T_cam_body)[None].float(),
+            torch.tensor([body_height_m(frame)]),
+            ground.shape[-2:],
+        )
         yaw0 = torch.tensor([prior.yaw_rad], dtype=torch.float32)
 
         regressor_pose = None
@@ -188,18 +205,28 @@ class Localizer:
         if heading_from_regressor or run_regressor:
             if features is not None and features.rotation is None:
                 raise ValueError(f"frame {frame.index}: the rotation stage runs, but the satellite features given hold none of its own")
-            units = self.rotation.forward_ground(ground, camera.K, camera.T_cam_body, camera.height_m, yaw0, sat,
-                                                 None if features is None else features.rotation)
+            units = self.rotation.forward_ground(
+                ground, camera.K, camera.T_cam_body, camera.height_m, yaw0, sat, None if features is None else features.rotation
+            )
             shift, dyaw = self.rotation.to_metric(units)
             regressor_yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
             regressor_pose = PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), regressor_yaw)
         if yaw_rad is not None:
             yaw = float(wrap_angle_rad(yaw_rad))
         elif self.config.heading in HEADINGS_FROM_TILE_PIXELS:
+
             def histogram_heading() -> float:
                 return structure_heading_rad(
-                    image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, tile.image, tile.grid.metres_per_pixel,
-                    self.config.prior.max_yaw_deg, self.config.structure_heading)
+                    image,
+                    K,
+                    frame.T_cam_body,
+                    body_height_m(frame),
+                    prior.yaw_rad,
+                    tile.image,
+                    tile.grid.metres_per_pixel,
+                    self.config.prior.max_yaw_deg,
+                    self.config.structure_heading,
+                )
 
             if self.config.heading == "edges":  # the histogram heading computed only where the alignment needs it
                 yaw = self._aligned_heading(frame, image, K, prior, histogram_heading, tile, detail_tile)
@@ -214,8 +241,9 @@ class Localizer:
         views = None
         if keep_views:
             weighted = (proj_conf * projected)[0].norm(dim=0)
-            views = RegistrationViews(conf[0, 0].numpy().astype(np.float32), weighted.numpy().astype(np.float32),
-                                      (proj_conf[0, 0] > 0).numpy())
+            views = RegistrationViews(
+                conf[0, 0].numpy().astype(np.float32), weighted.numpy().astype(np.float32), (proj_conf[0, 0] > 0).numpy()
+            )
         lever = None
         if heading_step_deg is not None:
             lever = self._heading_lever(feats, conf, camera, yaw, sat_feats, math.radians(heading_step_deg))
@@ -235,8 +263,16 @@ class Localizer:
             heading_lever_m=lever,
         )
 
-    def _aligned_heading(self, frame: Frame, image: np.ndarray, K: np.ndarray, prior: PlanarPose,
-                         start_yaw_rad: Callable[[], float], tile: SatelliteTile, detail_tile: SatelliteTile | None) -> float:
+    def _aligned_heading(
+        self,
+        frame: Frame,
+        image: np.ndarray,
+        K: np.ndarray,
+        prior: PlanarPose,
+        start_yaw_rad: Callable[[], float],
+        tile: SatelliteTile,
+        detail_tile: SatelliteTile | None,
+    ) -> float:
         """The "edges" heading: :func:`heading_within_prior_rad` from the edge-orientation heading ``start_yaw_rad()``."""
         ea = self.config.edge_alignment
         if detail_tile is None:
@@ -245,12 +281,17 @@ class Localizer:
             if detail_tile.grid.size_hw != (ea.tile_px, ea.tile_px) or abs(detail_tile.grid.metres_per_pixel - ea.grid_mpp) > 1e-9:
                 raise ValueError(
                     f"frame {frame.index}: the detail tile is {detail_tile.grid.size_hw} px at {detail_tile.grid.metres_per_pixel} m/px; "
-                    f"the 'edges' heading expects {ea.tile_px} px at {ea.grid_mpp} m/px (Localizer.detail_tile_spec)")
-            if np.hypot(detail_tile.grid.centre_en[0] - tile.grid.centre_en[0], detail_tile.grid.centre_en[1] - tile.grid.centre_en[1]) > 1e-6:
+                    f"the 'edges' heading expects {ea.tile_px} px at {ea.grid_mpp} m/px (Localizer.detail_tile_spec)"
+                )
+            if (
+                np.hypot(detail_tile.grid.centre_en[0] - tile.grid.centre_en[0], detail_tile.grid.centre_en[1] - tile.grid.centre_en[1])
+                > 1e-6
+            ):
                 raise ValueError(f"frame {frame.index}: the detail tile and the tile are not centred on the same point")
             pixels = detail_tile.image
-        return heading_within_prior_rad(image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, start_yaw_rad,
-                                        pixels, self.config.prior.max_yaw_deg, ea)
+        return heading_within_prior_rad(
+            image, K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, start_yaw_rad, pixels, self.config.prior.max_yaw_deg, ea
+        )
 
     def _similarity_at(
         self, feats: torch.Tensor, conf: torch.Tensor, camera: _Camera, yaw_rad: float, sat_feats: torch.Tensor

@@ -126,7 +126,11 @@ def _forward_view(range_m: float, mpp: float) -> tuple[OverheadGrid, np.ndarray,
 
 
 def ground_view_histogram(
-    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaw_rad: float,
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    T_cam_body: np.ndarray,
+    body_height_m: float,
+    yaw_rad: float,
     config: StructureHeadingConfig,
 ) -> np.ndarray:
     """The ground image (H, W, 3) uint8 with its (3, 3) intrinsics, projected at ``yaw_rad`` -> its histogram.
@@ -137,8 +141,12 @@ def ground_view_histogram(
     grid, offsets, near = _forward_view(config.query_range_m, config.grid_mpp)
     gray = torch.from_numpy(gray_image(image_rgb))[None, None]
     view, mask = project_to_overhead(  # heading 90 deg: the body's x axis along the grid's north
-        gray, grid, torch.from_numpy(np.asarray(K, np.float32))[None], torch.from_numpy(np.asarray(T_cam_body, np.float32))[None],
-        torch.tensor([body_height_m], dtype=torch.float32), torch.tensor([math.pi / 2], dtype=torch.float32),
+        gray,
+        grid,
+        torch.from_numpy(np.asarray(K, np.float32))[None],
+        torch.from_numpy(np.asarray(T_cam_body, np.float32))[None],
+        torch.tensor([body_height_m], dtype=torch.float32),
+        torch.tensor([math.pi / 2], dtype=torch.float32),
     )
     margin = max(1, int(round(2 * config.mask_margin_m / config.grid_mpp)) + 1)
     used = (cv2.erode(mask[0, 0].numpy(), np.ones((margin, margin), np.uint8)) > 0) & near
@@ -189,24 +197,47 @@ def satellite_histogram(tile_rgb: np.ndarray, metres_per_pixel: float, config: S
 
 
 def structure_heading_batch(
-    ground: torch.Tensor, K: torch.Tensor, T_cam_body: torch.Tensor, body_height_m: torch.Tensor, prior_yaw_rad: torch.Tensor,
-    satellite: torch.Tensor, satellite_mpp: float, max_yaw_deg: float, config: StructureHeadingConfig | None = None,
+    ground: torch.Tensor,
+    K: torch.Tensor,
+    T_cam_body: torch.Tensor,
+    body_height_m: torch.Tensor,
+    prior_yaw_rad: torch.Tensor,
+    satellite: torch.Tensor,
+    satellite_mpp: float,
+    max_yaw_deg: float,
+    config: StructureHeadingConfig | None = None,
 ) -> torch.Tensor:
     """:func:`structure_heading_rad` for a training batch: ground (B, 3, H, W) and satellite (B, 3, S, S)
     floats in [0, 1], K (B, 3, 3) at the ground images' size, T_cam_body (B, 4, 4), body_height_m and
     prior_yaw_rad (B,) -> headings (B,) radians."""
     rgb = batch_image_rgb
     yaws = [
-        structure_heading_rad(rgb(ground, b), K[b].numpy(), T_cam_body[b].numpy(), float(body_height_m[b]),
-                              float(prior_yaw_rad[b]), rgb(satellite, b), satellite_mpp, max_yaw_deg, config)
+        structure_heading_rad(
+            rgb(ground, b),
+            K[b].numpy(),
+            T_cam_body[b].numpy(),
+            float(body_height_m[b]),
+            float(prior_yaw_rad[b]),
+            rgb(satellite, b),
+            satellite_mpp,
+            max_yaw_deg,
+            config,
+        )
         for b in range(ground.shape[0])
     ]
     return torch.tensor(yaws, dtype=prior_yaw_rad.dtype)
 
 
 def structure_heading_rad(
-    image_rgb: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, prior_yaw_rad: float,
-    tile_rgb: np.ndarray, tile_mpp: float, max_yaw_deg: float, config: StructureHeadingConfig | None = None,
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    T_cam_body: np.ndarray,
+    body_height_m: float,
+    prior_yaw_rad: float,
+    tile_rgb: np.ndarray,
+    tile_mpp: float,
+    max_yaw_deg: float,
+    config: StructureHeadingConfig | None = None,
 ) -> float:
     """The heading (rad, CCW from east) within +-``max_yaw_deg`` of the prior that aligns the edges of the
     ground view with those of the satellite tile around the prior."""

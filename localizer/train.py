@@ -215,11 +215,14 @@ def train(
     k = t.accumulate_batches
     stats = _RunningStats(trained)
     if stage == "rotation":
+
         def make_epoch(e: int) -> list[list[int]]:
             return _rotation_batches(len(index), t.batch_size, t.seed, e)
     else:
+
         def make_epoch(e: int) -> list[list[int]]:
             return _translation_batches(index, config, e)
+
     for step in range(start, t.steps):
         # Step s takes batches s*W*k ... s*W*k + W*k - 1 of the schedule: rank r the k from (s*W + r)*k.
         optimizer.zero_grad(set_to_none=True)
@@ -244,8 +247,14 @@ def train(
         losses.append(_mean_over_ranks(step_loss))
         done = step + 1
         if rank == 0 and (done % t.checkpoint_every == 0 or done == t.steps):
-            payload = {"stage": stage, "config": config.to_dict(), "step": done, "losses": losses,
-                       stage: trained.state_dict(), "optimizer": optimizer.state_dict()}
+            payload = {
+                "stage": stage,
+                "config": config.to_dict(),
+                "step": done,
+                "losses": losses,
+                stage: trained.state_dict(),
+                "optimizer": optimizer.state_dict(),
+            }
             if stage == "translation":
                 payload["rotation"] = rotation.state_dict()
             save_checkpoint(Path(out) / CHECKPOINT_NAME, payload)
@@ -268,8 +277,9 @@ def rotation_tile_px(config: LocalizerConfig) -> int:
     return int(math.ceil(2 * reach_m / g.satellite_mpp / 4) * 4)
 
 
-def _rotation_step(model: torch.nn.Module, index: FrameIndex, batch: list[int], config: LocalizerConfig,
-                   generator: torch.Generator) -> torch.Tensor:
+def _rotation_step(
+    model: torch.nn.Module, index: FrameIndex, batch: list[int], config: LocalizerConfig, generator: torch.Generator
+) -> torch.Tensor:
     g = config.geometry
     samples = collate([index.sample(j, g, tile_px=rotation_tile_px(config)) for j in batch])
     grid = OverheadGrid((g.satellite_px, g.satellite_px), g.satellite_mpp)
@@ -302,16 +312,42 @@ def label_cells(grid: CorrelationGrid, offsets: np.ndarray) -> torch.Tensor:
     return torch.stack([row, col], dim=1).float()
 
 
-def _translation_step(model: torch.nn.Module, rotation: RotationEstimator, grid: CorrelationGrid, index: FrameIndex,
-                      batch: list[int], offsets: np.ndarray, config: LocalizerConfig) -> torch.Tensor:
+def _translation_step(
+    model: torch.nn.Module,
+    rotation: RotationEstimator,
+    grid: CorrelationGrid,
+    index: FrameIndex,
+    batch: list[int],
+    offsets: np.ndarray,
+    config: LocalizerConfig,
+) -> torch.Tensor:
     g, t = config.geometry, config.training
     s = collate([index.sample(j, g, prior_offset=o if o.any() else None) for j, o in zip(batch, offsets)])
     if config.heading in HEADINGS_FROM_TILE_PIXELS:  # a no-learning heading instead of the rotation stage's
-        yaw = structure_heading_batch(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite,
-                                      g.satellite_mpp, config.prior.max_yaw_deg, config.structure_heading)
+        yaw = structure_heading_batch(
+            s.ground,
+            s.K,
+            s.T_cam_body,
+            s.body_height_m,
+            s.prior[:, 2],
+            s.satellite,
+            g.satellite_mpp,
+            config.prior.max_yaw_deg,
+            config.structure_heading,
+        )
         if config.heading == "edges":  # aligned against the tile itself (the batch holds no finer map crop)
-            yaw = edge_alignment_batch(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], yaw, s.satellite,
-                                       g.satellite_mpp, config.prior.max_yaw_deg, config.edge_alignment)
+            yaw = edge_alignment_batch(
+                s.ground,
+                s.K,
+                s.T_cam_body,
+                s.body_height_m,
+                s.prior[:, 2],
+                yaw,
+                s.satellite,
+                g.satellite_mpp,
+                config.prior.max_yaw_deg,
+                config.edge_alignment,
+            )
     else:
         with torch.no_grad():
             units = rotation.forward_ground(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite)

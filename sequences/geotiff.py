@@ -64,9 +64,7 @@ def read_georeference(path: Path) -> Georeference:
     except (OSError, tifffile.TiffFileError) as e:
         raise DataError(path, f"not a readable TIFF ({e})") from None
     if _GEOKEYS not in tags or (_TRANSFORMATION not in tags and not (_PIXEL_SCALE in tags and _TIEPOINT in tags)):
-        raise DataError(
-            path, "no georeference (expected GeoKeyDirectory and ModelPixelScale+ModelTiepoint or ModelTransformation)"
-        )
+        raise DataError(path, "no georeference (expected GeoKeyDirectory and ModelPixelScale+ModelTiepoint or ModelTransformation)")
     keys = _geokeys(tuple(tags[_GEOKEYS]))
     code = keys.get(_PROJECTED_CRS_KEY, keys.get(_GEOGRAPHIC_CRS_KEY))
     if code is None or code == _USER_DEFINED:
@@ -104,7 +102,9 @@ def read_geotiff_pixels(path: Path) -> np.ndarray:
         finally:
             cv2.utils.logging.setLogLevel(previous)
         if bgr is None:
-            raise DataError(path, "GeoTIFF pixels do not decode; the file may be truncated or use a codec neither tifffile nor OpenCV reads") from None
+            raise DataError(
+                path, "GeoTIFF pixels do not decode; the file may be truncated or use a codec neither tifffile nor OpenCV reads"
+            ) from None
         image = bgr if bgr.ndim == 2 else cv2.cvtColor(bgr[:, :, :3], cv2.COLOR_BGR2RGB)
     if image.dtype != np.uint8:
         raise DataError(path, f"expected 8-bit pixels, found {image.dtype}")
@@ -115,9 +115,7 @@ def read_geotiff_pixels(path: Path) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, :3])
 
 
-def write_geotiff(
-    path: Path, rgb: np.ndarray, epsg: int, top_left_xy: tuple[float, float], metres_per_pixel: float
-) -> Path:
+def write_geotiff(path: Path, rgb: np.ndarray, epsg: int, top_left_xy: tuple[float, float], metres_per_pixel: float) -> Path:
     """Write a north-up (H, W, 3) uint8 raster in a projected EPSG CRS, deflate-compressed, tiled, atomically."""
     rgb = np.ascontiguousarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim not in (2, 3):

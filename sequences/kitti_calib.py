@@ -77,12 +77,8 @@ def load_kitti_calibration(date_dir: Path, camera_index: int) -> KittiCalibratio
     K = P[:, :3].copy()
     T_cami_rect0 = make_transform(np.eye(3), np.linalg.solve(K, P[:, 3]))
     T_rect0_cam0 = make_transform(R_rect, np.zeros(3))
-    T_cam0_velo = make_transform(
-        _require(v2c, "R", 9, v2c_path).reshape(3, 3), _require(v2c, "T", 3, v2c_path)
-    )
-    T_velo_imu = make_transform(
-        _require(i2v, "R", 9, i2v_path).reshape(3, 3), _require(i2v, "T", 3, i2v_path)
-    )
+    T_cam0_velo = make_transform(_require(v2c, "R", 9, v2c_path).reshape(3, 3), _require(v2c, "T", 3, v2c_path))
+    T_velo_imu = make_transform(_require(i2v, "R", 9, i2v_path).reshape(3, 3), _require(i2v, "T", 3, i2v_path))
     return KittiCalibration(
         camera_index=camera_index,
         K=K,
@@ -145,6 +141,4 @@ def write_kitti_calibration(
     atomic_write_text(date_dir / CAM_TO_CAM, "\n".join(lines) + "\n")
     for name, T in ((VELO_TO_CAM, T_cam0_velo), (IMU_TO_VELO, T_velo_imu)):
         extra = "\ndelta_f: 0 0\ndelta_c: 0 0" if name == VELO_TO_CAM else ""
-        atomic_write_text(
-            date_dir / name, f"calib_time: synthetic\nR: {_fmt(T[:3, :3])}\nT: {_fmt(T[:3, 3])}{extra}\n"
-        )
+        atomic_write_text(date_dir / name, f"calib_time: synthetic\nR: {_fmt(T[:3, :3])}\nT: {_fmt(T[:3, 3])}{extra}\n")

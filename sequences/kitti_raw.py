@@ -57,9 +57,11 @@ def check_consecutive_frames(folder: Path, paths: list[Path]) -> None:
     if numbers != list(expected):
         missing = next(k for k in range(numbers[0], numbers[-1] + 1) if k not in set(numbers))
         width = len(paths[0].stem)
-        raise DataError(folder / f"{missing:0{width}d}{paths[0].suffix}",
-                        f"missing: frame {missing - numbers[0]} of the drive (frames {numbers[0]} to {numbers[-1]} are "
-                        f"numbered consecutively, {len(numbers)} files found); restore the file or cut the drive before it")
+        raise DataError(
+            folder / f"{missing:0{width}d}{paths[0].suffix}",
+            f"missing: frame {missing - numbers[0]} of the drive (frames {numbers[0]} to {numbers[-1]} are "
+            f"numbered consecutively, {len(numbers)} files found); restore the file or cut the drive before it",
+        )
 
 
 def _read_oxts_folder(folder: Path, stems: list[str]) -> np.ndarray:

@@ -20,8 +20,11 @@ def read_velodyne_bin(path: Path) -> np.ndarray:
     try:
         size = path.stat().st_size
         if size > MAX_SCAN_POINTS * 16:
-            raise DataError(path, f"velodyne scan of {size // 16:,} points; one sweep holds at most {MAX_SCAN_POINTS:,} "
-                                  "(a concatenation of scans, or a corrupt file?)")
+            raise DataError(
+                path,
+                f"velodyne scan of {size // 16:,} points; one sweep holds at most {MAX_SCAN_POINTS:,} "
+                "(a concatenation of scans, or a corrupt file?)",
+            )
         raw = np.fromfile(path, dtype=np.float32)
     except OSError as e:
         raise DataError(path, f"cannot read velodyne scan ({e.strerror})") from None

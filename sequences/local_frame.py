@@ -40,8 +40,9 @@ class LocalFrame:
     @property
     def proj4(self) -> str:
         """This frame as a PROJ string (transverse Mercator, scale 1 at the origin, on the WGS84 datum)."""
-        return (f"+proj=tmerc +lat_0={self.origin_lat_deg!r} +lon_0={self.origin_lon_deg!r} +k=1 "
-                "+x_0=0 +y_0=0 +datum=WGS84 +units=m +no_defs")
+        return (
+            f"+proj=tmerc +lat_0={self.origin_lat_deg!r} +lon_0={self.origin_lon_deg!r} +k=1 +x_0=0 +y_0=0 +datum=WGS84 +units=m +no_defs"
+        )
 
     @property
     def crs(self) -> CRS:
@@ -68,8 +69,12 @@ LOCAL_FRAME_NAME = "local_frame.json"
 
 def write_local_frame(path: Path, frame: LocalFrame) -> Path:
     """``local_frame.json``: the frame's origin and projection, so a trajectory in it can be taken elsewhere."""
-    doc = {"origin_lat_deg": frame.origin_lat_deg, "origin_lon_deg": frame.origin_lon_deg,
-           "proj4": frame.proj4, "axes": "x east, y north (metres); yaw counter-clockwise from east (radians)"}
+    doc = {
+        "origin_lat_deg": frame.origin_lat_deg,
+        "origin_lon_deg": frame.origin_lon_deg,
+        "proj4": frame.proj4,
+        "axes": "x east, y north (metres); yaw counter-clockwise from east (radians)",
+    }
     return atomic_write_text(Path(path), json.dumps(doc, indent=2) + "\n")
 
 

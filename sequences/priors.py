@@ -81,9 +81,7 @@ def _gauss_markov(times_s: np.ndarray, sigma: float, tau_s: float, rng: np.rando
     return out
 
 
-def gps_prior(
-    ground_truth: np.ndarray, times_s: np.ndarray, model: GpsNoiseModel, rng: np.random.Generator
-) -> np.ndarray:
+def gps_prior(ground_truth: np.ndarray, times_s: np.ndarray, model: GpsNoiseModel, rng: np.random.Generator) -> np.ndarray:
     """(N, 3) poses at (N,) times -> (N, 3) poses as a GPS/compass would report them."""
     gt = np.asarray(ground_truth, dtype=np.float64).reshape(-1, 3)
     t = np.asarray(times_s, dtype=np.float64).reshape(-1)

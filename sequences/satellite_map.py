@@ -48,9 +48,7 @@ class TileGrid:
         """(2, 3) A with [east, north] = A @ [col, row, 1]."""
         h, w = self.size_hw
         m = self.metres_per_pixel
-        return np.array(
-            [[m, 0.0, self.centre_en[0] + (0.5 - w / 2) * m], [0.0, -m, self.centre_en[1] - (0.5 - h / 2) * m]]
-        )
+        return np.array([[m, 0.0, self.centre_en[0] + (0.5 - w / 2) * m], [0.0, -m, self.centre_en[1] - (0.5 - h / 2) * m]])
 
     def corners_en(self) -> np.ndarray:
         """(4, 2) east/north of the tile's outer corners."""
@@ -60,8 +58,7 @@ class TileGrid:
         return np.stack(self.pixel_to_en(col, row), axis=1)
 
     @classmethod
-    def from_north_west(cls, corner_en: tuple[float, float], size_hw: tuple[int, int],
-                        metres_per_pixel: float) -> TileGrid:
+    def from_north_west(cls, corner_en: tuple[float, float], size_hw: tuple[int, int], metres_per_pixel: float) -> TileGrid:
         """The grid whose outer north-west corner (west edge, north edge) is ``corner_en`` (east_m, north_m)."""
         h, w = int(size_hw[0]), int(size_hw[1])
         mpp = float(metres_per_pixel)
@@ -97,8 +94,7 @@ class TileGrid:
         h, w = self.size_hw
         src_h, src_w = src.size_hw
         bx = (self.centre_en[0] - src.centre_en[0]) / src.metres_per_pixel + (0.5 - w / 2) * k + src_w / 2 - 0.5
-        by = ((src.centre_en[1] - self.centre_en[1]) / src.metres_per_pixel + (0.5 - h / 2) * k + src_h / 2 - 0.5
-              + k * row_offset_px)
+        by = (src.centre_en[1] - self.centre_en[1]) / src.metres_per_pixel + (0.5 - h / 2) * k + src_h / 2 - 0.5 + k * row_offset_px
         return np.array([[k, 0.0, bx], [0.0, k, by]], dtype=np.float64)
 
 
@@ -132,9 +128,7 @@ def warp_to_tile(source: np.ndarray, src_px_from_en: np.ndarray, grid: TileGrid)
         A[0, 2] -= c0
         A[1, 2] -= r0
     h, w = grid.size_hw
-    return cv2.warpAffine(
-        source, A[:2], (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT
-    )
+    return cv2.warpAffine(source, A[:2], (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT)
 
 
 class SatelliteMap(ABC):
@@ -145,7 +139,10 @@ class SatelliteMap(ABC):
 
     @abstractmethod
     def cut_tile(
-        self, centre_en: tuple[float, float], size_px: int | tuple[int, int], metres_per_pixel: float,
+        self,
+        centre_en: tuple[float, float],
+        size_px: int | tuple[int, int],
+        metres_per_pixel: float,
         allow_outside: bool = False,
     ) -> SatelliteTile:
         """A north-up tile centred on ``centre_en`` (local east/north metres); ``size_px`` is S or (H, W).

@@ -49,8 +49,9 @@ def tiny_town(tmp_path_factory):
     cross-view tiles and split files. Read it; tests that damage a drive copy it first (``drive_copy``)."""
     from sequences.synthetic.synth import synthesize
 
-    return synthesize(tmp_path_factory.mktemp("tiny") / "town", seed=77, frames=TINY_TOWN_FRAMES, drives=1,
-                      town_size_m=400, cross_view_tiles=True)
+    return synthesize(
+        tmp_path_factory.mktemp("tiny") / "town", seed=77, frames=TINY_TOWN_FRAMES, drives=1, town_size_m=400, cross_view_tiles=True
+    )
 
 
 @pytest.fixture(scope="session")

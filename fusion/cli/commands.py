@@ -31,8 +31,9 @@ from fusion.cli.progress import progress_reporter
 from fusion.graph import GraphConfig
 from fusion.pipeline.refine import RefineConfig
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Satellite-registered trajectory refinement.")
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, help="Satellite-registered trajectory refinement."
+)
 log = logging.getLogger("g2s")
 
 _REFINE, _GRAPH = RefineConfig(), GraphConfig()
@@ -88,8 +89,11 @@ def _clear_errors(interrupted: Callable[..., str] | None = None):
                 raise
             except Exception as e:  # noqa: BLE001 - a bug: one line for the user, the traceback with -v
                 log.debug("traceback of the error", exc_info=True)
-                typer.secho(f"error: internal error ({type(e).__name__}: {e}); run with -v for the traceback and report it",
-                            fg=typer.colors.RED, err=True)
+                typer.secho(
+                    f"error: internal error ({type(e).__name__}: {e}); run with -v for the traceback and report it",
+                    fg=typer.colors.RED,
+                    err=True,
+                )
                 raise typer.Exit(code=1) from None
 
         return run
@@ -107,8 +111,9 @@ def _given(ctx: typer.Context, name: str) -> bool:
 @_clear_errors()
 def info(
     log: Annotated[Path, typer.Argument(help="A KITTI raw drive folder (<date>/<date>_drive_XXXX_sync), or a folder of drives.")],
-    trajectory: Annotated[Path | None, typer.Option(help="Write the log's poses in the local frame to this TUM file "
-                                                         "(with NAME.local_frame.json beside it).")] = None,
+    trajectory: Annotated[
+        Path | None, typer.Option(help="Write the log's poses in the local frame to this TUM file (with NAME.local_frame.json beside it).")
+    ] = None,
     source: Annotated[PoseSource, typer.Option(help="Which poses --trajectory writes.")] = PoseSource.gt,
 ) -> None:
     """What a drive log holds: frames, time span, sensors, the local frame's origin."""
@@ -139,19 +144,32 @@ def synth(
     preset: Annotated[Preset, typer.Option(help="cpu: small images and scans; kitti: 256x1024 images, full scans.")] = Preset.cpu,
     tiles: Annotated[bool, typer.Option(help="Also write cross-view KITTI per-frame tiles and split files.")] = False,
     labels: Annotated[bool, typer.Option(help="Also write the class of every camera pixel (semantic_02/).")] = False,
-    gps_max_error_m: Annotated[float | None, typer.Option(
-        min=0.0, help="Bound the noisy GPS (oxts_noisy/) to this many metres from the truth (labels 'within d m').")] = None,
-    ground_appearance: Annotated[bool, typer.Option(
-        help="Let each drive's camera see the ground's materials in its own light and season, unlike the orthophoto "
-             "(--no-ground-appearance: the orthophoto's albedo, generator version 1's look).")] = True,
+    gps_max_error_m: Annotated[
+        float | None,
+        typer.Option(min=0.0, help="Bound the noisy GPS (oxts_noisy/) to this many metres from the truth (labels 'within d m')."),
+    ] = None,
+    ground_appearance: Annotated[
+        bool,
+        typer.Option(
+            help="Let each drive's camera see the ground's materials in its own light and season, unlike the orthophoto "
+            "(--no-ground-appearance: the orthophoto's albedo, generator version 1's look)."
+        ),
+    ] = True,
 ) -> None:
     """Make a synthetic town: a GeoTIFF orthophoto and drives through it in the KITTI raw layout."""
     from sequences.synthetic.ground_appearance import GroundAppearanceConfig
     from sequences.synthetic.synth import synthesize
 
     summary = synthesize(
-        out, seed=seed, frames=frames, drives=drives, preset=preset.value, cross_view_tiles=tiles,
-        write_labels=labels, progress=progress_reporter(), gps_max_error_m=gps_max_error_m,
+        out,
+        seed=seed,
+        frames=frames,
+        drives=drives,
+        preset=preset.value,
+        cross_view_tiles=tiles,
+        write_labels=labels,
+        progress=progress_reporter(),
+        gps_max_error_m=gps_max_error_m,
         ground_appearance=GroundAppearanceConfig() if ground_appearance else None,
     )
     typer.echo(summary.describe())
@@ -199,16 +217,24 @@ def train_command(
 @app.command()
 @_clear_errors()
 def evaluate(
-    data: Annotated[list[Path], typer.Option("--data", help="A town folder written by g2s synth, or KITTI raw with "
-                                                            "cross-view tiles; repeat for more.")],
+    data: Annotated[
+        list[Path], typer.Option("--data", help="A town folder written by g2s synth, or KITTI raw with cross-view tiles; repeat for more.")
+    ],
     out: Annotated[Path, typer.Option(help="Where to write metrics.json.")],
     checkpoint: Annotated[Path | None, typer.Option(help="A translation-stage run folder (default: the shipped weights).")] = None,
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(min=1, help="Stop after this many frames.")] = None,
-    prior: Annotated[EvaluationPrior, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")] = EvaluationPrior.uniform,
+    prior: Annotated[
+        EvaluationPrior, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")
+    ] = EvaluationPrior.uniform,
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
-    heading: Annotated[Heading | None, typer.Option(help="The method's heading: regressor (the paper's rotation stage), structure "
-                                                         "(edge orientations) or edges (those aligned in place); default: the checkpoint's.")] = None,
+    heading: Annotated[
+        Heading | None,
+        typer.Option(
+            help="The method's heading: regressor (the paper's rotation stage), structure "
+            "(edge orientations) or edges (those aligned in place); default: the checkpoint's."
+        ),
+    ] = None,
 ) -> None:
     """The paper's table (prior, raw-pixel baseline, regressor, method) on held-out frames."""
     from localizer.checkpoint import default_checkpoint
@@ -216,8 +242,14 @@ def evaluate(
     from localizer.evaluate import format_table, write_metrics
 
     rows = run_evaluation(
-        data, default_checkpoint(checkpoint), max_frames=max_frames, every=every, prior=prior.value, prior_seed=prior_seed,
-        progress=progress_reporter(), heading=heading.value if heading else None,
+        data,
+        default_checkpoint(checkpoint),
+        max_frames=max_frames,
+        every=every,
+        prior=prior.value,
+        prior_seed=prior_seed,
+        progress=progress_reporter(),
+        heading=heading.value if heading else None,
     )
     typer.echo(format_table(rows))
     typer.echo(f"wrote {write_metrics(out, rows)}")
@@ -230,30 +262,53 @@ def calibrate(
     checkpoint: Annotated[Path, typer.Option(help="The translation-stage run folder to calibrate; calibration.json is written there.")],
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(min=1, help="Stop after this many frames.")] = None,
-    prior: Annotated[EvaluationPrior, typer.Option(help="uniform: +-20 m / +-10 deg; file: the log's noisy GPS.")] = EvaluationPrior.uniform,
+    prior: Annotated[
+        EvaluationPrior, typer.Option(help="uniform: +-20 m / +-10 deg; file: the log's noisy GPS.")
+    ] = EvaluationPrior.uniform,
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
-    scale_covariance: Annotated[bool, typer.Option(help="Also scale the position covariance where no temperature "
-                                                         "calibrates it (calibrates the NEES; hurts the fused accuracy).")] = False,
-    tail_bins: Annotated[int, typer.Option(min=0, help="Peak-ratio bins of the variances added along and across the heading "
-                                                       "(the errors' heavy tail); 0: none.")] = 4,
+    scale_covariance: Annotated[
+        bool,
+        typer.Option(
+            help="Also scale the position covariance where no temperature calibrates it (calibrates the NEES; hurts the fused accuracy)."
+        ),
+    ] = False,
+    tail_bins: Annotated[
+        int,
+        typer.Option(min=0, help="Peak-ratio bins of the variances added along and across the heading (the errors' heavy tail); 0: none."),
+    ] = 4,
     force: Annotated[bool, typer.Option(help="Replace an existing calibration.json (the previous one is kept beside it).")] = False,
 ) -> None:
     """Fit the measurement model on validation frames so the measurements' NEES averages 3."""
     from fusion.calibration import calibrate_checkpoint, check_calibration_target, save_calibration
 
     check_calibration_target(checkpoint, force)
-    cal = calibrate_checkpoint(checkpoint, data, every, prior.value, prior_seed, max_frames, progress=progress_reporter(),
-                               scale_covariance=scale_covariance, tail_bins=tail_bins)
+    cal = calibrate_checkpoint(
+        checkpoint,
+        data,
+        every,
+        prior.value,
+        prior_seed,
+        max_frames,
+        progress=progress_reporter(),
+        scale_covariance=scale_covariance,
+        tail_bins=tail_bins,
+    )
     tails = ", ".join(f"{math.sqrt(a):.2f} / {math.sqrt(c):.2f}" for a, c in zip(cal.along_heading_var_m2, cal.across_heading_var_m2))
     edges = ", ".join(f"{e:.3g}" for e in cal.tail_peak_ratio_edges) or "none"
-    typer.echo(f"heading lever {cal.heading_lever_m:.2f} m, map offset ({cal.map_offset_en_m[0]:.2f}, {cal.map_offset_en_m[1]:.2f}) m; "
-               f"added sigma along / across the heading per peak-ratio bin (edges {edges}): {tails} m")
-    typer.echo(f"temperature {cal.temperature:.4g}, covariance scale {cal.covariance_scale:.3g}, mode depth {cal.mode_delta_ncc:g} NCC, "
-               f"heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg (+ {math.degrees(math.sqrt(cal.heading_tail_var_rad2)):.2f} deg "
-               f"added in the calibrated covariance; {cal.inliers} inliers of {cal.frames} frames)")
-    typer.echo(f"3-DoF NEES of the inliers: mean {cal.nees_before:.2f} -> {cal.nees_after:.2f}, median "
-               f"{cal.nees_median_before:.2f} -> {cal.nees_median_after:.2f} (a calibrated Gaussian: mean 3, median 2.37); without the {cal.gross_after} "
-               f"gross failures (NEES > 16.3) the mean after is {cal.nees_after_without_gross:.2f} (calibrated: about 3)")
+    typer.echo(
+        f"heading lever {cal.heading_lever_m:.2f} m, map offset ({cal.map_offset_en_m[0]:.2f}, {cal.map_offset_en_m[1]:.2f}) m; "
+        f"added sigma along / across the heading per peak-ratio bin (edges {edges}): {tails} m"
+    )
+    typer.echo(
+        f"temperature {cal.temperature:.4g}, covariance scale {cal.covariance_scale:.3g}, mode depth {cal.mode_delta_ncc:g} NCC, "
+        f"heading sigma {math.degrees(cal.yaw_sigma_rad):.3f} deg (+ {math.degrees(math.sqrt(cal.heading_tail_var_rad2)):.2f} deg "
+        f"added in the calibrated covariance; {cal.inliers} inliers of {cal.frames} frames)"
+    )
+    typer.echo(
+        f"3-DoF NEES of the inliers: mean {cal.nees_before:.2f} -> {cal.nees_after:.2f}, median "
+        f"{cal.nees_median_before:.2f} -> {cal.nees_median_after:.2f} (a calibrated Gaussian: mean 3, median 2.37); without the {cal.gross_after} "
+        f"gross failures (NEES > 16.3) the mean after is {cal.nees_after_without_gross:.2f} (calibrated: about 3)"
+    )
     path, previous = save_calibration(checkpoint, cal, force=force)
     typer.echo(f"wrote {path}" + (f" (the previous calibration is now {previous})" if previous else ""))
 
@@ -261,16 +316,33 @@ def calibrate(
 @app.command("fuse")
 @_clear_errors()
 def fuse_command(
-    odometry: Annotated[list[Path], typer.Option(help="Odometry trajectory (KITTI format in the camera convention, or .tum); repeat for several sequences.")],
+    odometry: Annotated[
+        list[Path], typer.Option(help="Odometry trajectory (KITTI format in the camera convention, or .tum); repeat for several sequences.")
+    ],
     measurements: Annotated[list[Path], typer.Option(help="Measurements, JSON Lines (frame, t, x, y, yaw, cov); one per --odometry.")],
-    out: Annotated[Path, typer.Option(help="Output folder: fused.tum, fused.kitti, covariances.npy, metrics.json (one subfolder per sequence when there are several).")],
-    gt: Annotated[list[Path] | None, typer.Option(help="Ground truth (same format as --odometry), one per sequence: adds the comparison table.")] = None,
-    robust: Annotated[RobustKernel, typer.Option(help="Robust kernel on the measurement factors (gnc: graduated non-convexity, lm only).")] = RobustKernel(_GRAPH.robust_kernel),
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Output folder: fused.tum, fused.kitti, covariances.npy, metrics.json (one subfolder per sequence when there are several)."
+        ),
+    ],
+    gt: Annotated[
+        list[Path] | None, typer.Option(help="Ground truth (same format as --odometry), one per sequence: adds the comparison table.")
+    ] = None,
+    robust: Annotated[
+        RobustKernel, typer.Option(help="Robust kernel on the measurement factors (gnc: graduated non-convexity, lm only).")
+    ] = RobustKernel(_GRAPH.robust_kernel),
     seed: Annotated[int, typer.Option(help="Seed of the simulated GPS for the gps_odometry row.")] = 0,
-    times: Annotated[list[Path] | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry); one per sequence.")] = None,
+    times: Annotated[
+        list[Path] | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry); one per sequence.")
+    ] = None,
     solver: Annotated[Solver, typer.Option(help="lm: batch Levenberg-Marquardt; isam2: incremental, one pose per update.")] = Solver.lm,
-    factor_covariance: Annotated[FactorCovariance, typer.Option(help="core: a measurement line's cov_core where it has one (under the robust "
-                                                                     "kernel), else its cov; calibrated: always cov.")] = FactorCovariance(_GRAPH.factor_covariance),
+    factor_covariance: Annotated[
+        FactorCovariance,
+        typer.Option(
+            help="core: a measurement line's cov_core where it has one (under the robust kernel), else its cov; calibrated: always cov."
+        ),
+    ] = FactorCovariance(_GRAPH.factor_covariance),
 ) -> None:
     """Fuse odometry with per-frame measurements in a GTSAM factor graph (several sequences in one call)."""
     from fusion.metrics import format_table
@@ -295,8 +367,10 @@ def fuse_command(
             typer.echo(format_table(result.metrics))
             fused = result.metrics["fused"]
             if "outliers" in fused:
-                typer.echo(f"measurements rejected {int(fused['measurements_rejected'])} of {int(fused['measurements'])}: "
-                           f"{int(fused['outliers_rejected'])} of {int(fused['outliers'])} outliers, {int(fused['inliers_lost'])} inliers lost")
+                typer.echo(
+                    f"measurements rejected {int(fused['measurements_rejected'])} of {int(fused['measurements'])}: "
+                    f"{int(fused['outliers_rejected'])} of {int(fused['outliers'])} outliers, {int(fused['inliers_lost'])} inliers lost"
+                )
         typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy{', metrics.json' if result.metrics else ''} to {result.out}")
 
 
@@ -315,14 +389,19 @@ def _print_refine_result(result) -> None:
         typer.echo(result.table)
     fused = result.metrics["fused"] if result.metrics else None
     if fused is not None:
-        typer.echo(f"({int(fused['frames'])} frames; {int(fused['measurements_inlier'])} of {int(fused['measurements'])} "
-                   "registrations accepted)")
+        typer.echo(
+            f"({int(fused['frames'])} frames; {int(fused['measurements_inlier'])} of {int(fused['measurements'])} registrations accepted)"
+        )
         if "measurement_nees_mean" in fused:
-            typer.echo(f"measurement NEES of the accepted registrations (calibrated covariance, 3 DoF): mean "
-                       f"{fused['measurement_nees_mean']:.2f}, median {fused['measurement_nees_median']:.2f} (a calibrated Gaussian: 3, 2.37)")
+            typer.echo(
+                f"measurement NEES of the accepted registrations (calibrated covariance, 3 DoF): mean "
+                f"{fused['measurement_nees_mean']:.2f}, median {fused['measurement_nees_median']:.2f} (a calibrated Gaussian: 3, 2.37)"
+            )
     typer.echo(f"registered {result.registered_now} frames now, {len(result.measurements) - result.registered_now} from the cache")
-    typer.echo(f"wrote fused.tum, fused.kitti, local_frame.json, covariances.npy, frames.csv, measurements.jsonl, similarity_maps.npz, "
-               f"trajectories.png, config.json{', metrics.json, table.txt, errors.png' if fused else ''} to {result.out}")
+    typer.echo(
+        f"wrote fused.tum, fused.kitti, local_frame.json, covariances.npy, frames.csv, measurements.jsonl, similarity_maps.npz, "
+        f"trajectories.png, config.json{', metrics.json, table.txt, errors.png' if fused else ''} to {result.out}"
+    )
     if result.recording is not None:
         typer.echo(f"rerun recording: {result.recording} (open it with: g2s view {result.recording})")
 
@@ -330,16 +409,23 @@ def _print_refine_result(result) -> None:
 def _refine_interrupted(out: Path, **_: Any) -> str:
     from fusion.pipeline.registration_cache import cached_frames
 
-    return (f"{cached_frames(out)} registrations are cached in {out / 'registrations'}; "
-            "run the same command again to resume (nothing is registered twice)")
+    return (
+        f"{cached_frames(out)} registrations are cached in {out / 'registrations'}; "
+        "run the same command again to resume (nothing is registered twice)"
+    )
 
 
 #: g2s refine's options that set a RefineConfig field: (option name, field, how the option's value becomes the field's).
 _REFINE_FIELDS: tuple[tuple[str, str, Callable[[Any], Any]], ...] = (
-    ("odometry", "odometry", str), ("every", "keyframe_every", int), ("robust", "robust_kernel", lambda v: v.value),
-    ("max_frames", "max_frames", lambda v: v), ("prior", "prior", lambda v: v.value), ("gps", "use_gps", bool),
+    ("odometry", "odometry", str),
+    ("every", "keyframe_every", int),
+    ("robust", "robust_kernel", lambda v: v.value),
+    ("max_frames", "max_frames", lambda v: v),
+    ("prior", "prior", lambda v: v.value),
+    ("gps", "use_gps", bool),
     ("satellite_features", "satellite_features", lambda v: v.value),
-    ("factor_covariance", "factor_covariance", lambda v: v.value), ("heading", "heading", lambda v: v.value if v else None),
+    ("factor_covariance", "factor_covariance", lambda v: v.value),
+    ("heading", "heading", lambda v: v.value if v else None),
 )
 
 
@@ -359,23 +445,51 @@ def refine(
     log: Annotated[Path, typer.Argument(help="A drive folder in the KITTI raw layout (what g2s synth writes, or a real one).")],
     map: Annotated[Path, typer.Option("--map", help="A GeoTIFF orthophoto, or a cross-view satmap/ folder.")],
     out: Annotated[Path, typer.Option(help="Output folder (resumed if it holds this refinement's registrations).")],
-    config: Annotated[Path | None, typer.Option(help="A refine config (JSON: RefineConfig fields, or a run folder's config.json); "
-                                                     "options given here override it.")] = None,
-    odometry: Annotated[str, typer.Option(metavar=ODOMETRY_METAVAR, parser=odometry_source,
-                                          help="kiss-icp (the log's lidar), oxts (dead reckoning), or a trajectory file.")] = _REFINE.odometry,
+    config: Annotated[
+        Path | None,
+        typer.Option(help="A refine config (JSON: RefineConfig fields, or a run folder's config.json); options given here override it."),
+    ] = None,
+    odometry: Annotated[
+        str,
+        typer.Option(
+            metavar=ODOMETRY_METAVAR,
+            parser=odometry_source,
+            help="kiss-icp (the log's lidar), oxts (dead reckoning), or a trajectory file.",
+        ),
+    ] = _REFINE.odometry,
     checkpoint: Annotated[Path | None, typer.Option(help="A calibrated translation-stage run (default: the shipped weights).")] = None,
-    every: Annotated[int, typer.Option(min=1, help="Register every k-th frame (keyframes); odometry carries the rest.")] = _REFINE.keyframe_every,
-    robust: Annotated[RobustKernel, typer.Option(help="Robust kernel on the registrations (gnc: graduated non-convexity).")] = RobustKernel(_REFINE.robust_kernel),
+    every: Annotated[
+        int, typer.Option(min=1, help="Register every k-th frame (keyframes); odometry carries the rest.")
+    ] = _REFINE.keyframe_every,
+    robust: Annotated[RobustKernel, typer.Option(help="Robust kernel on the registrations (gnc: graduated non-convexity).")] = RobustKernel(
+        _REFINE.robust_kernel
+    ),
     max_frames: Annotated[int | None, typer.Option(min=1, help="Refine only the first N frames.")] = _REFINE.max_frames,
-    prior: Annotated[RefinePrior, typer.Option(help="auto: oxts_noisy/ where present, else the GPS model; file; gps; uniform.")] = RefinePrior(_REFINE.prior),
-    gps: Annotated[bool, typer.Option(help="Also use the log's GPS/compass priors as factors (default: registrations and odometry only).")] = _REFINE.use_gps,
-    satellite_features: Annotated[SatelliteFeatures, typer.Option(help="per-frame: each tile through the extractors (the paper's, per pair); "
-                                                                       "per-area: once per map block, shared by the frames (faster; less accurate "
-                                                                       "with the shipped weights).")] = SatelliteFeatures(_REFINE.satellite_features),
-    factor_covariance: Annotated[FactorCovariance, typer.Option(help="core: a right registration's covariance under the robust kernel; "
-                                                                     "calibrated: the tail-widened one (NEES 3).")] = FactorCovariance(_REFINE.factor_covariance),
-    heading: Annotated[Heading | None, typer.Option(help="The registrations' heading: regressor (the paper's rotation stage), structure "
-                                                         "(edge orientations) or edges (those aligned in place); default: the checkpoint's.")] = None,
+    prior: Annotated[
+        RefinePrior, typer.Option(help="auto: oxts_noisy/ where present, else the GPS model; file; gps; uniform.")
+    ] = RefinePrior(_REFINE.prior),
+    gps: Annotated[
+        bool, typer.Option(help="Also use the log's GPS/compass priors as factors (default: registrations and odometry only).")
+    ] = _REFINE.use_gps,
+    satellite_features: Annotated[
+        SatelliteFeatures,
+        typer.Option(
+            help="per-frame: each tile through the extractors (the paper's, per pair); "
+            "per-area: once per map block, shared by the frames (faster; less accurate "
+            "with the shipped weights)."
+        ),
+    ] = SatelliteFeatures(_REFINE.satellite_features),
+    factor_covariance: Annotated[
+        FactorCovariance,
+        typer.Option(help="core: a right registration's covariance under the robust kernel; calibrated: the tail-widened one (NEES 3)."),
+    ] = FactorCovariance(_REFINE.factor_covariance),
+    heading: Annotated[
+        Heading | None,
+        typer.Option(
+            help="The registrations' heading: regressor (the paper's rotation stage), structure "
+            "(edge orientations) or edges (those aligned in place); default: the checkpoint's."
+        ),
+    ] = None,
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
@@ -383,8 +497,17 @@ def refine(
     """Refine a drive log against a satellite map: registrations, calibrated measurements, odometry, factor graph."""
     from fusion.pipeline.refine import refine as run_refine
 
-    values = dict(odometry=odometry, every=every, robust=robust, max_frames=max_frames, prior=prior, gps=gps,
-                  satellite_features=satellite_features, factor_covariance=factor_covariance, heading=heading)
+    values = dict(
+        odometry=odometry,
+        every=every,
+        robust=robust,
+        max_frames=max_frames,
+        prior=prior,
+        gps=gps,
+        satellite_features=satellite_features,
+        factor_covariance=factor_covariance,
+        heading=heading,
+    )
     cfg = refine_config(ctx, config, values)
     result = run_refine(log, map, out, checkpoint, cfg, progress=progress_reporter(), recorder=_recorder(rrd, spawn, serve))
     _print_refine_result(result)
@@ -403,7 +526,9 @@ def demo(
 
     result = run_demo(out, frames=frames, seed=seed, record=rrd, progress=progress_reporter())
     _print_refine_result(result.refined)
-    typer.echo(f"demo took {result.seconds:.0f} s (town {result.town_seconds:.0f} s, refinement {result.seconds - result.town_seconds:.0f} s)")
+    typer.echo(
+        f"demo took {result.seconds:.0f} s (town {result.town_seconds:.0f} s, refinement {result.seconds - result.town_seconds:.0f} s)"
+    )
 
 
 @app.command()

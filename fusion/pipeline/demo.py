@@ -37,12 +37,19 @@ def demo_town(out: Path, frames: int, seed: int, progress=None) -> tuple[Path, f
     return drive, time.perf_counter() - started
 
 
-def run_demo(out: Path = Path("g2s-demo"), frames: int = 300, seed: int = DEMO_SEED, record: bool = True,
-             checkpoint: Path | None = None, progress=None) -> DemoResult:
+def run_demo(
+    out: Path = Path("g2s-demo"),
+    frames: int = 300,
+    seed: int = DEMO_SEED,
+    record: bool = True,
+    checkpoint: Path | None = None,
+    progress=None,
+) -> DemoResult:
     started = time.perf_counter()
     drive, town_seconds = demo_town(out, frames, seed, progress)
     town = drive.parents[2]
     recorder = RerunRecorder(save=Path(out) / "demo.rrd") if record else NullRecorder()
-    result = refine(drive, town / "map" / "orthophoto.tif", Path(out) / "refined", checkpoint,
-                    RefineConfig(), progress=progress, recorder=recorder)
+    result = refine(
+        drive, town / "map" / "orthophoto.tif", Path(out) / "refined", checkpoint, RefineConfig(), progress=progress, recorder=recorder
+    )
     return DemoResult(town, result, time.perf_counter() - started, town_seconds)

@@ -100,11 +100,16 @@ def _local_frame(files: SequenceFiles, origin: tuple[float, float] | None) -> Lo
             continue
         if frame is None:
             frame = beside
-        elif max(abs(beside.origin_lat_deg - frame.origin_lat_deg), abs(beside.origin_lon_deg - frame.origin_lon_deg)) > ORIGIN_TOLERANCE_DEG:
-            raise DataError(files.measurements, f"measurements in the local frame at lat {frame.origin_lat_deg:.9f}, lon "
-                                                f"{frame.origin_lon_deg:.9f}, but {path} is in the one at lat "
-                                                f"{beside.origin_lat_deg:.9f}, lon {beside.origin_lon_deg:.9f}: "
-                                                "both must be in the same local frame")
+        elif (
+            max(abs(beside.origin_lat_deg - frame.origin_lat_deg), abs(beside.origin_lon_deg - frame.origin_lon_deg)) > ORIGIN_TOLERANCE_DEG
+        ):
+            raise DataError(
+                files.measurements,
+                f"measurements in the local frame at lat {frame.origin_lat_deg:.9f}, lon "
+                f"{frame.origin_lon_deg:.9f}, but {path} is in the one at lat "
+                f"{beside.origin_lat_deg:.9f}, lon {beside.origin_lon_deg:.9f}: "
+                "both must be in the same local frame",
+            )
     return frame
 
 
@@ -123,9 +128,12 @@ def _read_sequence(files: SequenceFiles, factor_cov: str = "core") -> _Sequence:
     off = [(r.frame, r.t_s, times[r.frame]) for r in records if abs(r.t_s - times[r.frame]) > TIME_TOLERANCE_S]
     if off:
         f, t, t_odo = off[0]
-        raise DataError(files.measurements, f"{len(off)} measurements disagree with the odometry's timestamps by more than "
-                                            f"{TIME_TOLERANCE_S} s (first: frame {f} at t = {t:.3f} s, odometry pose {f} at "
-                                            f"{t_odo:.3f} s); frames are matched by index, so both files must describe the same poses")
+        raise DataError(
+            files.measurements,
+            f"{len(off)} measurements disagree with the odometry's timestamps by more than "
+            f"{TIME_TOLERANCE_S} s (first: frame {f} at t = {t:.3f} s, odometry pose {f} at "
+            f"{t_odo:.3f} s); frames are matched by index, so both files must describe the same poses",
+        )
     accepted = {r.frame: (r.pose, factor_covariance(r.cov, r.cov_core, factor_cov)) for r in records if r.quality.get("inlier", True)}
     gt = None
     if files.ground_truth is not None:
@@ -152,8 +160,12 @@ def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: Gra
     per_frame = np.full((n, 3), np.nan)
     for r in seq.records:
         per_frame[r.frame] = r.pose
-    estimates = {"odometry": odometry_only, "gps_odometry": _gps_row(relative, seq.gt, seq.times_s, config, seed),
-                 "per_frame": per_frame, "fused": result.poses}
+    estimates = {
+        "odometry": odometry_only,
+        "gps_odometry": _gps_row(relative, seq.gt, seq.times_s, config, seed),
+        "per_frame": per_frame,
+        "fused": result.poses,
+    }
     rows = comparison_rows(estimates, seq.gt, result.covariances)
     rows["fused"].update(_rejections(seq.records, result.poses, result.covariances))
     atomic_write_text(out / "metrics.json", json.dumps(rows, indent=2) + "\n")
@@ -161,7 +173,11 @@ def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: Gra
 
 
 def fuse_files(
-    odometry: Path, measurements: Path, out: Path, ground_truth: Path | None = None, config: GraphConfig = GraphConfig(),
+    odometry: Path,
+    measurements: Path,
+    out: Path,
+    ground_truth: Path | None = None,
+    config: GraphConfig = GraphConfig(),
     seed: int = 0,
     times: Path | None = None,
     solver: str = "lm",
@@ -175,7 +191,11 @@ def fuse_files(
 
 
 def fuse_sequence_files(
-    sequences: list[SequenceFiles], outs: list[Path], config: GraphConfig = GraphConfig(), seed: int = 0, solver: str = "lm",
+    sequences: list[SequenceFiles],
+    outs: list[Path],
+    config: GraphConfig = GraphConfig(),
+    seed: int = 0,
+    solver: str = "lm",
 ) -> list[FuseOutputs]:
     """Several sequences in one call: all are read and checked first, then solved (batch: in one graph;
     iSAM2: one after another), then each is written into its own folder of ``outs``."""

@@ -106,8 +106,7 @@ class RefineConfig:
         self.graph()  # checks the robust kernel
 
     def graph(self) -> GraphConfig:
-        return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise,
-                           factor_covariance=self.factor_covariance)
+        return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise, factor_covariance=self.factor_covariance)
 
     def heading_floor_deg(self, heading: str) -> float:
         """The floor of the heading measurements' sigma for registrations made at ``heading``."""
@@ -178,6 +177,7 @@ class RefineResult:
 
 # Inputs ------------------------------------------------------------------------------------------------
 
+
 def _file_digest(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -209,8 +209,9 @@ def open_inputs(log_dir: Path, map_path: Path, checkpoint: Path | None, config: 
     n = len(log_) if config.max_frames is None else min(len(log_), config.max_frames)
     odometry_file = None
     if config.odometry == "kiss-icp" and not log_.has_lidar:
-        raise DataError(log_.drive_dir, "--odometry kiss-icp needs velodyne_points/, which this log lacks; "
-                                        "use --odometry oxts or a trajectory file")
+        raise DataError(
+            log_.drive_dir, "--odometry kiss-icp needs velodyne_points/, which this log lacks; use --odometry oxts or a trajectory file"
+        )
     if config.odometry == "oxts" and not log_.has_ground_truth:
         raise DataError(log_.drive_dir, "--odometry oxts integrates oxts/ (speed and yaw rate), which this log lacks")
     if config.odometry not in ODOMETRY_SOURCES:
@@ -222,20 +223,35 @@ def open_inputs(log_dir: Path, map_path: Path, checkpoint: Path | None, config: 
     keyframes = list(range(0, n, config.keyframe_every))
     inside = [i for i in keyframes if satellite.covers(TileGrid(tuple(priors[i, :2]), (g.satellite_px,) * 2, g.satellite_mpp))]
     if not inside:
-        raise DataError(Path(map_path), f"does not cover the drive: no keyframe's {g.satellite_px}-px tile at "
-                                        f"{g.satellite_mpp} m/px lies inside it ({log_.drive_dir.name}, {len(keyframes)} keyframes)")
+        raise DataError(
+            Path(map_path),
+            f"does not cover the drive: no keyframe's {g.satellite_px}-px tile at "
+            f"{g.satellite_mpp} m/px lies inside it ({log_.drive_dir.name}, {len(keyframes)} keyframes)",
+        )
     if len(inside) < len(keyframes):
-        log.warning("%d of %d keyframes have tiles reaching outside %s: they get no registration (odometry carries them)",
-                    len(keyframes) - len(inside), len(keyframes), Path(map_path).name)
+        log.warning(
+            "%d of %d keyframes have tiles reaching outside %s: they get no registration (odometry carries them)",
+            len(keyframes) - len(inside),
+            len(keyframes),
+            Path(map_path).name,
+        )
     return RefineInputs(log_, satellite, localizer, calibration, checkpoint, n, inside, odometry_file)
 
 
 def registration_identity(log_dir: Path, map_path: Path, inputs: RefineInputs, config: RefineConfig) -> dict[str, Any]:
     """What a cached registration depends on: a cache of another identity does not apply."""
     ckpt_file = inputs.checkpoint / CHECKPOINT_NAME if inputs.checkpoint.is_dir() else inputs.checkpoint
-    return _jsonable({"log": str(Path(log_dir).resolve()), "map": str(Path(map_path).resolve()),
-                      "checkpoint_sha256": _file_digest(ckpt_file), "localizer": inputs.localizer.config.to_dict(),
-                      "prior": config.prior, "prior_seed": config.prior_seed, "satellite_features": _features_mode(inputs, config)})
+    return _jsonable(
+        {
+            "log": str(Path(log_dir).resolve()),
+            "map": str(Path(map_path).resolve()),
+            "checkpoint_sha256": _file_digest(ckpt_file),
+            "localizer": inputs.localizer.config.to_dict(),
+            "prior": config.prior,
+            "prior_seed": config.prior_seed,
+            "satellite_features": _features_mode(inputs, config),
+        }
+    )
 
 
 def _features_mode(inputs: RefineInputs, config: RefineConfig) -> str:
@@ -245,8 +261,10 @@ def _features_mode(inputs: RefineInputs, config: RefineConfig) -> str:
 
 # Registrations ----------------------------------------------------------------------------------------
 
-def registrations(inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None,
-                  per_area: bool = False) -> Iterator[tuple[Registration, bool]]:
+
+def registrations(
+    inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None, per_area: bool = False
+) -> Iterator[tuple[Registration, bool]]:
     """Each keyframe's registration, from the cache where it is there, else registered and cached at once;
     -> (registration without its inspection images, whether it was computed now).
 
@@ -265,14 +283,21 @@ def registrations(inputs: RefineInputs, out: Path, keyframes: list[int], progres
             p = frame.prior
             if area is None:
                 tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
-                reg = inputs.localizer.register(frame, tile, keep_views=True, detail_tile=inputs.localizer.detail_tile(inputs.satellite, tile))
+                reg = inputs.localizer.register(
+                    frame, tile, keep_views=True, detail_tile=inputs.localizer.detail_tile(inputs.satellite, tile)
+                )
             else:
                 features = area.tile((p.x_m, p.y_m), rotation=inputs.localizer.config.heading == "regressor")
                 tile = None  # the no-learning headings read the tile's pixels: cut at the features' lattice point
                 if inputs.localizer.config.heading in HEADINGS_FROM_TILE_PIXELS:
                     tile = inputs.satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
-                reg = inputs.localizer.register(frame, tile, keep_views=True, features=features,
-                                                detail_tile=None if tile is None else inputs.localizer.detail_tile(inputs.satellite, tile))
+                reg = inputs.localizer.register(
+                    frame,
+                    tile,
+                    keep_views=True,
+                    features=features,
+                    detail_tile=None if tile is None else inputs.localizer.detail_tile(inputs.satellite, tile),
+                )
             cache.save_registration(path, reg)
             reg = replace(reg, views=None)
         yield reg, computed
@@ -283,15 +308,43 @@ def registrations(inputs: RefineInputs, out: Path, keyframes: list[int], progres
 # Outputs ----------------------------------------------------------------------------------------------
 
 FRAME_COLUMNS = (
-    "frame", "t", "prior_x", "prior_y", "prior_yaw", "per_frame_x", "per_frame_y", "per_frame_yaw",
-    "fused_x", "fused_y", "fused_yaw", "fused_cov_xx", "fused_cov_xy", "fused_cov_yy", "fused_cov_yawyaw",
-    "meas_cov_xx", "meas_cov_xy", "meas_cov_yy", "meas_cov_yawyaw", "peak_ratio", "entropy", "mode_mass", "inlier",
-    "gt_x", "gt_y", "gt_yaw",
+    "frame",
+    "t",
+    "prior_x",
+    "prior_y",
+    "prior_yaw",
+    "per_frame_x",
+    "per_frame_y",
+    "per_frame_yaw",
+    "fused_x",
+    "fused_y",
+    "fused_yaw",
+    "fused_cov_xx",
+    "fused_cov_xy",
+    "fused_cov_yy",
+    "fused_cov_yawyaw",
+    "meas_cov_xx",
+    "meas_cov_xy",
+    "meas_cov_yy",
+    "meas_cov_yawyaw",
+    "peak_ratio",
+    "entropy",
+    "mode_mass",
+    "inlier",
+    "gt_x",
+    "gt_y",
+    "gt_yaw",
 )
 
 
-def write_frames_csv(path: Path, times_s: np.ndarray, priors: np.ndarray, fused: FusionResult,
-                     measurements: dict[int, PoseMeasurement], gt: np.ndarray | None) -> Path:
+def write_frames_csv(
+    path: Path,
+    times_s: np.ndarray,
+    priors: np.ndarray,
+    fused: FusionResult,
+    measurements: dict[int, PoseMeasurement],
+    gt: np.ndarray | None,
+) -> Path:
     """One row per frame: prior, per-frame estimate (keyframes), fused pose, covariances, quality, inlier flag."""
     buffer = io.StringIO()
     writer = csv.writer(buffer)
@@ -300,12 +353,17 @@ def write_frames_csv(path: Path, times_s: np.ndarray, priors: np.ndarray, fused:
     for i in range(len(fused.poses)):
         m = measurements.get(i)
         c = fused.covariances[i]
-        row = [i, f"{times_s[i]:.6f}", *(f"{v:.4f}" for v in priors[i]),
-               *((f"{m.x_m:.4f}", f"{m.y_m:.4f}", f"{m.yaw_rad:.6f}") if m else ("", "", "")),
-               *(f"{v:.4f}" for v in fused.poses[i]), *(f"{v:.6g}" for v in (c[0, 0], c[0, 1], c[1, 1], c[2, 2])),
-               *((f"{v:.6g}" for v in (m.cov[0, 0], m.cov[0, 1], m.cov[1, 1], m.cov[2, 2])) if m else nan4),
-               *((f"{m.peak_ratio:.4g}", f"{m.entropy:.4f}", f"{m.mode_mass:.4f}", int(m.inlier)) if m else nan4),
-               *((f"{v:.4f}" for v in gt[i]) if gt is not None else ("", "", ""))]
+        row = [
+            i,
+            f"{times_s[i]:.6f}",
+            *(f"{v:.4f}" for v in priors[i]),
+            *((f"{m.x_m:.4f}", f"{m.y_m:.4f}", f"{m.yaw_rad:.6f}") if m else ("", "", "")),
+            *(f"{v:.4f}" for v in fused.poses[i]),
+            *(f"{v:.6g}" for v in (c[0, 0], c[0, 1], c[1, 1], c[2, 2])),
+            *((f"{v:.6g}" for v in (m.cov[0, 0], m.cov[0, 1], m.cov[1, 1], m.cov[2, 2])) if m else nan4),
+            *((f"{m.peak_ratio:.4g}", f"{m.entropy:.4f}", f"{m.mode_mass:.4f}", int(m.inlier)) if m else nan4),
+            *((f"{v:.4f}" for v in gt[i]) if gt is not None else ("", "", "")),
+        ]
         writer.writerow(row)
     return atomic_write_text(path, buffer.getvalue())
 
@@ -318,8 +376,14 @@ def write_similarity_maps(path: Path, maps: SimilarityMaps) -> Path:
 
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:  # straight to the file: no second copy of the maps in memory
-            np.savez_compressed(f, maps=maps.maps, frames=maps.frames, tile_centre_en=maps.tile_centre_en,
-                                crop_rc=np.array([g.crop_row, g.crop_col]), metres_per_cell=np.array(g.metres_per_cell))
+            np.savez_compressed(
+                f,
+                maps=maps.maps,
+                frames=maps.frames,
+                tile_centre_en=maps.tile_centre_en,
+                crop_rc=np.array([g.crop_row, g.crop_col]),
+                metres_per_cell=np.array(g.metres_per_cell),
+            )
 
     return atomic_write(path, write)
 
@@ -354,14 +418,23 @@ def _measurement_nees(measurements: list[PoseMeasurement], gt: np.ndarray) -> di
 
 # The pipeline -----------------------------------------------------------------------------------------
 
+
 class RefinePipeline:
     """One drive log refined against a satellite map (the module's steps, in order, by :meth:`run`).
 
     ``recorder``: a ``fusion.viz`` recorder (rerun) or None; ``progress(step, done, total)`` is called as work is done.
     """
 
-    def __init__(self, log_dir: Path, map_path: Path, out: Path, checkpoint: Path | None = None,
-                 config: RefineConfig = RefineConfig(), progress: Progress | None = None, recorder=None) -> None:
+    def __init__(
+        self,
+        log_dir: Path,
+        map_path: Path,
+        out: Path,
+        checkpoint: Path | None = None,
+        config: RefineConfig = RefineConfig(),
+        progress: Progress | None = None,
+        recorder=None,
+    ) -> None:
         self.log_dir, self.map_path, self.out = Path(log_dir), Path(map_path), Path(out)
         self.checkpoint, self.config, self.progress, self.recorder = checkpoint, config, progress, recorder
 
@@ -377,8 +450,9 @@ class RefinePipeline:
         self._write_plots()
         self._write_config()
         self._write_recording()
-        return RefineResult(self.out, self.fused.poses, self.fused.covariances, self.measurements, self.metrics,
-                            self.registered_now, self.recording)
+        return RefineResult(
+            self.out, self.fused.poses, self.fused.covariances, self.measurements, self.metrics, self.registered_now, self.recording
+        )
 
     # 1-2. Inputs and the output folder
     def _open_inputs(self) -> None:
@@ -396,10 +470,19 @@ class RefinePipeline:
         from fusion import __version__
 
         ident = registration_identity(self.log_dir, self.map_path, self.inputs, self.config)
-        return _jsonable({"g2s_version": __version__, "log": ident["log"], "map": ident["map"],
-                          "checkpoint": str(self.inputs.checkpoint.resolve()), "checkpoint_sha256": ident["checkpoint_sha256"],
-                          "refine": asdict(self.config), "graph": asdict(self.config.graph()), "measurement": asdict(self.rules),
-                          "localizer": self.inputs.localizer.config.to_dict()})
+        return _jsonable(
+            {
+                "g2s_version": __version__,
+                "log": ident["log"],
+                "map": ident["map"],
+                "checkpoint": str(self.inputs.checkpoint.resolve()),
+                "checkpoint_sha256": ident["checkpoint_sha256"],
+                "refine": asdict(self.config),
+                "graph": asdict(self.config.graph()),
+                "measurement": asdict(self.rules),
+                "localizer": self.inputs.localizer.config.to_dict(),
+            }
+        )
 
     def _check_output_folder(self) -> None:
         out = self.out
@@ -412,9 +495,13 @@ class RefinePipeline:
                 raise DataError(path, f"unreadable ({e}); pick another --out or remove the file") from None
             keys = [k for k in cache.differing_keys(stored, wanted) if k != "g2s_version"]
             if keys:
-                raise DataError(out, "holds the results of a different refinement (" + cache.describe_differences(stored, wanted, keys)
-                                + "); pick another --out, or remove its config.json to refine into it again "
-                                  "(the registrations that still apply are kept)")
+                raise DataError(
+                    out,
+                    "holds the results of a different refinement ("
+                    + cache.describe_differences(stored, wanted, keys)
+                    + "); pick another --out, or remove its config.json to refine into it again "
+                    "(the registrations that still apply are kept)",
+                )
         elif out.exists() and not (cache.cache_dir(out) / cache.IDENTITY_NAME).is_file() and any(out.iterdir()):
             raise DataError(out, "exists and is not a g2s refine output folder; pick another --out")
         cache.check_identity(out, registration_identity(self.log_dir, self.map_path, self.inputs, self.config))
@@ -432,9 +519,11 @@ class RefinePipeline:
         per_area = _features_mode(inputs, self.config) == "per-area"
         for j, (reg, now) in enumerate(registrations(inputs, self.out, keyframes, self.progress, per_area)):
             if reg.similarity.shape != maps.shape[1:]:
-                raise DataError(cache.cache_path(self.out, reg.frame_index),
-                                f"a {reg.similarity.shape} similarity map; this model's {geometry.satellite_px}-px tiles "
-                                f"give {maps.shape[1:]} (a cache of another checkpoint?)")
+                raise DataError(
+                    cache.cache_path(self.out, reg.frame_index),
+                    f"a {reg.similarity.shape} similarity map; this model's {geometry.satellite_px}-px tiles "
+                    f"give {maps.shape[1:]} (a cache of another checkpoint?)",
+                )
             maps[j], centres[j] = reg.similarity, reg.tile_centre_en
             self.measurements.append(measurement_from_registration(reg, float(self.times[reg.frame_index]), self.rules))
             self.registered_now += now
@@ -442,10 +531,17 @@ class RefinePipeline:
 
     def _write_measurements(self) -> None:
         frame = self.inputs.log.local_frame
-        records = [MeasurementRecord(m.frame, m.t_s, np.array([m.x_m, m.y_m, m.yaw_rad]), m.cov,
-                                     {"peak_ratio": m.peak_ratio, "entropy": m.entropy, "mode_mass": m.mode_mass, "inlier": m.inlier},
-                                     m.core_cov)
-                   for m in self.measurements]
+        records = [
+            MeasurementRecord(
+                m.frame,
+                m.t_s,
+                np.array([m.x_m, m.y_m, m.yaw_rad]),
+                m.cov,
+                {"peak_ratio": m.peak_ratio, "entropy": m.entropy, "mode_mass": m.mode_mass, "inlier": m.inlier},
+                m.core_cov,
+            )
+            for m in self.measurements
+        ]
         write_measurements(self.out / "measurements.jsonl", records, (frame.origin_lat_deg, frame.origin_lon_deg))
         write_similarity_maps(self.out / "similarity_maps.npz", self.maps)
 
@@ -517,26 +613,36 @@ class RefinePipeline:
         per_frame = np.full((n, 3), np.nan)
         for m in self.measurements:
             per_frame[m.frame] = (m.x_m, m.y_m, m.yaw_rad)
-        self.estimates = {"odometry": _anchored(self.priors[0], self.relative),
-                          "gps_odometry": gps_odometry_poses(self.relative, self.priors, self.config.graph()),
-                          "per_frame": per_frame, "fused": self.fused.poses}
+        self.estimates = {
+            "odometry": _anchored(self.priors[0], self.relative),
+            "gps_odometry": gps_odometry_poses(self.relative, self.priors, self.config.graph()),
+            "per_frame": per_frame,
+            "fused": self.fused.poses,
+        }
         self.metrics = None
         if self.gt is None:
             return
         self.metrics = comparison_rows(self.estimates, self.gt, self.fused.covariances)
         keyframes_all = len(range(0, n, self.config.keyframe_every))
-        self.metrics["fused"].update({"measurements": float(len(self.measurements)), "measurements_inlier": float(len(self.accepted)),
-                                      "keyframes_outside_map": float(keyframes_all - len(self.inputs.keyframes)),
-                                      **_measurement_nees(self.measurements, self.gt)})
+        self.metrics["fused"].update(
+            {
+                "measurements": float(len(self.measurements)),
+                "measurements_inlier": float(len(self.accepted)),
+                "keyframes_outside_map": float(keyframes_all - len(self.inputs.keyframes)),
+                **_measurement_nees(self.measurements, self.gt),
+            }
+        )
         atomic_write_text(self.out / "metrics.json", json.dumps(self.metrics, indent=2) + "\n")
         atomic_write_text(self.out / "table.txt", format_table(self.metrics) + "\n")
         write_error_curves(self.out / "errors.png", self.estimates, self.gt)
 
     # 9. Plots, config, recording
     def _write_plots(self) -> None:
-        write_trajectory_plot(self.out / "trajectories.png", self.inputs.satellite,
-                              {"ground_truth": self.gt, "gps_prior": self.priors, "per_frame": self.estimates["per_frame"],
-                               "fused": self.fused.poses})
+        write_trajectory_plot(
+            self.out / "trajectories.png",
+            self.inputs.satellite,
+            {"ground_truth": self.gt, "gps_prior": self.priors, "per_frame": self.estimates["per_frame"], "fused": self.fused.poses},
+        )
 
     def _write_config(self) -> None:
         atomic_write_text(self.out / CONFIG_NAME, json.dumps(self.effective_config(), indent=2) + "\n")
@@ -550,9 +656,17 @@ class RefinePipeline:
         def registration(i: int) -> Registration | None:
             return cache.load_cached(cache.cache_path(self.out, i), views=True) if i in keyframes else None
 
-        self.recording = self.recorder.log_refinement(self.inputs.log, self.inputs.satellite, self.inputs.localizer.config.geometry,
-                                                      registration, self.measurements, self.estimates,
-                                                      self.fused.covariances, self.gt, self.progress)
+        self.recording = self.recorder.log_refinement(
+            self.inputs.log,
+            self.inputs.satellite,
+            self.inputs.localizer.config.geometry,
+            registration,
+            self.measurements,
+            self.estimates,
+            self.fused.covariances,
+            self.gt,
+            self.progress,
+        )
 
 
 def _read_json(path: Path) -> Any:
@@ -574,8 +688,13 @@ def _jsonable(value: Any) -> Any:
 
 
 def refine(
-    log_dir: Path, map_path: Path, out: Path, checkpoint: Path | None = None, config: RefineConfig = RefineConfig(),
-    progress: Progress | None = None, recorder=None,
+    log_dir: Path,
+    map_path: Path,
+    out: Path,
+    checkpoint: Path | None = None,
+    config: RefineConfig = RefineConfig(),
+    progress: Progress | None = None,
+    recorder=None,
 ) -> RefineResult:
     """Refine one drive log against a satellite map (:class:`RefinePipeline`); returns what it wrote."""
     return RefinePipeline(log_dir, map_path, out, checkpoint, config, progress, recorder).run()

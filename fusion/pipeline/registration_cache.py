@@ -77,8 +77,12 @@ def check_identity(out: Path, identity: dict[str, Any]) -> None:
             raise DataError(path, f"unreadable registration cache identity ({e}); remove {cache_dir(out)} to register again") from None
         keys = differing_keys(stored, identity)
         if keys:
-            raise DataError(Path(out), "holds registrations of another setup (" + describe_differences(stored, identity, keys)
-                            + "); pick another --out, or remove its registrations/ folder to register again")
+            raise DataError(
+                Path(out),
+                "holds registrations of another setup ("
+                + describe_differences(stored, identity, keys)
+                + "); pick another --out, or remove its registrations/ folder to register again",
+            )
         return
     cache_dir(out).mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(identity, indent=2) + "\n")
@@ -88,15 +92,21 @@ def save_registration(path: Path, reg: Registration) -> None:
     """One registration (and its inspection images where it has them), atomically."""
     g = reg.grid
     arrays = {
-        "frame": np.array(reg.frame_index), "similarity": reg.similarity,
+        "frame": np.array(reg.frame_index),
+        "similarity": reg.similarity,
         "grid": np.array([g.size_hw[0], g.size_hw[1], g.crop_row, g.crop_col, g.metres_per_cell], dtype=np.float64),
-        "tile_centre_en": np.array(reg.tile_centre_en), "prior": reg.prior.as_array(), "yaw": np.array(reg.yaw_rad),
+        "tile_centre_en": np.array(reg.tile_centre_en),
+        "prior": reg.prior.as_array(),
+        "yaw": np.array(reg.yaw_rad),
         "regressor_pose": np.full(3, np.nan) if reg.regressor_pose is None else reg.regressor_pose.as_array(),
         "pose": reg.pose.as_array(),
     }
     if reg.views is not None:
-        arrays.update(confidence=reg.views.confidence.astype(np.float16), overhead=reg.views.overhead.astype(np.float16),
-                      overhead_mask=reg.views.overhead_mask)
+        arrays.update(
+            confidence=reg.views.confidence.astype(np.float16),
+            overhead=reg.views.overhead.astype(np.float16),
+            overhead_mask=reg.views.overhead_mask,
+        )
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **arrays)
     atomic_write_bytes(path, buffer.getvalue())
@@ -116,9 +126,12 @@ def load_registration(path: Path, views: bool = True) -> Registration:
     with np.load(path) as z:
         h, w, r, c, mpc = z["grid"]
         return Registration(
-            frame_index=int(z["frame"]), similarity=z["similarity"], grid=CorrelationGrid((int(h), int(w)), int(r), int(c), float(mpc)),
+            frame_index=int(z["frame"]),
+            similarity=z["similarity"],
+            grid=CorrelationGrid((int(h), int(w)), int(r), int(c), float(mpc)),
             tile_centre_en=(float(z["tile_centre_en"][0]), float(z["tile_centre_en"][1])),
-            prior=PlanarPose.from_array(z["prior"]), yaw_rad=float(z["yaw"]),
+            prior=PlanarPose.from_array(z["prior"]),
+            yaw_rad=float(z["yaw"]),
             regressor_pose=None if np.isnan(z["regressor_pose"]).any() else PlanarPose.from_array(z["regressor_pose"]),
             pose=PlanarPose.from_array(z["pose"]),
             views=load_views(path) if views else None,

@@ -11,8 +11,14 @@ from sequences.files import atomic_write_bytes
 from sequences.satellite_map import SatelliteMap
 
 #: RGB colour of each trajectory or comparison row (names as in metrics.json), shared with the rerun recording.
-ROW_COLOURS = {"ground_truth": (40, 200, 40), "gps_prior": (255, 165, 0), "per_frame": (0, 120, 255), "fused": (230, 40, 40),
-               "odometry": (180, 180, 180), "gps_odometry": (255, 165, 0)}
+ROW_COLOURS = {
+    "ground_truth": (40, 200, 40),
+    "gps_prior": (255, 165, 0),
+    "per_frame": (0, 120, 255),
+    "fused": (230, 40, 40),
+    "odometry": (180, 180, 180),
+    "gps_odometry": (255, 165, 0),
+}
 
 
 def _bgr(name: str, default: tuple[int, int, int]) -> tuple[int, int, int]:
@@ -57,8 +63,9 @@ def write_trajectory_plot(path, satellite: SatelliteMap, trajectories: dict[str,
         y = 24 + 22 * k
         cv2.rectangle(canvas, (10, y - 12), (26, y + 2), _bgr(name, (255, 255, 255)), -1)
         cv2.putText(canvas, name.replace("_", " "), (32, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
-    cv2.putText(canvas, f"{mpp:.2f} m/px, north up", (10, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        canvas, f"{mpp:.2f} m/px, north up", (10, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
+    )
     return _write_png(path, canvas)
 
 
@@ -99,5 +106,7 @@ def write_error_curves(path, estimates: dict[str, np.ndarray], ground_truth: np.
     for j, name in enumerate(errors):
         x = pad + j * 160
         cv2.rectangle(canvas, (x, canvas.shape[0] - 22), (x + 14, canvas.shape[0] - 10), _bgr(name, (0, 0, 0)), -1)
-        cv2.putText(canvas, name.replace("_", " "), (x + 20, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(
+            canvas, name.replace("_", " "), (x + 20, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA
+        )
     return _write_png(path, canvas)

@@ -34,7 +34,9 @@ def _chunks(rrd: Path) -> list:
             warnings.simplefilter("ignore")
             return list(rc.RrdReader(str(rrd)).store().stream().to_chunks())
     except Exception as e:  # noqa: BLE001 - rerun raises its own kinds for a damaged file
-        raise DataError(rrd, f"not a readable rerun recording ({str(e).splitlines()[0] if str(e) else type(e).__name__}); it may be truncated") from None
+        raise DataError(
+            rrd, f"not a readable rerun recording ({str(e).splitlines()[0] if str(e) else type(e).__name__}); it may be truncated"
+        ) from None
 
 
 def recording_frames(rrd: Path) -> tuple[int, int] | None:

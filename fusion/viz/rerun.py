@@ -106,20 +106,30 @@ class RerunRecorder:
 
         return rrb.Blueprint(
             rrb.Horizontal(
-                rrb.Vertical(rrb.Spatial2DView(name="camera", origin=f"{root}/camera"),
-                             rrb.Spatial2DView(name="overhead view", origin=f"{root}/overhead")),
-                rrb.Vertical(rrb.Spatial2DView(name="satellite + similarity", origin=f"{root}/satellite"),
-                             rrb.Spatial3DView(name="trajectories (local m)", origin=f"{root}/world")),
-                rrb.Vertical(rrb.MapView(name="map", origin=f"{root}/map"),
-                             rrb.TimeSeriesView(name="errors", origin=f"{root}/errors")),
+                rrb.Vertical(
+                    rrb.Spatial2DView(name="camera", origin=f"{root}/camera"),
+                    rrb.Spatial2DView(name="overhead view", origin=f"{root}/overhead"),
+                ),
+                rrb.Vertical(
+                    rrb.Spatial2DView(name="satellite + similarity", origin=f"{root}/satellite"),
+                    rrb.Spatial3DView(name="trajectories (local m)", origin=f"{root}/world"),
+                ),
+                rrb.Vertical(rrb.MapView(name="map", origin=f"{root}/map"), rrb.TimeSeriesView(name="errors", origin=f"{root}/errors")),
             ),
             collapse_panels=True,
         )
 
     def log_refinement(
-        self, log: DriveLog, satellite: SatelliteMap, geometry: GeometryConfig, registration: Callable[[int], Registration | None],
-        measurements: list[PoseMeasurement], estimates: dict[str, np.ndarray], fused_covariances: np.ndarray,
-        ground_truth: np.ndarray | None, progress: Callable[[str, int, int], None] | None = None,
+        self,
+        log: DriveLog,
+        satellite: SatelliteMap,
+        geometry: GeometryConfig,
+        registration: Callable[[int], Registration | None],
+        measurements: list[PoseMeasurement],
+        estimates: dict[str, np.ndarray],
+        fused_covariances: np.ndarray,
+        ground_truth: np.ndarray | None,
+        progress: Callable[[str, int, int], None] | None = None,
     ) -> Path | None:
         """``registration``: frame -> its registration (with its inspection images) or None, read one frame at a time."""
         rr, s = self.rr, self.stream
@@ -140,7 +150,11 @@ class RerunRecorder:
             else:
                 s.log(f"{root}/world/trajectory/{name}", rr.LineStrips3D([xyz], colors=[colour], radii=0.15), static=True)
                 lat, lon = lf.to_latlon(poses[ok, 0], poses[ok, 1])
-                s.log(f"{root}/map/trajectory/{name}", rr.GeoLineStrings(lat_lon=[np.column_stack([lat, lon])], colors=[colour], radii=rr.Radius.ui_points(2.0)), static=True)
+                s.log(
+                    f"{root}/map/trajectory/{name}",
+                    rr.GeoLineStrings(lat_lon=[np.column_stack([lat, lon])], colors=[colour], radii=rr.Radius.ui_points(2.0)),
+                    static=True,
+                )
         errors = {}
         if ground_truth is not None:
             for name, poses in estimates.items():
@@ -152,12 +166,23 @@ class RerunRecorder:
             s.set_time("time", timestamp=float(times[i]))
             for name, poses in rows.items():
                 if np.all(np.isfinite(poses[i])):
-                    s.log(f"{root}/world/pose/{name}", rr.Points3D([[poses[i, 0], poses[i, 1], 0.0]], colors=[ROW_COLOURS.get(name, (255, 255, 255))], radii=0.6))
+                    s.log(
+                        f"{root}/world/pose/{name}",
+                        rr.Points3D([[poses[i, 0], poses[i, 1], 0.0]], colors=[ROW_COLOURS.get(name, (255, 255, 255))], radii=0.6),
+                    )
             half, quat = ellipse_of(fused_covariances[i, :2, :2])
             fx, fy = estimates["fused"][i, :2]
-            s.log(f"{root}/world/covariance/fused", rr.Ellipsoids3D(centers=[[fx, fy, 0.0]], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=quat)], colors=[ROW_COLOURS["fused"]]))
+            s.log(
+                f"{root}/world/covariance/fused",
+                rr.Ellipsoids3D(
+                    centers=[[fx, fy, 0.0]], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=quat)], colors=[ROW_COLOURS["fused"]]
+                ),
+            )
             lat, lon = lf.to_latlon(np.array([fx]), np.array([fy]))
-            s.log(f"{root}/map/fused", rr.GeoPoints(lat_lon=[[float(lat[0]), float(lon[0])]], colors=[ROW_COLOURS["fused"]], radii=rr.Radius.ui_points(6.0)))
+            s.log(
+                f"{root}/map/fused",
+                rr.GeoPoints(lat_lon=[[float(lat[0]), float(lon[0])]], colors=[ROW_COLOURS["fused"]], radii=rr.Radius.ui_points(6.0)),
+            )
             for name, e in errors.items():
                 if np.isfinite(e["lateral_m"][i]):
                     for figure in ("lateral_m", "longitudinal_m", "yaw_deg"):
@@ -173,8 +198,17 @@ class RerunRecorder:
             self._partial.replace(self.path)
         return self.path
 
-    def _log_registration(self, root: str, log: DriveLog, satellite: SatelliteMap, geometry: GeometryConfig,
-                          reg: Registration, m: PoseMeasurement | None, rows: dict[str, np.ndarray], i: int) -> None:
+    def _log_registration(
+        self,
+        root: str,
+        log: DriveLog,
+        satellite: SatelliteMap,
+        geometry: GeometryConfig,
+        reg: Registration,
+        m: PoseMeasurement | None,
+        rows: dict[str, np.ndarray],
+        i: int,
+    ) -> None:
         rr, s = self.rr, self.stream
         frame = log[i]
         s.log(f"{root}/camera/image", rr.Image(frame.image))
@@ -202,10 +236,19 @@ class RerunRecorder:
                 if cov is None:
                     continue
                 half, quat = ellipse_of(cov[:2, :2])
-                s.log(f"{root}/world/covariance/{entity}", rr.Ellipsoids3D(
-                    centers=[[m.x_m, m.y_m, 0.0]], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=quat)], colors=[colour]))
-            s.log(f"{root}/quality", rr.TextLog(f"frame {i}: peak ratio {m.peak_ratio:.3g}, entropy {m.entropy:.3f}, "
-                                                f"mode mass {m.mode_mass:.3f}, {'inlier' if m.inlier else 'rejected'}"))
+                s.log(
+                    f"{root}/world/covariance/{entity}",
+                    rr.Ellipsoids3D(
+                        centers=[[m.x_m, m.y_m, 0.0]], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=quat)], colors=[colour]
+                    ),
+                )
+            s.log(
+                f"{root}/quality",
+                rr.TextLog(
+                    f"frame {i}: peak ratio {m.peak_ratio:.3g}, entropy {m.entropy:.3f}, "
+                    f"mode mass {m.mode_mass:.3f}, {'inlier' if m.inlier else 'rejected'}"
+                ),
+            )
 
 
 def entity_paths(rrd: Path) -> list[str]:

@@ -26,8 +26,7 @@ class CameraRender:
     points_world: np.ndarray  # (H, W, 3) float32 hit points, nan for sky
 
 
-def camera_rays(T_world_cam: np.ndarray, K: np.ndarray, width_px: int, height_px: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def camera_rays(T_world_cam: np.ndarray, K: np.ndarray, width_px: int, height_px: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Origin (3,), world directions (H*W, 3) and camera-frame directions with z = 1 (H*W, 3), row-major."""
     T = np.asarray(T_world_cam, dtype=np.float64)
     cols, rows = np.meshgrid(np.arange(width_px, dtype=np.float64), np.arange(height_px, dtype=np.float64))
@@ -37,10 +36,21 @@ def camera_rays(T_world_cam: np.ndarray, K: np.ndarray, width_px: int, height_px
     return T[:3, 3].copy(), d_cam @ T[:3, :3].T, d_cam
 
 
-def render_camera(town: Town, T_world_cam: np.ndarray, K: np.ndarray, width_px: int, height_px: int,
-                  time_s: float = 0.0, exposure_gain: float = 1.0, rng: np.random.Generator | None = None,
-                  scene: Scene | None = None, cull_radius_m: float = 160.0, noise_sigma: float = 0.012,
-                  vignetting: float = 0.25, ground_appearance: GroundAppearance | None = None) -> CameraRender:
+def render_camera(
+    town: Town,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width_px: int,
+    height_px: int,
+    time_s: float = 0.0,
+    exposure_gain: float = 1.0,
+    rng: np.random.Generator | None = None,
+    scene: Scene | None = None,
+    cull_radius_m: float = 160.0,
+    noise_sigma: float = 0.012,
+    vignetting: float = 0.25,
+    ground_appearance: GroundAppearance | None = None,
+) -> CameraRender:
     """Render the ground view of ``town`` at ``time_s`` (moving cars included).
 
     Simple shading (sun + ambient, ground shadows of the drives' sun), distance
@@ -60,8 +70,7 @@ def render_camera(town: Town, T_world_cam: np.ndarray, K: np.ndarray, width_px: 
     hit = np.isfinite(hits.t)
     d_unit = d_world / np.linalg.norm(d_world, axis=1, keepdims=True)
     if ground_appearance is not None:
-        colour = apply_ground_appearance(colour, hits.label, hits.kind == HIT_GROUND, d_unit, scene.sun_dir,
-                                         ground_appearance)
+        colour = apply_ground_appearance(colour, hits.label, hits.kind == HIT_GROUND, d_unit, scene.sun_dir, ground_appearance)
     haze = sky_colour(np.stack([d_unit[:, 0], d_unit[:, 1], np.zeros(d_unit.shape[0])], axis=1))
     f = np.where(hit, 1.0 - np.exp(-np.where(hit, hits.t, 0.0) / _FOG_DISTANCE_M), 0.0).astype(np.float32)[:, None]
     colour = colour * (1 - f) + haze * f

@@ -53,8 +53,7 @@ def _curvature(yaw: np.ndarray, step_m: float) -> np.ndarray:
     return np.convolve(np.pad(k, w, mode="edge"), kernel, mode="valid")
 
 
-def speed_profile(curvature_per_m: np.ndarray, cruise_mps: np.ndarray, step_m: float, v0_mps: float | None = None
-                  ) -> np.ndarray:
+def speed_profile(curvature_per_m: np.ndarray, cruise_mps: np.ndarray, step_m: float, v0_mps: float | None = None) -> np.ndarray:
     """(M,) speeds along a path: curvature limit, then forward (accel) and backward (decel) passes."""
     v = np.minimum(cruise_mps, np.sqrt(_LATERAL_ACCEL_MPS2 / np.maximum(np.abs(curvature_per_m), 1e-6)))
     v = np.maximum(v, _MIN_SPEED_MPS)
@@ -82,7 +81,7 @@ def plan_drive(town: Town, n_frames: int, frame_rate_hz: float, seed: int, speed
     phases = rng.uniform(0.0, 2 * np.pi, 2)
     waves = rng.uniform(150.0, 400.0, 2)
     amp = float(rng.uniform(0.08, 0.18))
-    route_seed = int(rng.integers(0, 2 ** 63))
+    route_seed = int(rng.integers(0, 2**63))
     min_len = need_m + lane0_len
     while True:
         # the same route seed with a longer length extends the same route
@@ -93,8 +92,9 @@ def plan_drive(town: Town, n_frames: int, frame_rate_hz: float, seed: int, speed
         keep = s >= s0
         path, s = path[keep], s[keep] - s0
         yaw = path_yaw(path)
-        cruise = speed_mps * (1.0 + amp * (0.6 * np.sin(2 * np.pi * s / waves[0] + phases[0])
-                                           + 0.4 * np.sin(2 * np.pi * s / waves[1] + phases[1])))
+        cruise = speed_mps * (
+            1.0 + amp * (0.6 * np.sin(2 * np.pi * s / waves[0] + phases[0]) + 0.4 * np.sin(2 * np.pi * s / waves[1] + phases[1]))
+        )
         v = speed_profile(_curvature(yaw, _STEP_M), cruise, _STEP_M)
         dt = 2.0 * np.diff(s) / (v[1:] + v[:-1])
         t = np.concatenate([[0.0], np.cumsum(dt)])
@@ -109,8 +109,7 @@ def plan_drive(town: Town, n_frames: int, frame_rate_hz: float, seed: int, speed
     return DriveTrajectory(times, np.column_stack([xy, yaw_f]), v_f, path, s, tuple(route), int(seed))
 
 
-def plan_drives(town: Town, n_drives: int, n_frames: int, frame_rate_hz: float, seed: int,
-                speed_mps: float = 9.0) -> list[DriveTrajectory]:
+def plan_drives(town: Town, n_drives: int, n_frames: int, frame_rate_hz: float, seed: int, speed_mps: float = 9.0) -> list[DriveTrajectory]:
     """``n_drives`` independent drives through one town (seeds derived from ``seed``)."""
     seeds = np.random.SeedSequence([int(seed), 0xD21F]).generate_state(n_drives, dtype=np.uint32)
     return [plan_drive(town, n_frames, frame_rate_hz, int(s), speed_mps) for s in seeds]

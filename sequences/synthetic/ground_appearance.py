@@ -51,8 +51,7 @@ class GroundAppearanceConfig:
         if not 0.0 <= self.sheen_range[0] <= self.sheen_range[1]:
             raise ValueError(f"GroundAppearanceConfig.sheen_range = {self.sheen_range}: expected 0 <= low <= high")
         if not (0.0 <= self.tint < 1.0 and self.grass_season >= 0.0):
-            raise ValueError(f"GroundAppearanceConfig: tint {self.tint} must lie in [0, 1), grass_season "
-                             f"{self.grass_season} must be >= 0")
+            raise ValueError(f"GroundAppearanceConfig: tint {self.tint} must lie in [0, 1), grass_season {self.grass_season} must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -68,8 +67,7 @@ class GroundAppearance:
 
     def as_dict(self) -> dict:
         """JSON-ready summary (class name -> RGB gain, and the sheen) for the town's manifest."""
-        gains = {Label(i).name: [round(float(g), 4) for g in row]
-                 for i, row in enumerate(self.gains_rgb) if not np.allclose(row, 1.0)}
+        gains = {Label(i).name: [round(float(g), 4) for g in row] for i, row in enumerate(self.gains_rgb) if not np.allclose(row, 1.0)}
         return {"gains_rgb": gains, "sheen": round(float(self.sheen), 4)}
 
 
@@ -110,9 +108,14 @@ def sheen_weight(directions_world: np.ndarray, sun_dir: np.ndarray) -> np.ndarra
     return (grazing * (0.35 + 0.65 * towards) ** 2).astype(np.float32)
 
 
-def apply_ground_appearance(colour: np.ndarray, labels: np.ndarray, on_ground: np.ndarray,
-                            directions_world: np.ndarray, sun_dir: np.ndarray,
-                            appearance: GroundAppearance) -> np.ndarray:
+def apply_ground_appearance(
+    colour: np.ndarray,
+    labels: np.ndarray,
+    on_ground: np.ndarray,
+    directions_world: np.ndarray,
+    sun_dir: np.ndarray,
+    appearance: GroundAppearance,
+) -> np.ndarray:
     """``colour`` (N, 3) with the ground hits (``on_ground``, (N,) bool) seen as ``appearance`` says.
 
     ``labels`` (N,) are the hits' classes, ``directions_world`` (N, 3) the unit rays. Returns a new array.

@@ -47,12 +47,21 @@ class Material(enum.IntEnum):
 def _material_labels() -> np.ndarray:
     """(256,) uint8 lookup table material code -> label."""
     table = np.zeros(256, dtype=np.uint8)
-    for m, lab in [(Material.GRASS, Label.GRASS), (Material.LOT, Label.LOT), (Material.PAVED_LOT, Label.LOT),
-                   (Material.SIDEWALK, Label.SIDEWALK), (Material.CURB, Label.CURB), (Material.ROAD, Label.ROAD),
-                   (Material.ROAD_PATCH, Label.ROAD), (Material.PARKING, Label.ROAD),
-                   (Material.WHITE_MARKING, Label.LANE_MARKING), (Material.YELLOW_MARKING, Label.LANE_MARKING),
-                   (Material.CROSSWALK, Label.CROSSWALK), (Material.DRIVEWAY, Label.DRIVEWAY),
-                   (Material.YARD_GRASS, Label.GRASS)]:
+    for m, lab in [
+        (Material.GRASS, Label.GRASS),
+        (Material.LOT, Label.LOT),
+        (Material.PAVED_LOT, Label.LOT),
+        (Material.SIDEWALK, Label.SIDEWALK),
+        (Material.CURB, Label.CURB),
+        (Material.ROAD, Label.ROAD),
+        (Material.ROAD_PATCH, Label.ROAD),
+        (Material.PARKING, Label.ROAD),
+        (Material.WHITE_MARKING, Label.LANE_MARKING),
+        (Material.YELLOW_MARKING, Label.LANE_MARKING),
+        (Material.CROSSWALK, Label.CROSSWALK),
+        (Material.DRIVEWAY, Label.DRIVEWAY),
+        (Material.YARD_GRASS, Label.GRASS),
+    ]:
         table[m] = int(lab)
     table[0] = int(Label.GRASS)
     return table
@@ -83,17 +92,23 @@ class _Canvas:
 # --------------------------------------------------------------------------- painting materials
 
 
-def _paint_materials(rng: np.random.Generator, cfg: TownConfig, palette: Palette, topo: RoadTopology,
-                     inters: list[Intersection], plots: list[Plot], driveways: list[np.ndarray]) -> _Canvas:
+def _paint_materials(
+    rng: np.random.Generator,
+    cfg: TownConfig,
+    palette: Palette,
+    topo: RoadTopology,
+    inters: list[Intersection],
+    plots: list[Plot],
+    driveways: list[np.ndarray],
+) -> _Canvas:
     """Lots, yards, sidewalks, driveways, curbs, roads with rounded corners, then the markings."""
     canvas = _Canvas(town_grid(cfg.size_m, cfg.ground_metres_per_pixel, multiple_of=32), Material.GRASS)
     lots = []
-    for _ in range(int(rng.poisson(cfg.size_m ** 2 / 2.5e4))):
+    for _ in range(int(rng.poisson(cfg.size_m**2 / 2.5e4))):
         c = rng.uniform(-cfg.size_m / 2, cfg.size_m / 2, 2)
         a = rng.uniform(0, np.pi)
         t = np.array([math.cos(a), math.sin(a)])
-        lots.append(frame_rect(c, t, -rng.uniform(5, 25), rng.uniform(5, 25), -rng.uniform(4, 15),
-                               rng.uniform(4, 15)))
+        lots.append(frame_rect(c, t, -rng.uniform(5, 25), rng.uniform(5, 25), -rng.uniform(4, 15), rng.uniform(4, 15)))
     canvas.polys(lots, Material.LOT)
     for mat in (Material.YARD_GRASS, Material.PAVED_LOT, Material.LOT):
         canvas.polys([pl.polygon for pl in plots if pl.material == mat], mat)
@@ -119,8 +134,7 @@ def _paint_materials(rng: np.random.Generator, cfg: TownConfig, palette: Palette
     return canvas
 
 
-def _draw_markings(canvas: _Canvas, topo: RoadTopology, inters: list[Intersection], palette: Palette,
-                   rng: np.random.Generator) -> None:
+def _draw_markings(canvas: _Canvas, topo: RoadTopology, inters: list[Intersection], palette: Palette, rng: np.random.Generator) -> None:
     """Parking strips, repair patches, lane lines, stop lines and crosswalks of every segment."""
     white: list[np.ndarray] = []
     yellow: list[np.ndarray] = []
@@ -211,8 +225,10 @@ def _noise_grid(grid: TileGrid, mpp: float) -> TileGrid:
     west_m, north_m = grid.corners_en()[0]
     return TileGrid.from_north_west((float(west_m) - mpp, float(north_m) + mpp), (n_r, n_c), mpp)
 
-def _colourise(materials: np.ndarray, grid: TileGrid, palette: Palette, theta: float,
-               rng: np.random.Generator, strip_rows: int = 256) -> np.ndarray:
+
+def _colourise(
+    materials: np.ndarray, grid: TileGrid, palette: Palette, theta: float, rng: np.random.Generator, strip_rows: int = 256
+) -> np.ndarray:
     """Material raster -> (H, W, 3) uint8 albedo; converts ``materials`` to labels in place."""
     lut = np.zeros((256, 3), dtype=np.float32)
     amp = np.zeros((256, 4), dtype=np.float32)  # noise amplitudes: 0.5 m, 4 m, 0.25 m, per-pixel
@@ -260,7 +276,7 @@ def _colourise(materials: np.ndarray, grid: TileGrid, palette: Palette, theta: f
     wear = np.float32(palette.marking_wear)
     for r0 in range(0, H, strip_rows):
         h = min(strip_rows, H - r0)
-        mat = materials[r0:r0 + h]
+        mat = materials[r0 : r0 + h]
         fa = cv2.warpAffine(n_a, grid.resample_affine_from(g_a, r0), (W, h), flags=flags)
         fb = cv2.warpAffine(n_b, grid.resample_affine_from(g_b, r0), (W, h), flags=flags)
         fc = cv2.warpAffine(n_c, grid.resample_affine_from(g_c, r0), (W, h), flags=flags)
@@ -291,14 +307,21 @@ def _colourise(materials: np.ndarray, grid: TileGrid, palette: Palette, theta: f
             col += lut_c[c][mat]
             col *= factor
             np.clip(col, 0.0, 255.0, out=col)
-            albedo[r0:r0 + h, :, c] = col
-        materials[r0:r0 + h] = _MATERIAL_LABEL[mat]
+            albedo[r0 : r0 + h, :, c] = col
+        materials[r0 : r0 + h] = _MATERIAL_LABEL[mat]
     return albedo
 
 
-def paint_ground(rng: np.random.Generator, cfg: TownConfig, palette: Palette, topo: RoadTopology,
-                 inters: list[Intersection], grid_rotation_rad: float, plots: list[Plot],
-                 driveways: list[np.ndarray]) -> tuple[TileGrid, np.ndarray, np.ndarray]:
+def paint_ground(
+    rng: np.random.Generator,
+    cfg: TownConfig,
+    palette: Palette,
+    topo: RoadTopology,
+    inters: list[Intersection],
+    grid_rotation_rad: float,
+    plots: list[Plot],
+    driveways: list[np.ndarray],
+) -> tuple[TileGrid, np.ndarray, np.ndarray]:
     """The ground raster: its grid, the (H, W, 3) uint8 RGB albedo and the (H, W) uint8 labels."""
     canvas = _paint_materials(rng, cfg, palette, topo, inters, plots, driveways)
     materials = canvas.img

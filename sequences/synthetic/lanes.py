@@ -42,8 +42,9 @@ class RoadGraph:
     connectors: tuple[LaneConnector, ...]
     successors: dict[int, tuple[int, ...]]  # lane_id -> connector indices
 
-    def random_route(self, rng: np.random.Generator, min_length_m: float, start_lane: int | None = None,
-                     turn_weights: dict[str, float] | None = None) -> list[int]:
+    def random_route(
+        self, rng: np.random.Generator, min_length_m: float, start_lane: int | None = None, turn_weights: dict[str, float] | None = None
+    ) -> list[int]:
         """A random lane sequence of at least ``min_length_m`` lane length (lane ids)."""
         if not self.lanes:
             raise ValueError("the town has no drivable lanes")

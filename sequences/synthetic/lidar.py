@@ -10,10 +10,21 @@ from .town import Town
 
 # base reflectance per label (index = Label value)
 _REFLECTANCE = np.zeros(256, dtype=np.float32)
-for _label, _r in [(Label.ROAD, 0.10), (Label.LANE_MARKING, 0.70), (Label.CROSSWALK, 0.65), (Label.CURB, 0.30),
-                   (Label.SIDEWALK, 0.25), (Label.GRASS, 0.35), (Label.FACADE, 0.30), (Label.ROOF, 0.25),
-                   (Label.TREE, 0.40), (Label.CAR, 0.45), (Label.TRUNK, 0.30), (Label.DRIVEWAY, 0.22),
-                   (Label.LOT, 0.28)]:
+for _label, _r in [
+    (Label.ROAD, 0.10),
+    (Label.LANE_MARKING, 0.70),
+    (Label.CROSSWALK, 0.65),
+    (Label.CURB, 0.30),
+    (Label.SIDEWALK, 0.25),
+    (Label.GRASS, 0.35),
+    (Label.FACADE, 0.30),
+    (Label.ROOF, 0.25),
+    (Label.TREE, 0.40),
+    (Label.CAR, 0.45),
+    (Label.TRUNK, 0.30),
+    (Label.DRIVEWAY, 0.22),
+    (Label.LOT, 0.28),
+]:
     _REFLECTANCE[int(_label)] = _r
 
 
@@ -29,9 +40,18 @@ def lidar_directions(n_beams: int, n_azimuth: int, elevation_deg: tuple[float, f
     return np.stack([ce * np.cos(a), ce * np.sin(a), np.sin(e)], axis=-1).reshape(-1, 3)
 
 
-def cast_lidar(town: Town, T_world_lidar: np.ndarray, time_s: float, n_beams: int, n_azimuth: int,
-               rng: np.random.Generator, max_range_m: float = 120.0, range_noise_m: float = 0.02,
-               elevation_deg: tuple[float, float] = (2.0, -24.8), scene: Scene | None = None) -> np.ndarray:
+def cast_lidar(
+    town: Town,
+    T_world_lidar: np.ndarray,
+    time_s: float,
+    n_beams: int,
+    n_azimuth: int,
+    rng: np.random.Generator,
+    max_range_m: float = 120.0,
+    range_noise_m: float = 0.02,
+    elevation_deg: tuple[float, float] = (2.0, -24.8),
+    scene: Scene | None = None,
+) -> np.ndarray:
     """One sweep: (N, 4) float32 points (x, y, z in the lidar frame, reflectance in [0, 1]); misses dropped.
 
     Ranges get Gaussian noise (``range_noise_m``); reflectance depends on the label,

@@ -71,14 +71,22 @@ class Car:
         return self.body.yaw_rad
 
 
-def make_car(car_id: int, x_m: float, y_m: float, yaw_rad: float, rgb: RGB, visibility: CarVisibility,
-             length_m: float = 4.4, width_m: float = 1.8, height_m: float = 1.5) -> Car:
+def make_car(
+    car_id: int,
+    x_m: float,
+    y_m: float,
+    yaw_rad: float,
+    rgb: RGB,
+    visibility: CarVisibility,
+    length_m: float = 4.4,
+    width_m: float = 1.8,
+    height_m: float = 1.5,
+) -> Car:
     """A car as a body box (0.2 m .. 0.55 h) and a shorter, narrower cabin box on top."""
     body = OrientedBox((x_m, y_m), yaw_rad, length_m, width_m, 0.2, 0.6 * height_m)
     back = -0.08 * length_m
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    cabin = OrientedBox((x_m + back * c, y_m + back * s), yaw_rad, 0.55 * length_m, 0.9 * width_m,
-                        0.6 * height_m, height_m)
+    cabin = OrientedBox((x_m + back * c, y_m + back * s), yaw_rad, 0.55 * length_m, 0.9 * width_m, 0.6 * height_m, height_m)
     return Car(car_id, body, cabin, rgb, visibility)
 
 
@@ -108,5 +116,4 @@ class MovingCar:
 
     def car_at(self, time_s: float) -> Car:
         x, y, yaw = self.pose_at(time_s)
-        return make_car(self.car_id, x, y, yaw, self.rgb, CarVisibility.GROUND_ONLY,
-                        self.length_m, self.width_m, self.height_m)
+        return make_car(self.car_id, x, y, yaw, self.rgb, CarVisibility.GROUND_ONLY, self.length_m, self.width_m, self.height_m)

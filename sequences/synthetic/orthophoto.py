@@ -42,8 +42,7 @@ def _shade(normal: np.ndarray, sun: np.ndarray) -> float:
 
 
 class _Painter:
-    def __init__(self, grid: TileGrid, rgb: np.ndarray, labels: np.ndarray, sun: np.ndarray,
-                 rng: np.random.Generator):
+    def __init__(self, grid: TileGrid, rgb: np.ndarray, labels: np.ndarray, sun: np.ndarray, rng: np.random.Generator):
         self.grid, self.rgb, self.labels, self.sun, self.rng = grid, rgb, labels, sun, rng
 
     def poly(self, poly: np.ndarray, colour: np.ndarray, label: int | None) -> None:
@@ -79,8 +78,13 @@ class _Painter:
                 for local, nh in faces:
                     n = np.array([nh[0], nh[1], cp])
                     self.poly(_rotate_local(ctr, yaw, local), base * _shade(n, self.sun), int(Label.ROOF))
-                ridge = _rotate_local(ctr, yaw, np.array([[-L / 2 if b.roof_type == "gable" else -(L - W) / 2, 0.0],
-                                                          [L / 2 if b.roof_type == "gable" else (L - W) / 2, 0.0]]))
+                ridge = _rotate_local(
+                    ctr,
+                    yaw,
+                    np.array(
+                        [[-L / 2 if b.roof_type == "gable" else -(L - W) / 2, 0.0], [L / 2 if b.roof_type == "gable" else (L - W) / 2, 0.0]]
+                    ),
+                )
                 self._line(ridge, base * 1.15, 0.25)
             else:
                 corners = part.corners_xy()
@@ -93,8 +97,7 @@ class _Painter:
 
     def _line(self, pts: np.ndarray, colour: np.ndarray, width_m: float) -> None:
         th = max(1, int(round(width_m / self.grid.metres_per_pixel)))
-        cv2.polylines(self.rgb, [cv_points(self.grid, pts)], False, tuple(float(c) for c in colour), th, cv2.LINE_AA,
-                      SHIFT_BITS)
+        cv2.polylines(self.rgb, [cv_points(self.grid, pts)], False, tuple(float(c) for c in colour), th, cv2.LINE_AA, SHIFT_BITS)
 
     def canopy(self, t: Tree) -> None:
         rng = self.rng
@@ -137,8 +140,7 @@ def _appearance_gap(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(0.5, 1.1)))
     img = img * 255.0 + rng.normal(0.0, rng.uniform(1.5, 3.5), img.shape).astype(np.float32)
     out = np.clip(np.round(img), 0, 255).astype(np.uint8)
-    ok, enc = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(50, 86))])
+    ok, enc = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(50, 86))])
     if ok:
         out = cv2.cvtColor(cv2.imdecode(enc, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     return out
@@ -155,16 +157,21 @@ def render_orthophoto(town: Town, metres_per_pixel: float, seed: int) -> tuple[n
     grid = orthophoto_grid(town, metres_per_pixel)
     g0 = town.ground_grid
     level = 0
-    while level + 1 < len(town.ground_albedo_pyramid) and \
-            g0.metres_per_pixel * (1 << (level + 1)) <= metres_per_pixel * (1 + 1e-9):
+    while level + 1 < len(town.ground_albedo_pyramid) and g0.metres_per_pixel * (1 << (level + 1)) <= metres_per_pixel * (1 + 1e-9):
         level += 1
     src_grid = g0 if level == 0 else g0.coarser(1 << level)
     flags = cv2.WARP_INVERSE_MAP
     H, W = grid.size_hw
-    rgb = cv2.warpAffine(town.ground_albedo_pyramid[level], grid.resample_affine_from(src_grid), (W, H),
-                         flags=cv2.INTER_LINEAR | flags, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-    labels = cv2.warpAffine(town.ground_labels, grid.resample_affine_from(g0), (W, H),
-                            flags=cv2.INTER_NEAREST | flags, borderMode=cv2.BORDER_REPLICATE)
+    rgb = cv2.warpAffine(
+        town.ground_albedo_pyramid[level],
+        grid.resample_affine_from(src_grid),
+        (W, H),
+        flags=cv2.INTER_LINEAR | flags,
+        borderMode=cv2.BORDER_REPLICATE,
+    ).astype(np.float32)
+    labels = cv2.warpAffine(
+        town.ground_labels, grid.resample_affine_from(g0), (W, H), flags=cv2.INTER_NEAREST | flags, borderMode=cv2.BORDER_REPLICATE
+    )
     sun = sun_direction(float(rng.uniform(0, 2 * np.pi)), math.radians(float(rng.uniform(35.0, 65.0))))
     cars = town.satellite_cars()
     shadow = rasterize_shadows(ground_shadow_polygons(town.buildings, town.trees, cars, sun), grid, blur_m=0.35)

@@ -68,17 +68,16 @@ def road_occupancy(topo: RoadTopology, cfg: TownConfig) -> Occupancy:
 DrivewaySpan = tuple[int, int, float, float]  # (segment id, side +1 left / -1 right, s0_m, s1_m) along the segment
 
 
-def _box_from_local(centre: np.ndarray, t: np.ndarray, along0: float, along1: float, lat0: float, lat1: float,
-                    z1: float) -> OrientedBox:
+def _box_from_local(centre: np.ndarray, t: np.ndarray, along0: float, along1: float, lat0: float, lat1: float, z1: float) -> OrientedBox:
     """The box over :func:`~.shapes.frame_rect` ``(centre, t, along0, along1, lat0, lat1)`` from z = 0 to ``z1``."""
     n = rot90(t)
     c = centre + 0.5 * (along0 + along1) * t + 0.5 * (lat0 + lat1) * n
-    return OrientedBox((float(c[0]), float(c[1])), math.atan2(t[1], t[0]), abs(along1 - along0), abs(lat1 - lat0),
-                       0.0, z1)
+    return OrientedBox((float(c[0]), float(c[1])), math.atan2(t[1], t[0]), abs(along1 - along0), abs(lat1 - lat0), 0.0, z1)
 
 
-def place_buildings(rng: np.random.Generator, cfg: TownConfig, palette: Palette, topo: RoadTopology,
-                    occ: Occupancy) -> tuple[list[Building], list[Plot], list[np.ndarray], list[DrivewaySpan]]:
+def place_buildings(
+    rng: np.random.Generator, cfg: TownConfig, palette: Palette, topo: RoadTopology, occ: Occupancy
+) -> tuple[list[Building], list[Plot], list[np.ndarray], list[DrivewaySpan]]:
     """Buildings along both sides of every segment; also yard plots, driveways (4, 2) and driveway spans.
 
     Each building's footprint, grown by 0.6 m, is added to ``occ``.
@@ -126,11 +125,21 @@ def place_buildings(rng: np.random.Generator, cfg: TownConfig, palette: Palette,
                         right = rng.random() < 0.5
                         a0, a1 = (-w / 2, -w / 2 + w2) if not right else (w / 2 - w2, w / 2)
                         h2 = height * float(rng.uniform(0.6, 1.0))
-                        parts = (_box_from_local(mid, t, -w / 2, w / 2, lat0, lat0 + d1, height),
-                                 _box_from_local(mid, t, a0, a1, lat0 + d1 - 0.01, lat0 + d, h2))
+                        parts = (
+                            _box_from_local(mid, t, -w / 2, w / 2, lat0, lat0 + d1, height),
+                            _box_from_local(mid, t, a0, a1, lat0 + d1 - 0.01, lat0 + d, h2),
+                        )
                         n = rot90(t)
-                        loc = [(-w / 2, lat0), (w / 2, lat0), (w / 2, lat0 + d1), (a1, lat0 + d1), (a1, lat0 + d),
-                               (a0, lat0 + d), (a0, lat0 + d1), (-w / 2, lat0 + d1)]
+                        loc = [
+                            (-w / 2, lat0),
+                            (w / 2, lat0),
+                            (w / 2, lat0 + d1),
+                            (a1, lat0 + d1),
+                            (a1, lat0 + d),
+                            (a0, lat0 + d),
+                            (a0, lat0 + d1),
+                            (-w / 2, lat0 + d1),
+                        ]
                         fp = np.array([mid + a * t + b * n for a, b in loc])
                         fp = np.array([q for k, q in enumerate(fp) if k == 0 or np.hypot(*(q - fp[k - 1])) > 1e-3])
                     else:
@@ -147,8 +156,7 @@ def place_buildings(rng: np.random.Generator, cfg: TownConfig, palette: Palette,
                     plots.append(Plot(yard, plot_mat))
                     if setback >= 3.0 and rng.random() < 0.35:
                         along = float(rng.uniform(-w / 2 + 1.5, w / 2 - 1.5))
-                        driveways.append(frame_rect(mid, t, along - 1.5, along + 1.5,
-                                                    seg.half_width_m + cfg.curb_width_m, lat0))
+                        driveways.append(frame_rect(mid, t, along - 1.5, along + 1.5, seg.half_width_m + cfg.curb_width_m, lat0))
                         s_dw = s + w / 2 + (along if side > 0 else -along)
                         driveway_spans.append((seg.segment_id, int(side), s_dw - 2.5, s_dw + 2.5))
                     placed = True
@@ -157,15 +165,19 @@ def place_buildings(rng: np.random.Generator, cfg: TownConfig, palette: Palette,
     return buildings, plots, driveways, driveway_spans
 
 
-def _make_building(rng: np.random.Generator, bid: int, fp: np.ndarray, parts: tuple[OrientedBox, ...],
-                   height: float, palette: Palette) -> Building:
+def _make_building(
+    rng: np.random.Generator, bid: int, fp: np.ndarray, parts: tuple[OrientedBox, ...], height: float, palette: Palette
+) -> Building:
     """A building on footprint ``fp`` (K, 2): roof type and colours, windows and rooftop structures."""
     if height > 12.0:
         roof_type = "flat" if rng.random() < 0.85 else "hip"
     else:
         roof_type = str(rng.choice(["flat", "gable", "gable", "hip"]))
-    roof_rgb = palette.flat_roofs[int(rng.integers(len(palette.flat_roofs)))] if roof_type == "flat" else \
-        palette.roofs[int(rng.integers(len(palette.roofs)))]
+    roof_rgb = (
+        palette.flat_roofs[int(rng.integers(len(palette.flat_roofs)))]
+        if roof_type == "flat"
+        else palette.roofs[int(rng.integers(len(palette.roofs)))]
+    )
     structures: list[OrientedBox] = []
     if roof_type == "flat":
         main = parts[0]
@@ -178,15 +190,23 @@ def _make_building(rng: np.random.Generator, bid: int, fp: np.ndarray, parts: tu
             c, s = math.cos(main.yaw_rad), math.sin(main.yaw_rad)
             cx = main.centre_xy[0] + u * c - v * s
             cy = main.centre_xy[1] + u * s + v * c
-            structures.append(OrientedBox((cx, cy), main.yaw_rad, ln, wd, main.z_max_m,
-                                          main.z_max_m + float(rng.uniform(0.8, 2.0))))
+            structures.append(OrientedBox((cx, cy), main.yaw_rad, ln, wd, main.z_max_m, main.z_max_m + float(rng.uniform(0.8, 2.0))))
     return Building(
-        building_id=bid, footprint_xy=fp, height_m=height, parts=parts, roof_type=roof_type, roof_rgb=roof_rgb,
+        building_id=bid,
+        footprint_xy=fp,
+        height_m=height,
+        parts=parts,
+        roof_type=roof_type,
+        roof_rgb=roof_rgb,
         facade_rgb=jitter_rgb(rng, palette.facades[int(rng.integers(len(palette.facades)))], 0.05),
         window_rgb=palette.windows[int(rng.integers(len(palette.windows)))],
-        floor_height_m=float(rng.uniform(2.8, 3.6)), window_spacing_m=float(rng.uniform(2.2, 4.0)),
-        window_width_frac=float(rng.uniform(0.35, 0.6)), window_height_frac=float(rng.uniform(0.35, 0.55)),
-        has_shopfront=bool(height > 8.0 and rng.random() < 0.3), roof_structures=tuple(structures))
+        floor_height_m=float(rng.uniform(2.8, 3.6)),
+        window_spacing_m=float(rng.uniform(2.2, 4.0)),
+        window_width_frac=float(rng.uniform(0.35, 0.6)),
+        window_height_frac=float(rng.uniform(0.35, 0.55)),
+        has_shopfront=bool(height > 8.0 and rng.random() < 0.3),
+        roof_structures=tuple(structures),
+    )
 
 
 # --------------------------------------------------------------------------- trees and cars
@@ -203,16 +223,26 @@ def _make_tree(rng: np.random.Generator, tid: int, xy: np.ndarray, palette: Pale
         ang = rng.uniform(0, 2 * np.pi)
         off = r * float(rng.uniform(0.3, 0.55))
         rr = r * float(rng.uniform(0.5, 0.75))
-        canopies.append(Canopy((float(xy[0] + off * math.cos(ang)), float(xy[1] + off * math.sin(ang)),
-                                cz + float(rng.uniform(-0.3, 0.6)) * rz), rr, rr * float(rng.uniform(0.8, 1.2))))
+        canopies.append(
+            Canopy(
+                (float(xy[0] + off * math.cos(ang)), float(xy[1] + off * math.sin(ang)), cz + float(rng.uniform(-0.3, 0.6)) * rz),
+                rr,
+                rr * float(rng.uniform(0.8, 1.2)),
+            )
+        )
     rgb = jitter_rgb(rng, palette.canopies[int(rng.integers(len(palette.canopies)))], 0.1)
-    return Tree(tid, (float(xy[0]), float(xy[1])), float(rng.uniform(0.12, 0.25)), trunk_h, tuple(canopies), rgb,
-                palette.trunk)
+    return Tree(tid, (float(xy[0]), float(xy[1])), float(rng.uniform(0.12, 0.25)), trunk_h, tuple(canopies), rgb, palette.trunk)
 
 
-def place_trees_and_cars(rng: np.random.Generator, cfg: TownConfig, palette: Palette, topo: RoadTopology,
-                         occ: Occupancy, driveway_spans: list[DrivewaySpan],
-                         driveways: list[np.ndarray]) -> tuple[list[Tree], list[Car]]:
+def place_trees_and_cars(
+    rng: np.random.Generator,
+    cfg: TownConfig,
+    palette: Palette,
+    topo: RoadTopology,
+    occ: Occupancy,
+    driveway_spans: list[DrivewaySpan],
+    driveways: list[np.ndarray],
+) -> tuple[list[Tree], list[Car]]:
     """Street trees by the curbs, cars in the parking strips and on driveways, then yard trees where ``occ`` is free."""
     trees: list[Tree] = []
     cars: list[Car] = []
@@ -268,9 +298,19 @@ def place_trees_and_cars(rng: np.random.Generator, cfg: TownConfig, palette: Pal
                         continue
                     yaw = math.atan2(t[1], t[0]) if side < 0 else math.atan2(-t[1], -t[0])
                     yaw += float(rng.normal(0.0, 0.02))
-                    cars.append(make_car(len(cars), float(pos[0]), float(pos[1]), yaw, car_colour(), visibility(),
-                                         float(rng.uniform(4.0, 4.9)), float(rng.uniform(1.7, 1.9)),
-                                         float(rng.uniform(1.4, 1.7))))
+                    cars.append(
+                        make_car(
+                            len(cars),
+                            float(pos[0]),
+                            float(pos[1]),
+                            yaw,
+                            car_colour(),
+                            visibility(),
+                            float(rng.uniform(4.0, 4.9)),
+                            float(rng.uniform(1.7, 1.9)),
+                            float(rng.uniform(1.4, 1.7)),
+                        )
+                    )
     # cars on driveways
     for dw in driveways:
         if rng.random() > 0.5:
@@ -305,7 +345,15 @@ def make_moving_cars(rng: np.random.Generator, cfg: TownConfig, palette: Palette
         route = graph.random_route(rng, 2500.0)
         path = graph.route_path(route, step_m=1.0)
         s = polyline_cumlength(path)
-        out.append(MovingCar(k, path, s, path_yaw(path), float(rng.uniform(*cfg.moving_car_speed_range_mps)),
-                             float(rng.uniform(0.0, s[-1])),
-                             jitter_rgb(rng, palette.cars[int(rng.integers(len(palette.cars)))], 0.05)))
+        out.append(
+            MovingCar(
+                k,
+                path,
+                s,
+                path_yaw(path),
+                float(rng.uniform(*cfg.moving_car_speed_range_mps)),
+                float(rng.uniform(0.0, s[-1])),
+                jitter_rgb(rng, palette.cars[int(rng.integers(len(palette.cars)))], 0.05),
+            )
+        )
     return out

@@ -36,8 +36,7 @@ def cv_points(grid: TileGrid, xy: np.ndarray) -> np.ndarray:
     return np.round(np.stack([cols, rows], axis=1) * SHIFT_SCALE).astype(np.int32)
 
 
-def fill_polygons(img: np.ndarray, grid: TileGrid, polys: list[np.ndarray],
-                  value: int | tuple[int, ...] | tuple[float, ...]) -> None:
+def fill_polygons(img: np.ndarray, grid: TileGrid, polys: list[np.ndarray], value: int | tuple[int, ...] | tuple[float, ...]) -> None:
     """Fill town-coordinate polygons (each (K, 2)) into a raster on ``grid``, one by one (union, not XOR)."""
     for p in polys:
         cv2.fillPoly(img, [cv_points(grid, p)], value, cv2.LINE_8, SHIFT_BITS)

@@ -76,9 +76,19 @@ class BoxSet:
     def from_rows(rows: list[tuple]) -> BoxSet:
         """Rows of (cx, cy, cz, hx, hy, hz, yaw, material, label, top_label, rgb, top_rgb, alt_rgb, params, id)."""
         if not rows:
-            return BoxSet(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int8), np.zeros(0, np.uint8),
-                          np.zeros(0, np.uint8), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
-                          np.zeros((0, 3), np.float32), np.zeros((0, 6), np.float32), np.zeros(0, np.int64))
+            return BoxSet(
+                np.zeros((0, 3)),
+                np.zeros((0, 3)),
+                np.zeros(0),
+                np.zeros(0, np.int8),
+                np.zeros(0, np.uint8),
+                np.zeros(0, np.uint8),
+                np.zeros((0, 3), np.float32),
+                np.zeros((0, 3), np.float32),
+                np.zeros((0, 3), np.float32),
+                np.zeros((0, 6), np.float32),
+                np.zeros(0, np.int64),
+            )
         cols = list(zip(*rows))
         return BoxSet(
             centre_xyz=np.array(list(zip(cols[0], cols[1], cols[2])), dtype=np.float64),
@@ -116,13 +126,17 @@ class EllipsoidSet:
     def from_rows(rows: list[tuple]) -> EllipsoidSet:
         """Rows of (cx, cy, cz, rx, ry, rz, label, rgb, id)."""
         if not rows:
-            return EllipsoidSet(np.zeros((0, 3)), np.ones((0, 3)), np.zeros(0, np.uint8), np.zeros((0, 3), np.float32),
-                                np.zeros(0, np.int64))
+            return EllipsoidSet(
+                np.zeros((0, 3)), np.ones((0, 3)), np.zeros(0, np.uint8), np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+            )
         cols = list(zip(*rows))
-        return EllipsoidSet(np.array(list(zip(cols[0], cols[1], cols[2])), dtype=np.float64),
-                            np.array(list(zip(cols[3], cols[4], cols[5])), dtype=np.float64),
-                            np.array(cols[6], dtype=np.uint8), np.array(cols[7], dtype=np.float32).reshape(-1, 3),
-                            np.array(cols[8], dtype=np.int64))
+        return EllipsoidSet(
+            np.array(list(zip(cols[0], cols[1], cols[2])), dtype=np.float64),
+            np.array(list(zip(cols[3], cols[4], cols[5])), dtype=np.float64),
+            np.array(cols[6], dtype=np.uint8),
+            np.array(cols[7], dtype=np.float32).reshape(-1, 3),
+            np.array(cols[8], dtype=np.int64),
+        )
 
     def subset(self, keep: np.ndarray) -> EllipsoidSet:
         return EllipsoidSet(*(getattr(self, f)[keep] for f in self.__dataclass_fields__))
@@ -170,14 +184,36 @@ def _car_rows(car, rows: list[tuple]) -> None:
     rgb = _rgb01(car.rgb)
     glass = (0.16, 0.19, 0.22)
     for box, mat in ((car.body, MAT_CAR_BODY), (car.cabin, MAT_CAR_CABIN)):
-        rows.append((box.centre_xy[0], box.centre_xy[1], 0.5 * (box.z_min_m + box.z_max_m), box.length_m / 2,
-                     box.width_m / 2, 0.5 * (box.z_max_m - box.z_min_m), box.yaw_rad, mat, int(Label.CAR),
-                     int(Label.CAR), rgb, rgb, glass, (0.0,) * 6, 1_000_000 + car.car_id))
+        rows.append(
+            (
+                box.centre_xy[0],
+                box.centre_xy[1],
+                0.5 * (box.z_min_m + box.z_max_m),
+                box.length_m / 2,
+                box.width_m / 2,
+                0.5 * (box.z_max_m - box.z_min_m),
+                box.yaw_rad,
+                mat,
+                int(Label.CAR),
+                int(Label.CAR),
+                rgb,
+                rgb,
+                glass,
+                (0.0,) * 6,
+                1_000_000 + car.car_id,
+            )
+        )
 
 
-def build_scene(town: Town, time_s: float = 0.0, centre_xy: np.ndarray | None = None, radius_m: float = 150.0,
-                exclude_xy: np.ndarray | None = None, exclude_radius_m: float = 6.0,
-                include_moving_cars: bool = True) -> Scene:
+def build_scene(
+    town: Town,
+    time_s: float = 0.0,
+    centre_xy: np.ndarray | None = None,
+    radius_m: float = 150.0,
+    exclude_xy: np.ndarray | None = None,
+    exclude_radius_m: float = 6.0,
+    include_moving_cars: bool = True,
+) -> Scene:
     """The ground-view scene of ``town`` at ``time_s``.
 
     Primitives farther than ``radius_m`` from ``centre_xy`` (if given) are culled.
@@ -188,28 +224,60 @@ def build_scene(town: Town, time_s: float = 0.0, centre_xy: np.ndarray | None = 
     for b in town.buildings:
         facade, roof, window = _rgb01(b.facade_rgb), _rgb01(b.roof_rgb), _rgb01(b.window_rgb)
         door = ((b.building_id * 0.6180339887) % 1.0) * 0.6 + 0.2
-        params = (b.floor_height_m, b.window_spacing_m, b.window_width_frac, b.window_height_frac,
-                  1.0 if b.has_shopfront else 0.0, door)
+        params = (b.floor_height_m, b.window_spacing_m, b.window_width_frac, b.window_height_frac, 1.0 if b.has_shopfront else 0.0, door)
         for part in b.parts:
-            rows.append((part.centre_xy[0], part.centre_xy[1], 0.5 * (part.z_min_m + part.z_max_m), part.length_m / 2,
-                         part.width_m / 2, 0.5 * (part.z_max_m - part.z_min_m), part.yaw_rad, MAT_FACADE,
-                         int(Label.FACADE), int(Label.ROOF), facade, roof, window, params, b.building_id))
+            rows.append(
+                (
+                    part.centre_xy[0],
+                    part.centre_xy[1],
+                    0.5 * (part.z_min_m + part.z_max_m),
+                    part.length_m / 2,
+                    part.width_m / 2,
+                    0.5 * (part.z_max_m - part.z_min_m),
+                    part.yaw_rad,
+                    MAT_FACADE,
+                    int(Label.FACADE),
+                    int(Label.ROOF),
+                    facade,
+                    roof,
+                    window,
+                    params,
+                    b.building_id,
+                )
+            )
     ell: list[tuple] = []
     for tr in town.trees:
         top = tr.canopies[0].centre_xyz[2]
-        rows.append((tr.trunk_xy[0], tr.trunk_xy[1], top / 2, tr.trunk_radius_m, tr.trunk_radius_m, top / 2, 0.0,
-                     MAT_TRUNK, int(Label.TRUNK), int(Label.TRUNK), _rgb01(tr.trunk_rgb), _rgb01(tr.trunk_rgb),
-                     _rgb01(tr.trunk_rgb), (0.0,) * 6, 2_000_000 + tr.tree_id))
+        rows.append(
+            (
+                tr.trunk_xy[0],
+                tr.trunk_xy[1],
+                top / 2,
+                tr.trunk_radius_m,
+                tr.trunk_radius_m,
+                top / 2,
+                0.0,
+                MAT_TRUNK,
+                int(Label.TRUNK),
+                int(Label.TRUNK),
+                _rgb01(tr.trunk_rgb),
+                _rgb01(tr.trunk_rgb),
+                _rgb01(tr.trunk_rgb),
+                (0.0,) * 6,
+                2_000_000 + tr.tree_id,
+            )
+        )
         rgb = _rgb01(tr.canopy_rgb)
         for cp in tr.canopies:
-            ell.append((*cp.centre_xyz, cp.radius_xy_m, cp.radius_xy_m, cp.radius_z_m, int(Label.TREE), rgb,
-                        tr.tree_id))
+            ell.append((*cp.centre_xyz, cp.radius_xy_m, cp.radius_xy_m, cp.radius_z_m, int(Label.TREE), rgb, tr.tree_id))
     cars = [c for c in town.parked_cars if c.visibility != CarVisibility.SATELLITE_ONLY]
     if include_moving_cars:
         for m in town.moving_cars:
             car = m.car_at(time_s)
-            if exclude_xy is not None and math.hypot(car.body.centre_xy[0] - exclude_xy[0],
-                                                     car.body.centre_xy[1] - exclude_xy[1]) < exclude_radius_m:
+            if (
+                exclude_xy is not None
+                and math.hypot(car.body.centre_xy[0] - exclude_xy[0], car.body.centre_xy[1] - exclude_xy[1]) < exclude_radius_m
+            ):
                 continue
             cars.append(car)
     for c in cars:
@@ -222,8 +290,7 @@ def build_scene(town: Town, time_s: float = 0.0, centre_xy: np.ndarray | None = 
         boxes = boxes.subset(np.hypot(*(boxes.centre_xyz[:, :2] - cxy).T) - rb <= radius_m)
         re = ellipsoids.radii_m[:, 0]
         ellipsoids = ellipsoids.subset(np.hypot(*(ellipsoids.centre_xyz[:, :2] - cxy).T) - re <= radius_m)
-    ground = GroundTexture(town.ground_grid, town.ground_albedo_pyramid, town.ground_labels, town.shade_grid,
-                           town.ground_shade)
+    ground = GroundTexture(town.ground_grid, town.ground_albedo_pyramid, town.ground_labels, town.shade_grid, town.ground_shade)
     return Scene(boxes, ellipsoids, ground, np.asarray(town.camera_sun_dir, dtype=np.float64))
 
 
@@ -254,9 +321,15 @@ def _ray_index(o: np.ndarray, d: np.ndarray) -> _RayIndex:
     return _RayIndex(ref, eps, order, az[order], el, np.nonzero(horiz < 1e-9)[0])
 
 
-def _candidate_pairs(ri: _RayIndex, centre: np.ndarray, disk_r: np.ndarray, sphere_r: np.ndarray,
-                     corners_xy: np.ndarray | None = None, max_distance_m: float = np.inf,
-                     t_limit: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _candidate_pairs(
+    ri: _RayIndex,
+    centre: np.ndarray,
+    disk_r: np.ndarray,
+    sphere_r: np.ndarray,
+    corners_xy: np.ndarray | None = None,
+    max_distance_m: float = np.inf,
+    t_limit: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """(ray, primitive) index pairs whose ray may hit the primitive (conservative).
 
     ``t_limit`` (N,): a known hit distance per ray (e.g. the ground); primitives
@@ -267,7 +340,7 @@ def _candidate_pairs(ri: _RayIndex, centre: np.ndarray, disk_r: np.ndarray, sphe
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     rel = centre - ri.ref
     rho = np.hypot(rel[:, 0], rel[:, 1])
-    dist = np.sqrt(rho ** 2 + rel[:, 2] ** 2)
+    dist = np.sqrt(rho**2 + rel[:, 2] ** 2)
     azc = np.arctan2(rel[:, 1], rel[:, 0])
     pad = 1e-7
     if corners_xy is not None and ri.eps == 0.0:
@@ -416,8 +489,14 @@ def _bilinear(img: np.ndarray, grid: TileGrid, x: np.ndarray, y: np.ndarray) -> 
     return (a * (1 - fc) + b * fc) * (1 - fr) + (c * (1 - fc) + e * fc) * fr
 
 
-def sample_ground(ground: GroundTexture, x: np.ndarray, y: np.ndarray, across_m: np.ndarray | None = None,
-                  along_m: np.ndarray | None = None, along_xy: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def sample_ground(
+    ground: GroundTexture,
+    x: np.ndarray,
+    y: np.ndarray,
+    across_m: np.ndarray | None = None,
+    along_m: np.ndarray | None = None,
+    along_xy: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Filtered ground albedo (n, 3) float32 0..1 and nearest labels (n,) uint8 at town points (n,).
 
     ``across_m`` / ``along_m`` are a pixel's footprint on the ground across and along
@@ -501,8 +580,14 @@ def _facade_albedo(boxes: BoxSet, prim: np.ndarray, face: np.ndarray, local: np.
 # --------------------------------------------------------------------------- main entry
 
 
-def cast_rays(scene: Scene, origins: np.ndarray, directions: np.ndarray, pixel_angle_rad: float = 0.0,
-              max_distance_m: float = np.inf, shade: bool = True) -> Hits:
+def cast_rays(
+    scene: Scene,
+    origins: np.ndarray,
+    directions: np.ndarray,
+    pixel_angle_rad: float = 0.0,
+    max_distance_m: float = np.inf,
+    shade: bool = True,
+) -> Hits:
     """Nearest hits of N rays (origins (N, 3) or (3,), directions (N, 3), any length) with the scene.
 
     ``pixel_angle_rad`` (the angular size of one ray's pixel) selects the ground
@@ -532,21 +617,25 @@ def cast_rays(scene: Scene, origins: np.ndarray, directions: np.ndarray, pixel_a
         loc = np.array([[1, -1], [1, 1], [-1, 1], [-1, -1]], dtype=np.float64)
         lx = loc[None, :, 0] * hx[:, None]
         ly = loc[None, :, 1] * hy[:, None]
-        corners = np.stack([bx.centre_xyz[:, 0:1] + cy[:, None] * lx - sy[:, None] * ly,
-                            bx.centre_xyz[:, 1:2] + sy[:, None] * lx + cy[:, None] * ly], axis=2)
-        rays, prims = _candidate_pairs(ri, bx.centre_xyz, np.hypot(hx, hy),
-                                       np.linalg.norm(bx.half_extents_m, axis=1), corners, max_distance_m, t_ground)
+        corners = np.stack(
+            [bx.centre_xyz[:, 0:1] + cy[:, None] * lx - sy[:, None] * ly, bx.centre_xyz[:, 1:2] + sy[:, None] * lx + cy[:, None] * ly],
+            axis=2,
+        )
+        rays, prims = _candidate_pairs(
+            ri, bx.centre_xyz, np.hypot(hx, hy), np.linalg.norm(bx.half_extents_m, axis=1), corners, max_distance_m, t_ground
+        )
         for k in range(0, rays.size, _PAIR_CHUNK):
-            r, p = rays[k:k + _PAIR_CHUNK], prims[k:k + _PAIR_CHUNK]
+            r, p = rays[k : k + _PAIR_CHUNK], prims[k : k + _PAIR_CHUNK]
             t, face = intersect_boxes(bx, ri.ref[None] if single else o[r], d[r], p)
             hit = np.isfinite(t) & (t <= max_distance_m)
             cand.append((r[hit], t[hit], HIT_BOX, p[hit], face[hit]))
     el = scene.ellipsoids
     if el.count:
-        rays, prims = _candidate_pairs(ri, el.centre_xyz, el.radii_m[:, :2].max(axis=1), el.radii_m.max(axis=1),
-                                       None, max_distance_m, t_ground)
+        rays, prims = _candidate_pairs(
+            ri, el.centre_xyz, el.radii_m[:, :2].max(axis=1), el.radii_m.max(axis=1), None, max_distance_m, t_ground
+        )
         for k in range(0, rays.size, _PAIR_CHUNK):
-            r, p = rays[k:k + _PAIR_CHUNK], prims[k:k + _PAIR_CHUNK]
+            r, p = rays[k : k + _PAIR_CHUNK], prims[k : k + _PAIR_CHUNK]
             t = intersect_ellipsoids(el, ri.ref[None] if single else o[r], d[r], p)
             hit = np.isfinite(t) & (t <= max_distance_m)
             cand.append((r[hit], t[hit], HIT_ELLIPSOID, p[hit], np.zeros(int(hit.sum()), np.int8)))

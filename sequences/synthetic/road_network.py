@@ -137,15 +137,13 @@ def _build_street_grid(rng: np.random.Generator, cfg: TownConfig) -> tuple[float
             a, b = node_index.get((i, j)), node_index.get((i + 1, j))
             if a is None or b is None:
                 continue
-            segs.append(dict(a=a, b=b, pts=np.stack([nodes[a], nodes[b]]), lanes=vl.lanes,
-                             parking=vl.parking_m, sidewalk=vl.sidewalk_m))
+            segs.append(dict(a=a, b=b, pts=np.stack([nodes[a], nodes[b]]), lanes=vl.lanes, parking=vl.parking_m, sidewalk=vl.sidewalk_m))
     # remove some interior segments (creates T-junctions and merged blocks)
     deg = np.zeros(len(nodes), dtype=np.int64)
     for s in segs:
         deg[s["a"]] += 1
         deg[s["b"]] += 1
-    interior = [k for k, s in enumerate(segs)
-                if max(np.abs(nodes[s["a"]]).max(), np.abs(nodes[s["b"]]).max()) < half]
+    interior = [k for k, s in enumerate(segs) if max(np.abs(nodes[s["a"]]).max(), np.abs(nodes[s["b"]]).max()) < half]
     n_remove = int(round(cfg.missing_segment_fraction * len(interior)))
     removed: set[int] = set()
     for k in rng.permutation(interior):
@@ -198,8 +196,7 @@ def _select_drivable(nodes: list[np.ndarray], segs: list[dict], cfg: TownConfig)
     return ok
 
 
-def _select_drivable_with_margin(nodes: list[np.ndarray], segs: list[dict], cfg: TownConfig,
-                                 margin_m: float) -> list[bool]:
+def _select_drivable_with_margin(nodes: list[np.ndarray], segs: list[dict], cfg: TownConfig, margin_m: float) -> list[bool]:
     inner = cfg.size_m / 2.0 - margin_m
     ok = [bool(np.abs(nodes[s["a"]]).max() <= inner and np.abs(nodes[s["b"]]).max() <= inner) for s in segs]
     while True:
@@ -258,8 +255,7 @@ class RoadTopology:
 
     def cross_outer_width(self, node: int, seg_id: int, curb_m: float) -> float:
         """Like :meth:`cross_half_width`, out to the back of the sidewalk."""
-        others = [self.segments[k].half_width_m + curb_m + self.segments[k].sidewalk_width_m
-                  for k in self.incident[node] if k != seg_id]
+        others = [self.segments[k].half_width_m + curb_m + self.segments[k].sidewalk_width_m for k in self.incident[node] if k != seg_id]
         return max(others) if others else 0.0
 
     def direction_from(self, node: int, seg: RoadSegment) -> np.ndarray:
@@ -308,11 +304,19 @@ def build_road_network(rng: np.random.Generator, cfg: TownConfig) -> tuple[float
         drivable = _select_drivable(nodes, raw, cfg)
         if sum(drivable) >= 3:
             break
-    segments = [RoadSegment(k, s["a"], s["b"], s["pts"], s["lanes"], cfg.lane_width_m, s["parking"], s["sidewalk"],
-                            drivable[k]) for k, s in enumerate(raw)]
+    segments = [
+        RoadSegment(k, s["a"], s["b"], s["pts"], s["lanes"], cfg.lane_width_m, s["parking"], s["sidewalk"], drivable[k])
+        for k, s in enumerate(raw)
+    ]
     topo = RoadTopology(nodes, segments)
-    inters = [Intersection(k, nodes[k], tuple(topo.incident[k]),
-                           bool(len(topo.incident[k]) >= 3 and rng.random() < cfg.crosswalk_probability),
-                           bool(len(topo.incident[k]) >= 3 and rng.random() < cfg.stop_line_probability))
-              for k in range(len(nodes))]
+    inters = [
+        Intersection(
+            k,
+            nodes[k],
+            tuple(topo.incident[k]),
+            bool(len(topo.incident[k]) >= 3 and rng.random() < cfg.crosswalk_probability),
+            bool(len(topo.incident[k]) >= 3 and rng.random() < cfg.stop_line_probability),
+        )
+        for k in range(len(nodes))
+    ]
     return theta, topo, inters

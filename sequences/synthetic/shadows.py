@@ -20,8 +20,9 @@ def sun_direction(azimuth_rad: float, elevation_rad: float) -> np.ndarray:
     return np.array([ce * math.cos(azimuth_rad), ce * math.sin(azimuth_rad), math.sin(elevation_rad)])
 
 
-def ground_shadow_polygons(buildings: tuple[Building, ...] | list[Building], trees: tuple[Tree, ...] | list[Tree],
-                           cars: list[Car], sun_dir: np.ndarray) -> list[np.ndarray]:
+def ground_shadow_polygons(
+    buildings: tuple[Building, ...] | list[Building], trees: tuple[Tree, ...] | list[Tree], cars: list[Car], sun_dir: np.ndarray
+) -> list[np.ndarray]:
     """Shadow polygons (K, 2) on z = 0 cast by buildings, canopies and cars for a sun direction (3,)."""
     sun = np.asarray(sun_dir, dtype=np.float64)
     k = -sun[:2] / max(sun[2], 0.05)  # ground displacement per metre of height
@@ -68,8 +69,9 @@ def shade_grid(ground: TileGrid, target_mpp: float = 0.2) -> TileGrid:
     return ground.coarser(factor)
 
 
-def ground_shade(ground: TileGrid, buildings: list[Building], trees: list[Tree], cars: list[Car],
-                 sun_dir: np.ndarray) -> tuple[TileGrid, np.ndarray]:
+def ground_shade(
+    ground: TileGrid, buildings: list[Building], trees: list[Tree], cars: list[Car], sun_dir: np.ndarray
+) -> tuple[TileGrid, np.ndarray]:
     """The shade grid and the (h, w) uint8 sun-lit fraction (255 = lit) of the ground on it."""
     grid = shade_grid(ground)
     shadow = rasterize_shadows(ground_shadow_polygons(buildings, trees, cars, sun_dir), grid)

@@ -77,7 +77,7 @@ def cubic_bezier(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray, ste
     """(K, 2) points of the cubic Bezier curve with control points a, b, c, d (2,), about every ``step_m``."""
     approx = float(np.hypot(*(b - a)) + np.hypot(*(c - b)) + np.hypot(*(d - c)))
     u = np.linspace(0.0, 1.0, max(3, int(math.ceil(approx / step_m)) + 1))[:, None]
-    return ((1 - u) ** 3) * a + 3 * ((1 - u) ** 2) * u * b + 3 * (1 - u) * u * u * c + (u ** 3) * d
+    return ((1 - u) ** 3) * a + 3 * ((1 - u) ** 2) * u * b + 3 * (1 - u) * u * u * c + (u**3) * d
 
 
 def path_yaw(path_xy: np.ndarray) -> np.ndarray:
@@ -89,8 +89,7 @@ def path_yaw(path_xy: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- polygons and boxes
 
 
-def frame_rect(centre: np.ndarray, t: np.ndarray, along0: float, along1: float, lat0: float,
-               lat1: float) -> np.ndarray:
+def frame_rect(centre: np.ndarray, t: np.ndarray, along0: float, along1: float, lat0: float, lat1: float) -> np.ndarray:
     """(4, 2) rectangle [along0, along1] x [lat0, lat1] in the frame at ``centre`` with axes t and rot90(t)."""
     n = rot90(t)
     return np.array([centre + a * t + b * n for a, b in ((along0, lat0), (along1, lat0), (along1, lat1), (along0, lat1))])

@@ -103,9 +103,7 @@ def _prepare_staging(out: Path) -> Path:
     return staging
 
 
-def export_geotiff(
-    raster: np.ndarray, raster_mpp: float, town_size_m: float, town_frame: LocalFrame, path: Path, nearest: bool
-) -> Path:
+def export_geotiff(raster: np.ndarray, raster_mpp: float, town_size_m: float, town_frame: LocalFrame, path: Path, nearest: bool) -> Path:
     """Resample a north-up town-frame raster into a UTM 32N grid and write it as a GeoTIFF.
 
     The town raster covers [-size/2, size/2]^2 of the town frame (pixel centres at (c + 0.5) * mpp from
@@ -127,7 +125,10 @@ def export_geotiff(
     src_px_from_town = np.array([[1 / raster_mpp, 0, half / raster_mpp - 0.5], [0, -1 / raster_mpp, half / raster_mpp - 0.5], [0, 0, 1]])
     A = (src_px_from_town @ town_from_utm @ utm_from_dst_px)[:2]
     warped = cv2.warpAffine(
-        raster, A, (width, height), flags=(cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR) | cv2.WARP_INVERSE_MAP,
+        raster,
+        A,
+        (width, height),
+        flags=(cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR) | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_REPLICATE,
     )
     return write_geotiff(path, warped, UTM_32N_EPSG, (float(x0), float(y1)), raster_mpp)
@@ -146,8 +147,17 @@ def _exposure_gains(n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def _write_drive(
-    staging: Path, town: Town, town_frame: LocalFrame, preset: SynthPreset, seed: int, index: int, frames: int,
-    write_labels: bool, progress: Progress | None, gps: GpsNoiseModel, appearance: GroundAppearance,
+    staging: Path,
+    town: Town,
+    town_frame: LocalFrame,
+    preset: SynthPreset,
+    seed: int,
+    index: int,
+    frames: int,
+    write_labels: bool,
+    progress: Progress | None,
+    gps: GpsNoiseModel,
+    appearance: GroundAppearance,
 ) -> Path:
     rig = preset.rig
     drive_dir = staging / "raw" / SYNTH_DATE / drive_folder_name(SYNTH_DATE, index)
@@ -161,9 +171,7 @@ def _write_drive(
     prior = gps_prior(poses, stamps, gps, _stream(seed, index, 2))
     noise = OxtsRateNoise()
     write_oxts_folder(drive_dir / "oxts", oxts_records(poses, stamps, town_frame, noise, _stream(seed, index, 3), True), stamps)
-    write_oxts_folder(
-        drive_dir / "oxts_noisy", oxts_records(prior, stamps, town_frame, noise, _stream(seed, index, 3), False), stamps
-    )
+    write_oxts_folder(drive_dir / "oxts_noisy", oxts_records(prior, stamps, town_frame, noise, _stream(seed, index, 3), False), stamps)
 
     K = rig.K
     width, height = rig.image_size_wh
@@ -176,8 +184,9 @@ def _write_drive(
     for i, pose in enumerate(poses):
         T_world_body = planar_to_matrix(pose, BODY_HEIGHT_M)
         rng = _stream(seed, index, 100 + i)
-        view = render_camera(town, T_world_body @ T_body_cam, K, width, height, float(town_time_s[i]), float(gains[i]), rng,
-                             ground_appearance=appearance)
+        view = render_camera(
+            town, T_world_body @ T_body_cam, K, width, height, float(town_time_s[i]), float(gains[i]), rng, ground_appearance=appearance
+        )
         write_png(drive_dir / "image_02" / "data" / f"{frame_stem(i)}.png", view.rgb, preset.png_compression)
         if write_labels:
             write_png(drive_dir / "semantic_02" / "data" / f"{frame_stem(i)}.png", view.labels.astype(np.uint8))
@@ -249,8 +258,7 @@ def synthesize(
         rig = spec.rig
         write_kitti_calibration(staging / "raw" / SYNTH_DATE, rig.K, rig.image_size_wh, rig.T_cam0_velo, rig.T_velo_body)
         appearances = [
-            GroundAppearance.identity() if ground_appearance is None
-            else draw_ground_appearance(_stream(seed, k, 5), ground_appearance)
+            GroundAppearance.identity() if ground_appearance is None else draw_ground_appearance(_stream(seed, k, 5), ground_appearance)
             for k in range(1, drives + 1)
         ]
         drive_dirs = [

@@ -107,10 +107,29 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
     sun = sun_direction(float(rng_sun.uniform(0, 2 * np.pi)), float(np.deg2rad(rng_sun.uniform(30.0, 60.0))))
     ground_cars = [c for c in parked if c.visibility != CarVisibility.SATELLITE_ONLY]
     sgrid, shade = ground_shade(grid, buildings, trees, ground_cars, sun)
-    _LOG.debug("town %d: %d segments, %d buildings, %d trees, %d parked cars", seed, len(topo.segments),
-               len(buildings), len(trees), len(parked))
-    return Town(int(seed), cfg, palette, theta, tuple(inters), tuple(topo.segments), graph, tuple(buildings),
-                tuple(trees), tuple(parked), tuple(moving), grid, albedo, labels, pyramid, sun, sgrid, shade)
+    _LOG.debug(
+        "town %d: %d segments, %d buildings, %d trees, %d parked cars", seed, len(topo.segments), len(buildings), len(trees), len(parked)
+    )
+    return Town(
+        int(seed),
+        cfg,
+        palette,
+        theta,
+        tuple(inters),
+        tuple(topo.segments),
+        graph,
+        tuple(buildings),
+        tuple(trees),
+        tuple(parked),
+        tuple(moving),
+        grid,
+        albedo,
+        labels,
+        pyramid,
+        sun,
+        sgrid,
+        shade,
+    )
 
 
 def flat_town(albedo: np.ndarray, labels: np.ndarray, metres_per_pixel: float, seed: int = 0) -> Town:
@@ -126,7 +145,23 @@ def flat_town(albedo: np.ndarray, labels: np.ndarray, metres_per_pixel: float, s
     levels = 0
     while (h >> (levels + 1)) << (levels + 1) == h and levels < 5 and (h >> (levels + 1)) >= 8:
         levels += 1
-    return Town(seed, cfg, palette, 0.0, (), (), RoadGraph((), (), {}), (), (), (), (), grid,
-                np.ascontiguousarray(albedo, dtype=np.uint8), np.ascontiguousarray(labels, dtype=np.uint8),
-                build_pyramid(np.ascontiguousarray(albedo, dtype=np.uint8), levels), sun, grid,
-                np.full(grid.size_hw, 255, dtype=np.uint8))
+    return Town(
+        seed,
+        cfg,
+        palette,
+        0.0,
+        (),
+        (),
+        RoadGraph((), (), {}),
+        (),
+        (),
+        (),
+        (),
+        grid,
+        np.ascontiguousarray(albedo, dtype=np.uint8),
+        np.ascontiguousarray(labels, dtype=np.uint8),
+        build_pyramid(np.ascontiguousarray(albedo, dtype=np.uint8), levels),
+        sun,
+        grid,
+        np.full(grid.size_hw, 255, dtype=np.uint8),
+    )

@@ -90,14 +90,32 @@ def make_palette(rng: np.random.Generator) -> Palette:
     patch_k = rng.choice([0.78, 0.85, 1.15, 1.22])
     veg_hue = rng.uniform(0.0, 1.0)
     grass = jitter_rgb(rng, (70 + 50 * veg_hue, 110 + 25 * veg_hue, 45 + 10 * veg_hue), 0.08)
-    roof_bases = [(150, 70, 50), (120, 60, 45), (90, 90, 95), (60, 60, 66), (130, 110, 90),
-                  (100, 50, 40), (75, 95, 80), (165, 150, 130)]
+    roof_bases = [(150, 70, 50), (120, 60, 45), (90, 90, 95), (60, 60, 66), (130, 110, 90), (100, 50, 40), (75, 95, 80), (165, 150, 130)]
     idx = rng.permutation(len(roof_bases))[: int(rng.integers(3, 6))]
-    facade_bases = [(215, 205, 185), (190, 180, 165), (170, 120, 95), (200, 190, 170), (160, 160, 158),
-                    (225, 220, 210), (185, 150, 110), (140, 110, 90), (205, 185, 150)]
+    facade_bases = [
+        (215, 205, 185),
+        (190, 180, 165),
+        (170, 120, 95),
+        (200, 190, 170),
+        (160, 160, 158),
+        (225, 220, 210),
+        (185, 150, 110),
+        (140, 110, 90),
+        (205, 185, 150),
+    ]
     fidx = rng.permutation(len(facade_bases))[: int(rng.integers(4, 7))]
-    car_bases = [(230, 230, 232), (20, 20, 24), (150, 152, 158), (95, 98, 104), (160, 25, 25),
-                 (25, 55, 130), (35, 75, 45), (200, 190, 170), (120, 20, 30), (60, 110, 170)]
+    car_bases = [
+        (230, 230, 232),
+        (20, 20, 24),
+        (150, 152, 158),
+        (95, 98, 104),
+        (160, 25, 25),
+        (25, 55, 130),
+        (35, 75, 45),
+        (200, 190, 170),
+        (120, 20, 30),
+        (60, 110, 170),
+    ]
     canopy_bases = [(55, 85, 35), (70, 100, 40), (45, 75, 40), (85, 110, 50), (60, 80, 30)]
     cidx = rng.permutation(len(canopy_bases))[:3]
     return Palette(
@@ -117,8 +135,7 @@ def make_palette(rng: np.random.Generator) -> Palette:
         paved_lot=jitter_rgb(rng, (150, 148, 142), 0.08),
         driveway=jitter_rgb(rng, (170, 162, 150), 0.08),
         roofs=tuple(jitter_rgb(rng, roof_bases[i], 0.08) for i in idx),
-        flat_roofs=tuple(jitter_rgb(rng, c, 0.06) for c in [(170, 170, 168), (120, 120, 122), (200, 198, 190),
-                                                             (80, 80, 84)]),
+        flat_roofs=tuple(jitter_rgb(rng, c, 0.06) for c in [(170, 170, 168), (120, 120, 122), (200, 198, 190), (80, 80, 84)]),
         facades=tuple(jitter_rgb(rng, facade_bases[i], 0.06) for i in fidx),
         windows=tuple(jitter_rgb(rng, c, 0.08) for c in [(55, 70, 85), (40, 50, 60), (80, 95, 110)]),
         canopies=tuple(jitter_rgb(rng, canopy_bases[i], 0.1) for i in cidx),

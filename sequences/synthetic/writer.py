@@ -65,9 +65,7 @@ def oxts_records(
     scale = 1.0 + rng.normal(0.0, noise.speed_scale_error)
     speed = m["speed"] * scale + rng.normal(0.0, noise.speed_white_mps, n)
     yaw_rate = (
-        m["yaw_rate"]
-        + np.deg2rad(rng.normal(0.0, noise.yaw_rate_bias_deg_s))
-        + np.deg2rad(rng.normal(0.0, noise.yaw_rate_white_deg_s, n))
+        m["yaw_rate"] + np.deg2rad(rng.normal(0.0, noise.yaw_rate_bias_deg_s)) + np.deg2rad(rng.normal(0.0, noise.yaw_rate_white_deg_s, n))
     )
     lateral_accel = m["speed"] * m["yaw_rate"]
     rec = np.zeros((n, len(OXTS_INDEX)))

@@ -21,8 +21,9 @@ def _run(script: str, *args: str, timeout: float = 600) -> str:
 
 @pytest.mark.slow
 def test_factor_graph_experiments_compare_kernels_and_spacing(kitti_odometry_00):
-    out = _run("factor_graph_experiments.py", "--data", str(kitti_odometry_00), "--frames", "600", "--outlier-rate", "0.3",
-               "--outlier-max-m", "30")
+    out = _run(
+        "factor_graph_experiments.py", "--data", str(kitti_odometry_00), "--frames", "600", "--outlier-rate", "0.3", "--outlier-max-m", "30"
+    )
     rows = {(m[1], int(m[2])): float(m[3]) for m in re.finditer(r"^(\w+)\s+(\d+)\s+([\d.]+)", out, re.M)}
     assert len(rows) == 7
     # Against 30 % confident outliers, every robust choice beats the plain Gaussian graph.
@@ -50,7 +51,6 @@ def test_rerun_timeline_logs_each_frame(tmp_path):
 
 @pytest.mark.slow
 def test_train_on_synthetic_towns_trains_both_stages_and_evaluates(tmp_path):
-    out = _run("train_on_synthetic_towns.py", "--out", str(tmp_path), "--rotation-steps", "4", "--translation-steps", "4",
-               "--frames", "6")
+    out = _run("train_on_synthetic_towns.py", "--out", str(tmp_path), "--rotation-steps", "4", "--translation-steps", "4", "--frames", "6")
     assert re.search(r"^rotation\s+4 steps", out, re.M) and re.search(r"^translation\s+4 steps", out, re.M)
     assert re.search(r"^method\s", out, re.M) and re.search(r"^baseline_raw_ncc\s", out, re.M)

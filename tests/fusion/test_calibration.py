@@ -82,6 +82,7 @@ def test_calibration_is_stored_beside_the_checkpoint_and_a_missing_one_is_named(
         load_calibration(tmp_path)
 
 
+@pytest.mark.slow
 def test_the_heading_lever_is_the_median_of_the_right_registrations_own():
     import dataclasses
 
@@ -122,8 +123,7 @@ def _offset_frames(n: int, offset_en: tuple[float, float], lever_m: float, seed:
         yaw = yaw_true + yaw_err
         prior = PlanarPose(truth[0], truth[1], yaw)
         pose = PlanarPose(truth[0] + peak[0], truth[1] + peak[1], yaw)
-        regs.append(Registration(k, sim.astype(np.float32), grid, (truth[0], truth[1]), prior, yaw, prior, pose,
-                                 heading_lever_m=lever_m))
+        regs.append(Registration(k, sim.astype(np.float32), grid, (truth[0], truth[1]), prior, yaw, prior, pose, heading_lever_m=lever_m))
         truths.append(truth)
     return regs, np.array(truths)
 
@@ -189,8 +189,12 @@ def test_the_tail_is_fitted_along_the_heading_in_the_low_peak_ratio_bin_and_stay
     m = measurement_from_registration(regs[0], 0.0, rules)  # a wrong one: its covariance is long along its heading
     evals, evecs = np.linalg.eigh(m.cov[:2, :2])
     assert abs(evecs[:, 1] @ np.array([math.cos(truths[0, 2]), math.sin(truths[0, 2])])) > 0.99
-    assert np.allclose(m.core_cov[:2, :2], measurement_from_registration(regs[0], 0.0, MeasurementRules(
-        temperature=rules.temperature, yaw_sigma_rad=rules.yaw_sigma_rad)).cov[:2, :2])  # the core has no tail
+    assert np.allclose(
+        m.core_cov[:2, :2],
+        measurement_from_registration(regs[0], 0.0, MeasurementRules(temperature=rules.temperature, yaw_sigma_rad=rules.yaw_sigma_rad)).cov[
+            :2, :2
+        ],
+    )  # the core has no tail
     fresh_regs, fresh_truths = _tail_frames(120, seed=1)
     fresh, _, _ = mean_nees(fresh_regs, fresh_truths, rules)
     assert fresh == pytest.approx(3.0, abs=1.0)
@@ -207,6 +211,7 @@ def test_measurement_rules_name_a_tail_that_does_not_fit_its_bins():
     assert rules.tail_variance_m2(float("inf")) == (1.0, 0.5)
 
 
+@pytest.mark.slow
 def test_a_heading_with_a_heavy_tail_gets_its_added_variance_in_the_calibrated_covariance_only(tmp_path):
     """Headings right to 0.8 deg on nine frames in ten and 6 deg off on the tenth (what the edge-orientation
     heading does): the heading sigma stays the right ones' (the core covariance), the calibrated covariance adds
@@ -217,8 +222,9 @@ def test_a_heading_with_a_heavy_tail_gets_its_added_variance_in_the_calibrated_c
     for k in range(0, 100, 10):
         reg = regs[k]
         wrong = reg.yaw_rad + math.radians(6.0 if k % 20 else -6.0)
-        regs[k] = Registration(reg.frame_index, reg.similarity, reg.grid, reg.tile_centre_en, reg.prior, wrong,
-                               reg.regressor_pose, reg.pose)
+        regs[k] = Registration(
+            reg.frame_index, reg.similarity, reg.grid, reg.tile_centre_en, reg.prior, wrong, reg.regressor_pose, reg.pose
+        )
     cal = fit_calibration(regs, truths)
     assert math.degrees(cal.yaw_sigma_rad) == pytest.approx(0.8, rel=0.3)
     rules = cal.rules()

@@ -27,7 +27,9 @@ def test_world_covariance_goes_into_the_body_frame_as_gtsam_expects():
     cov_world = np.diag([4.0, 1.0, 0.01])
     graph = gtsam.NonlinearFactorGraph()
     key = gtsam.symbol_shorthand.X(0)
-    graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(1, 2, np.pi / 2), gtsam.noiseModel.Gaussian.Covariance(_to_body(cov_world, np.pi / 2))))
+    graph.add(
+        gtsam.PriorFactorPose2(key, gtsam.Pose2(1, 2, np.pi / 2), gtsam.noiseModel.Gaussian.Covariance(_to_body(cov_world, np.pi / 2)))
+    )
     values = gtsam.Values()
     values.insert(key, gtsam.Pose2(1, 2, np.pi / 2))
     body = gtsam.Marginals(graph, values).marginalCovariance(key)
@@ -71,7 +73,9 @@ def test_bad_measurement_files_name_the_line(tmp_path, kitti_odometry_00):
     with pytest.raises(DataError, match=r"bad\.jsonl, line 1: 'cov' is not symmetric positive definite"):
         read_measurements(tmp_path / "bad.jsonl")
     far = write_measurements(tmp_path / "far.jsonl", [MeasurementRecord(99999, 0.0, np.zeros(3), np.eye(3))])
-    result = CliRunner().invoke(app, ["fuse", "--odometry", str(kitti_odometry_00 / "KITTI_00_ORB.txt"), "--measurements", str(far), "--out", str(tmp_path / "o")])
+    result = CliRunner().invoke(
+        app, ["fuse", "--odometry", str(kitti_odometry_00 / "KITTI_00_ORB.txt"), "--measurements", str(far), "--out", str(tmp_path / "o")]
+    )
     assert result.exit_code == 2 and "not in the odometry's 4541 poses" in result.output
     assert not (tmp_path / "o").exists()
 
@@ -134,8 +138,20 @@ def test_several_sequences_in_one_call_each_match_their_own_solution(kitti_odome
         together = np.load(tmp_path / "both" / f"odo{k}" / "covariances.npy")
         np.testing.assert_allclose(together, np.load(tmp_path / f"alone{k}" / "covariances.npy"), rtol=1e-6, atol=1e-9)
         assert (tmp_path / "both" / f"odo{k}" / "metrics.json").is_file() and alone["ate_rmse_m"] < 1.0
-    mismatch = CliRunner().invoke(app, ["fuse", "--out", str(tmp_path / "x"), "--odometry", str(paths[0][0]),
-                                        "--odometry", str(paths[1][0]), "--measurements", str(paths[0][1])])
+    mismatch = CliRunner().invoke(
+        app,
+        [
+            "fuse",
+            "--out",
+            str(tmp_path / "x"),
+            "--odometry",
+            str(paths[0][0]),
+            "--odometry",
+            str(paths[1][0]),
+            "--measurements",
+            str(paths[0][1]),
+        ],
+    )
     assert mismatch.exit_code == 2 and "1 --measurements for 2 --odometry" in mismatch.output
 
 
@@ -160,16 +176,22 @@ def test_a_measurement_files_core_covariance_is_read_back_and_is_what_the_robust
     odo.write_text("".join(f"{0.1 * i:.1f} {x:.3f} 0 0 0 0 0 1\n" for i, x in enumerate(truth[:, 0])))
     tight, loose = np.diag([0.01, 0.01, 1e-4]), np.diag([25.0, 25.0, 1e-2])
     shifted = truth + np.random.default_rng(0).normal(0.0, 0.5, (n, 3)) * np.array([1.0, 1.0, 0.01])
-    both = write_measurements(tmp_path / "both.jsonl", [MeasurementRecord(i, 0.1 * i, shifted[i], loose, {}, tight) for i in range(0, n, 3)])
+    both = write_measurements(
+        tmp_path / "both.jsonl", [MeasurementRecord(i, 0.1 * i, shifted[i], loose, {}, tight) for i in range(0, n, 3)]
+    )
     back, _ = read_measurements(both)
     np.testing.assert_allclose(back[0].cov_core, tight) and np.testing.assert_allclose(back[0].cov, loose)
     only_tight = write_measurements(tmp_path / "tight.jsonl", [MeasurementRecord(i, 0.1 * i, shifted[i], tight) for i in range(0, n, 3)])
     only_loose = write_measurements(tmp_path / "loose.jsonl", [MeasurementRecord(i, 0.1 * i, shifted[i], loose) for i in range(0, n, 3)])
     config = GraphConfig(robust_kernel="none")
     core = np.loadtxt(fuse_files(odo, both, tmp_path / "a", config=config).out / "fused.tum")
-    calibrated = np.loadtxt(fuse_files(odo, both, tmp_path / "b", config=GraphConfig(robust_kernel="none", factor_covariance="calibrated")).out / "fused.tum")
+    calibrated = np.loadtxt(
+        fuse_files(odo, both, tmp_path / "b", config=GraphConfig(robust_kernel="none", factor_covariance="calibrated")).out / "fused.tum"
+    )
     np.testing.assert_allclose(core, np.loadtxt(fuse_files(odo, only_tight, tmp_path / "c", config=config).out / "fused.tum"), atol=1e-9)
-    np.testing.assert_allclose(calibrated, np.loadtxt(fuse_files(odo, only_loose, tmp_path / "d", config=config).out / "fused.tum"), atol=1e-9)
+    np.testing.assert_allclose(
+        calibrated, np.loadtxt(fuse_files(odo, only_loose, tmp_path / "d", config=config).out / "fused.tum"), atol=1e-9
+    )
     assert np.abs(core[:, 1:3] - calibrated[:, 1:3]).max() > 0.1
     with pytest.raises(ValueError, match="factor_covariance"):
         fuse_files(odo, both, tmp_path / "e", config=GraphConfig(factor_covariance="tight"))

@@ -82,9 +82,16 @@ def _localizer(tmp_path):
     # The rotation stage's heading: it reads the features alone, which is what per-area features serve.
     cfg = dataclasses.replace(cfg, geometry=_geometry(), rotation_features=feats, translation_features=feats, heading="regressor")
     torch.manual_seed(0)
-    save_checkpoint(tmp_path / "checkpoint.pt", {"stage": "translation", "config": cfg.to_dict(), "step": 1,
-                                                 "rotation": RotationEstimator(cfg).state_dict(),
-                                                 "translation": TranslationEstimator(cfg).state_dict()})
+    save_checkpoint(
+        tmp_path / "checkpoint.pt",
+        {
+            "stage": "translation",
+            "config": cfg.to_dict(),
+            "step": 1,
+            "rotation": RotationEstimator(cfg).state_dict(),
+            "translation": TranslationEstimator(cfg).state_dict(),
+        },
+    )
     return Localizer.from_checkpoint(tmp_path)
 
 
@@ -114,7 +121,15 @@ def test_a_tile_and_features_of_different_centres_are_refused(tmp_path):
     m = IndexedMap()
     g = localizer.config.geometry
     features = localizer.area_features(m).tile((0.0, 0.0))
-    frame = Frame(0, 0.0, np.zeros((64, 256, 3), np.uint8), np.array([[150.0, 0, 128], [0, 150.0, 32], [0, 0, 1]]),
-                  np.eye(4), 1.65, PlanarPose(0.0, 0.0, 0.0), None)
+    frame = Frame(
+        0,
+        0.0,
+        np.zeros((64, 256, 3), np.uint8),
+        np.array([[150.0, 0, 128], [0, 150.0, 32], [0, 0, 1]]),
+        np.eye(4),
+        1.65,
+        PlanarPose(0.0, 0.0, 0.0),
+        None,
+    )
     with pytest.raises(ValueError, match="not centred on the same point"):
         localizer.register(frame, m.cut_tile((2.4, 0.0), g.satellite_px, g.satellite_mpp), features=features)

@@ -23,7 +23,6 @@ from localizer.edge_alignment import (
 )
 from localizer.structure_heading import structure_heading_rad
 
-
 #: The alignment's mechanism as these tests take it: plain gradients, the sweep about the start heading, one
 #: range (the defaults of checkpoint format 1; the shipped defaults set gradient_power 0, sweep "prior", fine 25 m).
 MECHANISM = dict(gradient_power=1.0, sweep="start", fine_range_m=None, fine_span_deg=None)
@@ -107,7 +106,7 @@ def test_the_view_that_matches_the_map_scores_highest_wherever_it_lies():
     for a in angles:
         turn = cv2.getRotationMatrix2D((s + 7 + n / 2 - 0.5, s - 4 + n / 2 - 0.5), a, 1.0)
         turned = cv2.warpAffine(tile[..., 0].astype(np.float32) / 255, turn, (p, p), flags=cv2.INTER_LINEAR)
-        views.append(turned[s - 4:s - 4 + n, s + 7:s + 7 + n])
+        views.append(turned[s - 4 : s - 4 + n, s + 7 : s + 7 + n])
     scores = alignment_scores(np.stack(views), np.ones((5, n, n), bool), satellite, config)
     assert int(np.argmax(scores)) == 2 and scores[2] == pytest.approx(1.0, abs=1e-3)
     assert np.all(np.diff(scores[:3]) > 0) and np.all(np.diff(scores[2:]) < 0)
@@ -128,11 +127,13 @@ def test_a_wedge_of_view_scores_as_the_whole_view_correlated_everywhere():
     satellite = SatelliteGradients(tile, config)
     views = np.random.default_rng(3).random((3, n, n)).astype(np.float32)
     rows, cols = np.mgrid[0:n, 0:n]
-    masks = np.stack([  # wedges opening north-east, south and west of the centre, as a camera's view would
-        (cols - n / 2 > 0) & (n / 2 - rows > 0) & (cols - n / 2 < 2 * (n / 2 - rows)),
-        rows - n / 2 > np.abs(cols - n / 2),
-        (n / 2 - cols > 0) & (np.abs(rows - n / 2) < 0.5 * (n / 2 - cols)),
-    ])
+    masks = np.stack(
+        [  # wedges opening north-east, south and west of the centre, as a camera's view would
+            (cols - n / 2 > 0) & (n / 2 - rows > 0) & (cols - n / 2 < 2 * (n / 2 - rows)),
+            rows - n / 2 > np.abs(cols - n / 2),
+            (n / 2 - cols > 0) & (np.abs(rows - n / 2) < 0.5 * (n / 2 - cols)),
+        ]
+    )
     got = alignment_scores(views, masks, satellite, config)
 
     def whole(view: np.ndarray, mask: np.ndarray, range_m: float = config.range_m) -> float:
@@ -257,8 +258,9 @@ def test_a_coarse_sweep_on_coarser_cells_finds_the_headings_the_full_resolution_
         prior_yaw = truth.yaw_rad + math.radians(6.0 if k % 2 else -6.0)
         crop = satellite.cut_tile((truth.x_m + 7.0, truth.y_m - 5.0), full.tile_px, full.grid_mpp).image
         for name, config in (("full", full), ("coarse", coarse)):
-            yaw = heading_within_prior_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw,
-                                           prior_yaw, crop, 10.0, config)
+            yaw = heading_within_prior_rad(
+                frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw, prior_yaw, crop, 10.0, config
+            )
             errors[name].append(math.degrees(math.remainder(yaw - truth.yaw_rad, 2 * math.pi)))
     full_deg, coarse_deg = np.array(errors["full"]), np.array(errors["coarse"])
     assert np.mean(np.abs(coarse_deg) <= 1.0) >= np.mean(np.abs(full_deg) <= 1.0) - 1e-9, (full_deg.round(2), coarse_deg.round(2))
@@ -344,18 +346,34 @@ def test_the_batch_form_aligns_each_frame_against_its_own_resampled_tile(town_fr
     frames = frames[:2]
     priors = [f.ground_truth.yaw_rad + math.radians(d) for f, d in zip(frames, (4.0, -3.0))]
     tiles = [satellite.cut_tile((f.ground_truth.x_m - 6.0, f.ground_truth.y_m), g.satellite_px, g.satellite_mpp) for f in frames]
-    one_by_one = [edge_alignment_heading_rad(f.image, f.K, f.T_cam_body, body_height_m(f), p,
-                                             resample_tile(t.image, g.satellite_mpp, config.tile_px, config.grid_mpp), config)
-                  for f, p, t in zip(frames, priors, tiles)]
+    one_by_one = [
+        edge_alignment_heading_rad(
+            f.image,
+            f.K,
+            f.T_cam_body,
+            body_height_m(f),
+            p,
+            resample_tile(t.image, g.satellite_mpp, config.tile_px, config.grid_mpp),
+            config,
+        )
+        for f, p, t in zip(frames, priors, tiles)
+    ]
 
     def batch(images):
         return torch.stack([torch.from_numpy(i).permute(2, 0, 1).float() / 255.0 for i in images])
 
     prior = torch.tensor(priors, dtype=torch.float64)
     batched = edge_alignment_batch(
-        batch([f.image for f in frames]), torch.tensor(np.stack([f.K for f in frames]), dtype=torch.float32),
+        batch([f.image for f in frames]),
+        torch.tensor(np.stack([f.K for f in frames]), dtype=torch.float32),
         torch.tensor(np.stack([f.T_cam_body for f in frames]), dtype=torch.float32),
-        torch.tensor([body_height_m(f) for f in frames]), prior, prior, batch([t.image for t in tiles]), g.satellite_mpp, 10.0, config,
+        torch.tensor([body_height_m(f) for f in frames]),
+        prior,
+        prior,
+        batch([t.image for t in tiles]),
+        g.satellite_mpp,
+        10.0,
+        config,
     )
     assert batched.numpy() == pytest.approx(np.array(one_by_one), abs=1e-4)
 
@@ -381,16 +399,27 @@ def test_the_localizer_registers_at_the_aligned_heading(town_frames):
     tile = satellite.cut_tile((prior.x_m, prior.y_m), g.satellite_px, g.satellite_mpp)
     detail = satellite.cut_tile((prior.x_m, prior.y_m), ea.tile_px, ea.grid_mpp)
     reg = edges.register(frame, tile, prior=prior, detail_tile=detail)
-    start = structure_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad,
-                                  tile.image, g.satellite_mpp, 10.0)
+    start = structure_heading_rad(
+        frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, tile.image, g.satellite_mpp, 10.0
+    )
     assert ea.sweep == "prior"
-    expected = heading_within_prior_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, start,
-                                        detail.image, 10.0, ea)
+    expected = heading_within_prior_rad(
+        frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, start, detail.image, 10.0, ea
+    )
     assert reg.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
     assert reg.regressor_pose is None
     coarse = edges.register(frame, tile, prior=prior)
-    expected = heading_within_prior_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, start,
-                                        resample_tile(tile.image, g.satellite_mpp, ea.tile_px, ea.grid_mpp), 10.0, ea)
+    expected = heading_within_prior_rad(
+        frame.image,
+        frame.K,
+        frame.T_cam_body,
+        body_height_m(frame),
+        prior.yaw_rad,
+        start,
+        resample_tile(tile.image, g.satellite_mpp, ea.tile_px, ea.grid_mpp),
+        10.0,
+        ea,
+    )
     assert coarse.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
     small = satellite.cut_tile((prior.x_m, prior.y_m), 200, ea.grid_mpp)
     with pytest.raises(ValueError, match=r"detail tile is \(200, 200\) px at 0.2 m/px; the 'edges' heading expects 630 px"):

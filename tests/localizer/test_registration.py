@@ -118,8 +118,9 @@ def test_an_export_keeps_the_weights_and_sets_the_heading_sections_to_the_code_d
 
     run = tmp_path / "run"
     run.mkdir()
-    trained = dataclasses.replace(_config(), heading="structure",
-                                  edge_alignment=dataclasses.replace(_config().edge_alignment, range_m=30.0, sweep="start"))
+    trained = dataclasses.replace(
+        _config(), heading="structure", edge_alignment=dataclasses.replace(_config().edge_alignment, range_m=30.0, sweep="start")
+    )
     _save(run, trained)
     out = tmp_path / "export"
     export_weights(run, out, half=False)

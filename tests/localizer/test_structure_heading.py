@@ -112,8 +112,16 @@ def test_on_a_synthetic_drive_the_edges_find_the_heading_whatever_the_shift(town
         offset = math.radians(6.0 if k % 2 else -6.0)
         centre = (truth.x_m + 12.0 * math.cos(k), truth.y_m + 12.0 * math.sin(k))
         tile = satellite.cut_tile(centre, g.satellite_px, g.satellite_mpp)
-        yaw = structure_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), truth.yaw_rad + offset,
-                                    tile.image, g.satellite_mpp, max_yaw_deg=10.0)
+        yaw = structure_heading_rad(
+            frame.image,
+            frame.K,
+            frame.T_cam_body,
+            body_height_m(frame),
+            truth.yaw_rad + offset,
+            tile.image,
+            g.satellite_mpp,
+            max_yaw_deg=10.0,
+        )
         errors_deg.append(abs(math.degrees(math.remainder(yaw - truth.yaw_rad, 2 * math.pi))))
     errors_deg = np.array(errors_deg)
     assert float(np.median(errors_deg)) < 1.5, errors_deg.round(2)
@@ -129,17 +137,23 @@ def test_the_batch_form_gives_each_frame_its_own_heading(town_frames):
     frames = frames[:3]
     priors = [f.ground_truth.yaw_rad + math.radians(d) for f, d in zip(frames, (5.0, -3.0, 8.0))]
     tiles = [satellite.cut_tile((f.ground_truth.x_m + 5.0, f.ground_truth.y_m), g.satellite_px, g.satellite_mpp) for f in frames]
-    one_by_one = [structure_heading_rad(f.image, f.K, f.T_cam_body, body_height_m(f), p, t.image, g.satellite_mpp, 10.0)
-                  for f, p, t in zip(frames, priors, tiles)]
+    one_by_one = [
+        structure_heading_rad(f.image, f.K, f.T_cam_body, body_height_m(f), p, t.image, g.satellite_mpp, 10.0)
+        for f, p, t in zip(frames, priors, tiles)
+    ]
 
     def batch(images):
         return torch.stack([torch.from_numpy(i).permute(2, 0, 1).float() / 255.0 for i in images])
 
     batched = structure_heading_batch(
-        batch([f.image for f in frames]), torch.tensor(np.stack([f.K for f in frames]), dtype=torch.float32),
+        batch([f.image for f in frames]),
+        torch.tensor(np.stack([f.K for f in frames]), dtype=torch.float32),
         torch.tensor(np.stack([f.T_cam_body for f in frames]), dtype=torch.float32),
-        torch.tensor([body_height_m(f) for f in frames]), torch.tensor(priors, dtype=torch.float64),
-        batch([t.image for t in tiles]), g.satellite_mpp, 10.0,
+        torch.tensor([body_height_m(f) for f in frames]),
+        torch.tensor(priors, dtype=torch.float64),
+        batch([t.image for t in tiles]),
+        g.satellite_mpp,
+        10.0,
     )
     assert batched.numpy() == pytest.approx(np.array(one_by_one), abs=1e-4)
     assert len({round(float(v), 4) for v in batched}) == 3
@@ -165,8 +179,9 @@ def test_the_localizer_registers_at_the_structure_heading_when_asked(town_frames
     tile = satellite.cut_tile((prior.x_m, prior.y_m), g.satellite_px, g.satellite_mpp)
     by_regressor = regressor.register(frame, tile, prior=prior)
     by_structure = structure.register(frame, tile, prior=prior)
-    expected = structure_heading_rad(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad,
-                                     tile.image, g.satellite_mpp, 10.0)
+    expected = structure_heading_rad(
+        frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior.yaw_rad, tile.image, g.satellite_mpp, 10.0
+    )
     assert by_structure.yaw_rad == pytest.approx(math.remainder(expected, 2 * math.pi), abs=1e-9)
     assert by_regressor.yaw_rad == pytest.approx(by_regressor.regressor_pose.yaw_rad, abs=1e-9)
     # The rotation stage runs only where asked (g2s evaluate's regressor row) when the heading is not its own.

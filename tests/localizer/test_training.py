@@ -44,7 +44,11 @@ def _config(steps: int, batch: int = 3, every: int = 2, lr: float = 1e-3):
     # A smaller geometry keeps each step well under a second on two cores.
     geometry = dataclasses.replace(cfg.geometry, ground_size_wh=(256, 64), satellite_px=128, satellite_mpp=0.6)
     training = dataclasses.replace(
-        cfg.training, steps=steps, batch_size=batch, checkpoint_every=every, learning_rate=lr,
+        cfg.training,
+        steps=steps,
+        batch_size=batch,
+        checkpoint_every=every,
+        learning_rate=lr,
         min_negative_distance_m=20.0,  # small towns: 20 m stands in for the paper's 60 m
     )
     prior = dataclasses.replace(cfg.prior, max_shift_m=10.0)
@@ -133,9 +137,26 @@ def test_two_processes_under_torchrun_train_what_one_process_averaging_two_batch
     finally:
         torch.set_num_threads(threads)
     cfg.save(tmp_path / "config.json")
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "fusion.cli",
-               "train", stage, "--data", str(towns[0]), "--data", str(towns[1]), "--out", str(tmp_path / "two"),
-               "--config", str(tmp_path / "config.json")]
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "fusion.cli",
+        "train",
+        stage,
+        "--data",
+        str(towns[0]),
+        "--data",
+        str(towns[1]),
+        "--out",
+        str(tmp_path / "two"),
+        "--config",
+        str(tmp_path / "config.json"),
+    ]
     if stage == "translation":
         command += ["--rotation", str(rotation_run)]
     done = subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=600)
@@ -152,8 +173,9 @@ def test_two_processes_under_torchrun_train_what_one_process_averaging_two_batch
     assert alone.losses[1:] != pytest.approx(single.losses[1:], abs=1e-5)
 
 
-def test_translation_trains_at_the_structure_heading_without_the_rotation_stage(towns_without_ground_truth, rotation_run,
-                                                                               tmp_path, monkeypatch):
+def test_translation_trains_at_the_structure_heading_without_the_rotation_stage(
+    towns_without_ground_truth, rotation_run, tmp_path, monkeypatch
+):
     """With ``heading = "structure"`` each translation step takes its headings from the edge orientations of its
     own ground images and tiles (no ground truth: the logs have none), and never runs the rotation regressor."""
     import localizer.train as train_module
@@ -228,8 +250,9 @@ def test_offset_tiles_keep_the_lambda_window_on_the_label(towns_without_ground_t
     monkeypatch.setattr(data_module, "frame_to_sample", recording_sample)
     monkeypatch.setattr(train_module, "translation_loss", recording_loss)
     cfg = _config(2)
-    cfg = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, tile_offset_m=4.0, tile_offset_yaw_deg=5.0,
-                                                                lambda_weight=1.0))
+    cfg = dataclasses.replace(
+        cfg, training=dataclasses.replace(cfg.training, tile_offset_m=4.0, tile_offset_yaw_deg=5.0, lambda_weight=1.0)
+    )
     result = train("translation", towns_without_ground_truth, tmp_path / "tr", cfg, rotation_run)
     assert np.all(np.isfinite(result.losses)) and len(labels) == 2 and len(samples) == 2 * 3
     grid = correlation_grid(cfg.geometry)

@@ -51,9 +51,14 @@ def test_calibration_shapes_and_composition(kitti_raw_0001):
     # Hand composition: R_rect_00 [R|T]_velo_to_cam [R|T]_imu_to_velo.
     v2c = read_calib_file(date_dir / "calib_velo_to_cam.txt")
     i2v = read_calib_file(date_dir / "calib_imu_to_velo.txt")
-    T1 = np.eye(4); T1[:3, :3] = v2c["R"].reshape(3, 3); T1[:3, 3] = v2c["T"]  # noqa: E702
-    T2 = np.eye(4); T2[:3, :3] = i2v["R"].reshape(3, 3); T2[:3, 3] = i2v["T"]  # noqa: E702
-    R0 = np.eye(4); R0[:3, :3] = c2c["R_rect_00"].reshape(3, 3)  # noqa: E702
+    T1 = np.eye(4)
+    T1[:3, :3] = v2c["R"].reshape(3, 3)
+    T1[:3, 3] = v2c["T"]  # noqa: E702
+    T2 = np.eye(4)
+    T2[:3, :3] = i2v["R"].reshape(3, 3)
+    T2[:3, 3] = i2v["T"]  # noqa: E702
+    R0 = np.eye(4)
+    R0[:3, :3] = c2c["R_rect_00"].reshape(3, 3)  # noqa: E702
     np.testing.assert_allclose(cal.T_cam_body, R0 @ T1 @ T2, atol=1e-12)
     # The camera sits about 1.08 m ahead of the IMU and 0.73 m above it; it looks forward.
     T_body_cam = np.linalg.inv(cal.T_cam_body)

@@ -47,8 +47,10 @@ def test_vienna_crop_at_lat_lon_lands_where_the_georeference_says(vienna_geotiff
     m = GeoTiffMap(vienna_geotiff, frame)
     image = m.image
     to_crs = Transformer.from_crs("EPSG:4326", "EPSG:31256", always_xy=True)
-    for lat, lon in [(frame.origin_lat_deg + 0.0009, frame.origin_lon_deg - 0.0011),
-                     (frame.origin_lat_deg - 0.0013, frame.origin_lon_deg + 0.0016)]:
+    for lat, lon in [
+        (frame.origin_lat_deg + 0.0009, frame.origin_lon_deg - 0.0011),
+        (frame.origin_lat_deg - 0.0013, frame.origin_lon_deg + 0.0016),
+    ]:
         # Independent: lat/lon -> EPSG:31256 -> raster pixel by the tiepoint and pixel scale.
         x, y = to_crs.transform(lon, lat)
         col = (x - (-1750.0)) / 0.29994001199760045

@@ -59,8 +59,12 @@ def test_tum_file_layout(tmp_path):
 
 @pytest.mark.parametrize(
     "content, match",
-    [("1 2 3\n", "expected 12 numbers"), ("1 2 3 4 5 6 7 8 9 10 11 x\n", "non-numeric"), ("", "no poses"),
-     ("1 0 0 nan 0 1 0 0 0 0 1 0\n", "NaN")],
+    [
+        ("1 2 3\n", "expected 12 numbers"),
+        ("1 2 3 4 5 6 7 8 9 10 11 x\n", "non-numeric"),
+        ("", "no poses"),
+        ("1 0 0 nan 0 1 0 0 0 0 1 0\n", "NaN"),
+    ],
 )
 def test_bad_kitti_files_name_file_and_line(tmp_path, content, match):
     path = tmp_path / "bad.txt"

@@ -61,8 +61,9 @@ def test_timestamps_that_do_not_match_the_frames_are_refused(drive_copy):
 def test_a_truncated_geotiff_fails_before_anything_is_written(tiny_town, tmp_path):
     truncated = tmp_path / "map.tif"
     truncated.write_bytes(_ortho(tiny_town).read_bytes()[:300_000])
-    _refused(_run("refine", tiny_town.drives[0], "--map", truncated, "--out", tmp_path / "out", "--odometry", "oxts"),
-             "map.tif", "truncated")
+    _refused(
+        _run("refine", tiny_town.drives[0], "--map", truncated, "--out", tmp_path / "out", "--odometry", "oxts"), "map.tif", "truncated"
+    )
     assert not (tmp_path / "out").exists()
 
 
@@ -71,8 +72,7 @@ def test_options_out_of_range_are_named_before_any_work(tiny_town, tmp_path):
     _refused(_run("refine", drive, "--map", ortho, "--out", tmp_path / "o", "--max-frames", "0"), "--max-frames")
     _refused(_run("refine", drive, "--map", ortho, "--out", tmp_path / "o", "--prior", "bogus"), "--prior", "bogus")
     _refused(_run("refine", drive, "--map", ortho, "--out", tmp_path / "o", "--robust", "cauchi"), "--robust", "cauchi")
-    _refused(_run("refine", drive, "--map", ortho, "--out", tmp_path / "o", "--odometry", tmp_path / "none.txt"),
-             "--odometry", "none.txt")
+    _refused(_run("refine", drive, "--map", ortho, "--out", tmp_path / "o", "--odometry", tmp_path / "none.txt"), "--odometry", "none.txt")
     _refused(_run("fuse", "--odometry", "a.txt", "--measurements", "m.jsonl", "--out", tmp_path / "f", "--solver", "isam3"), "--solver")
     gt = tmp_path / "gt.txt"
     for rate in ("1.5", "-0.1"):
@@ -83,12 +83,17 @@ def test_options_out_of_range_are_named_before_any_work(tiny_town, tmp_path):
 def test_a_bad_odometry_file_fails_before_any_frame_is_registered(tiny_town, tmp_path):
     short = tmp_path / "odometry.tum"
     write_tum_trajectory(short, planar_to_poses(np.zeros((5, 3))), np.arange(5) * 0.1)
-    _refused(_run("refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "out", "--odometry", short),
-             "odometry.tum", "5 poses for the log's 24 refined frames")
+    _refused(
+        _run("refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "out", "--odometry", short),
+        "odometry.tum",
+        "5 poses for the log's 24 refined frames",
+    )
     garbled = tmp_path / "garbled.tum"
     garbled.write_text("0.0 1 2 3\n")
-    _refused(_run("refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "out", "--odometry", garbled),
-             "garbled.tum, line 1")
+    _refused(
+        _run("refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "out", "--odometry", garbled),
+        "garbled.tum, line 1",
+    )
     assert not (tmp_path / "out").exists()
 
 
@@ -114,15 +119,21 @@ def test_measurement_files_with_duplicate_or_non_integer_frames_are_refused(tmp_
     odometry, records = _fuse_inputs(tmp_path)
     m = tmp_path / "m.jsonl"
     write_measurements(m, records + [records[3]])
-    _refused(_run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out"),
-             "m.jsonl, line 21", "frame 3 appears twice (first on line 4)")
+    _refused(
+        _run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out"),
+        "m.jsonl, line 21",
+        "frame 3 appears twice (first on line 4)",
+    )
     lines = m.read_text().splitlines()[:20]
     obj = json.loads(lines[2])
     for bad in (2.5, "2", -1, True):
         obj["frame"] = bad
         m.write_text("\n".join(lines[:2] + [json.dumps(obj)] + lines[3:]) + "\n")
-        _refused(_run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out"),
-                 "m.jsonl, line 3", "'frame' must be a non-negative integer")
+        _refused(
+            _run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out"),
+            "m.jsonl, line 3",
+            "'frame' must be a non-negative integer",
+        )
     assert not (tmp_path / "out").exists()
 
 
@@ -131,8 +142,9 @@ def test_measurements_in_another_local_frame_than_the_odometry_are_refused(tmp_p
     m = tmp_path / "m.jsonl"
     write_measurements(m, records, (48.2, 16.37))
     write_local_frame(tmp_path / "odometry.local_frame.json", LocalFrame(48.3, 16.37))
-    _refused(_run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out"),
-             "m.jsonl", "odometry.tum", "same local frame")
+    _refused(
+        _run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out"), "m.jsonl", "odometry.tum", "same local frame"
+    )
     assert not (tmp_path / "out").exists()
     write_local_frame(tmp_path / "odometry.local_frame.json", LocalFrame(48.2, 16.37))
     result = _run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out")
@@ -142,8 +154,22 @@ def test_measurements_in_another_local_frame_than_the_odometry_are_refused(tmp_p
 
 
 def test_isam2_with_gnc_is_refused_before_anything_is_read(tmp_path):
-    _refused(_run("fuse", "--odometry", tmp_path / "a.tum", "--measurements", tmp_path / "m.jsonl", "--out", tmp_path / "out",
-                  "--solver", "isam2", "--robust", "gnc"), "GNC is a batch method")
+    _refused(
+        _run(
+            "fuse",
+            "--odometry",
+            tmp_path / "a.tum",
+            "--measurements",
+            tmp_path / "m.jsonl",
+            "--out",
+            tmp_path / "out",
+            "--solver",
+            "isam2",
+            "--robust",
+            "gnc",
+        ),
+        "GNC is a batch method",
+    )
 
 
 def test_view_names_an_out_of_range_frame_and_a_truncated_recording(tmp_path):
@@ -214,8 +240,9 @@ def test_a_refused_out_names_the_key_that_differs_and_config_files_are_read(tiny
     # The same run from its own config file; an option given on the command line overrides the file.
     config = tmp_path / "refine.json"
     config.write_text(json.dumps({"odometry": "oxts", "max_frames": 4, "robust_kernel": "cauchy"}))
-    result = _run("refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "b", "--config", config,
-                  "--robust", "huber")
+    result = _run(
+        "refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "b", "--config", config, "--robust", "huber"
+    )
     assert result.exit_code == 0, result.output
     written = json.loads((tmp_path / "b" / "config.json").read_text())["refine"]
     assert (written["odometry"], written["max_frames"], written["robust_kernel"]) == ("oxts", 4, "huber")
@@ -223,5 +250,8 @@ def test_a_refused_out_names_the_key_that_differs_and_config_files_are_read(tiny
     assert result.exit_code == 0 and "registered 0 frames now" not in result.output
     assert json.loads((tmp_path / "c" / "config.json").read_text())["refine"] == stored["refine"]
     config.write_text(json.dumps({"robust_kernal": "cauchy"}))
-    _refused(_run("refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "d", "--config", config),
-             "refine.json", "robust_kernal")
+    _refused(
+        _run("refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "d", "--config", config),
+        "refine.json",
+        "robust_kernal",
+    )

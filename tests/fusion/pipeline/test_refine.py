@@ -50,8 +50,19 @@ def refined(town, tmp_path_factory):
 def test_refine_writes_the_trajectory_table_csv_plots_and_maps(refined):
     result, _, _, _ = refined
     out = result.out
-    for name in ("fused.tum", "fused.kitti", "covariances.npy", "frames.csv", "measurements.jsonl", "similarity_maps.npz",
-                 "metrics.json", "table.txt", "config.json", "trajectories.png", "errors.png"):
+    for name in (
+        "fused.tum",
+        "fused.kitti",
+        "covariances.npy",
+        "frames.csv",
+        "measurements.jsonl",
+        "similarity_maps.npz",
+        "metrics.json",
+        "table.txt",
+        "config.json",
+        "trajectories.png",
+        "errors.png",
+    ):
         assert (out / name).is_file(), name
     assert np.load(out / "covariances.npy").shape == (FRAMES, 3, 3)
     rows = list(csv.DictReader((out / "frames.csv").open()))
@@ -74,11 +85,26 @@ def test_the_recording_holds_every_entity_and_a_blueprint(refined):
     result, drive, _, rrd = refined
     paths = set(entity_paths(rrd))
     root = f"/{drive.name}"
-    for entity in ("camera/image", "camera/confidence", "satellite/tile", "satellite/similarity", "satellite/positions",
-                   "overhead/features", "world/trajectory/ground_truth", "world/trajectory/gps_prior",
-                   "world/trajectory/per_frame", "world/trajectory/fused", "world/covariance/measurement", "world/covariance/measurement_core",
-                   "world/covariance/fused", "map/fused", "map/trajectory/fused", "errors/lateral_m/fused",
-                   "errors/longitudinal_m/per_frame", "errors/yaw_deg/fused"):
+    for entity in (
+        "camera/image",
+        "camera/confidence",
+        "satellite/tile",
+        "satellite/similarity",
+        "satellite/positions",
+        "overhead/features",
+        "world/trajectory/ground_truth",
+        "world/trajectory/gps_prior",
+        "world/trajectory/per_frame",
+        "world/trajectory/fused",
+        "world/covariance/measurement",
+        "world/covariance/measurement_core",
+        "world/covariance/fused",
+        "map/fused",
+        "map/trajectory/fused",
+        "errors/lateral_m/fused",
+        "errors/longitudinal_m/per_frame",
+        "errors/yaw_deg/fused",
+    ):
         assert f"{root}/{entity}" in paths, entity
     assert rc.RrdReader(str(rrd)).blueprints
     assert not rrd.with_name(rrd.name + ".partial").exists()
@@ -165,6 +191,7 @@ def _limit_file_size(max_bytes):
     def limit():
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
         resource.setrlimit(resource.RLIMIT_FSIZE, (max_bytes, max_bytes))
+
     return limit
 
 
@@ -177,8 +204,9 @@ def test_writes_the_kernel_refuses_leave_the_earlier_results_whole(refined, tmp_
     shutil.copytree(result.out, out)
     before = _digests(out)
     command = [sys.executable, "-m", "fusion.cli", "refine", str(drive), "--map", str(ortho), "--out", str(out), "--every", "2"]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=300, preexec_fn=_limit_file_size(4096),
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    done = subprocess.run(
+        command, capture_output=True, text=True, timeout=300, preexec_fn=_limit_file_size(4096), env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
     assert done.returncode == 2, done.stderr[-2000:]
     assert "could not write" in done.stderr and str(out) in done.stderr and "File too large" in done.stderr
     assert _digests(out) == before  # nothing lost, nothing half-written, no temporary left

@@ -13,8 +13,14 @@ from sequences.synthetic.rasters import town_grid
 from sequences.synthetic.raycast import build_scene
 from sequences.synthetic.town import TownConfig, flat_town, generate_town
 
-SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),
-                   block_width_range_m=(40.0, 60.0), drive_margin_m=10.0, moving_car_count=6)
+SMALL = TownConfig(
+    size_m=200.0,
+    ground_metres_per_pixel=0.1,
+    block_length_range_m=(45.0, 70.0),
+    block_width_range_m=(40.0, 60.0),
+    drive_margin_m=10.0,
+    moving_car_count=6,
+)
 R_BODY_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: camera axes in body
 
 
@@ -42,18 +48,18 @@ def test_stripe_on_flat_ground_lands_on_the_predicted_row(distance_m):
     albedo = np.full(grid.size_hw + (3,), 30, np.uint8)
     x0 = -30.0
     cols, _ = grid.en_to_pixel(np.array([x0 + distance_m - 0.1, x0 + distance_m + 0.1]), np.zeros(2))
-    albedo[:, int(math.ceil(cols[0])):int(math.floor(cols[1])) + 1] = 250
+    albedo[:, int(math.ceil(cols[0])) : int(math.floor(cols[1])) + 1] = 250
     town = flat_town(albedo, np.full(grid.size_hw, int(Label.ROAD), np.uint8), mpp)
     W, H = 320, 360
     K = K_matrix(f, W, H)
     view = render_camera(town, T_world_cam(x0, 0.0, 0.0, h), K, W, H, 0.0, 1.0, np.random.default_rng(0))
-    profile = view.rgb[:, W // 2 - 10:W // 2 + 10].astype(np.float64).mean(axis=(1, 2))
+    profile = view.rgb[:, W // 2 - 10 : W // 2 + 10].astype(np.float64).mean(axis=(1, 2))
     below = int(K[1, 2]) + 3  # search under the horizon
     row = below + int(np.argmax(profile[below:]))
     expected = K[1, 2] + f * h / distance_m
     assert abs(row - expected) <= 1.0
     assert (view.labels[: int(K[1, 2]) - 2] == Label.SKY).all()
-    assert (view.labels[int(K[1, 2]) + 2:] == Label.ROAD).all()
+    assert (view.labels[int(K[1, 2]) + 2 :] == Label.ROAD).all()
 
 
 def _lane_pose(town, k: int = 0) -> tuple[float, float, float]:
@@ -98,7 +104,7 @@ def test_moving_car_appears_in_the_camera(town):
     K = K_matrix(100.0, W, H)
     T = T_world_cam(x - 12.0 * math.cos(yaw), y - 12.0 * math.sin(yaw), yaw, 1.65)
     view = render_camera(town, T, K, W, H, t, 1.0, np.random.default_rng(0))
-    centre = view.labels[H // 2 - 2:H // 2 + 8, W // 2 - 4:W // 2 + 4]
+    centre = view.labels[H // 2 - 2 : H // 2 + 8, W // 2 - 4 : W // 2 + 4]
     assert (centre == Label.CAR).mean() > 0.5
     n_all = build_scene(town, t).boxes.count
     n_static = build_scene(town, t, include_moving_cars=False).boxes.count

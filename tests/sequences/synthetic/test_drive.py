@@ -9,8 +9,14 @@ from sequences.synthetic.drive import path_heading_error_rad, plan_drive, plan_d
 from sequences.synthetic.labels import DRIVABLE_LABELS
 from sequences.synthetic.town import TownConfig, generate_town
 
-SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),
-                   block_width_range_m=(40.0, 60.0), drive_margin_m=10.0, moving_car_count=0)
+SMALL = TownConfig(
+    size_m=200.0,
+    ground_metres_per_pixel=0.1,
+    block_length_range_m=(45.0, 70.0),
+    block_width_range_m=(40.0, 60.0),
+    drive_margin_m=10.0,
+    moving_car_count=0,
+)
 
 
 @pytest.fixture(scope="module")

@@ -39,8 +39,7 @@ def test_the_draw_follows_the_seed_and_stays_within_its_ranges():
         for untouched in (Label.SKY, Label.FACADE, Label.ROOF, Label.TREE, Label.CAR):
             np.testing.assert_array_equal(d.gains_rgb[int(untouched)], 1.0)
     # the seasons: dry grass is redder than green grass, its green channel never gains on its red one
-    grass = np.stack([draw_ground_appearance(np.random.default_rng(s), config).gains_rgb[int(Label.GRASS)]
-                      for s in range(50)])
+    grass = np.stack([draw_ground_appearance(np.random.default_rng(s), config).gains_rgb[int(Label.GRASS)] for s in range(50)])
     assert (grass[:, 0] >= grass[:, 1] * (1 - 1e-6)).all() and np.ptp(grass[:, 0] / grass[:, 1]) > 0.3
     assert GroundAppearance.identity().as_dict() == {"gains_rgb": {}, "sheen": 0.0}
 
@@ -59,7 +58,7 @@ def test_sheen_weight_by_hand():
     away = [-1.0, 0.0, 0.0]
     side_45 = [0.0, math.cos(math.radians(60)), -math.sin(math.radians(60))]  # sideways, 60 deg below horizon
     w = sheen_weight(np.array([down, into_sun, away, side_45]), sun)
-    np.testing.assert_allclose(w, [0.0, 1.0, 0.35 ** 2, (1 - math.sin(math.radians(60))) ** 5 * 0.35 ** 2], atol=1e-6)
+    np.testing.assert_allclose(w, [0.0, 1.0, 0.35**2, (1 - math.sin(math.radians(60))) ** 5 * 0.35**2], atol=1e-6)
 
 
 def test_gains_change_each_class_and_the_sheen_only_the_asphalt():
@@ -97,10 +96,11 @@ def test_the_camera_sees_the_road_brighter_than_the_sidewalk_where_the_orthophot
     gains[int(Label.SIDEWALK)] = 0.8
 
     def class_means(appearance: GroundAppearance | None) -> tuple[float, float]:
-        view = render_camera(town, T, K, W, H, 0.0, 1.0, np.random.default_rng(0), noise_sigma=0.0,
-                             vignetting=0.0, ground_appearance=appearance)
-        lower = view.rgb[H // 2 + 5:].astype(np.float64).mean(axis=2)
-        lab = view.labels[H // 2 + 5:]
+        view = render_camera(
+            town, T, K, W, H, 0.0, 1.0, np.random.default_rng(0), noise_sigma=0.0, vignetting=0.0, ground_appearance=appearance
+        )
+        lower = view.rgb[H // 2 + 5 :].astype(np.float64).mean(axis=2)
+        lab = view.labels[H // 2 + 5 :]
         return float(lower[lab == Label.ROAD].mean()), float(lower[lab == Label.SIDEWALK].mean())
 
     road_plain, walk_plain = class_means(None)

@@ -12,8 +12,14 @@ from sequences.synthetic.lidar import cast_lidar
 from sequences.synthetic.rasters import town_grid
 from sequences.synthetic.town import TownConfig, flat_town, generate_town
 
-SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),
-                   block_width_range_m=(40.0, 60.0), drive_margin_m=10.0, moving_car_count=3)
+SMALL = TownConfig(
+    size_m=200.0,
+    ground_metres_per_pixel=0.1,
+    block_length_range_m=(45.0, 70.0),
+    block_width_range_m=(40.0, 60.0),
+    drive_margin_m=10.0,
+    moving_car_count=3,
+)
 
 
 def _pose(x: float, y: float, yaw: float, z: float) -> np.ndarray:
@@ -26,8 +32,7 @@ def _pose(x: float, y: float, yaw: float, z: float) -> np.ndarray:
 
 def test_flat_ground_returns_lie_at_minus_lidar_height():
     grid = town_grid(400.0, 0.5)
-    town = flat_town(np.full(grid.size_hw + (3,), 100, np.uint8), np.full(grid.size_hw, int(Label.ROAD), np.uint8),
-                     0.5)
+    town = flat_town(np.full(grid.size_hw + (3,), 100, np.uint8), np.full(grid.size_hw, int(Label.ROAD), np.uint8), 0.5)
     h = 1.73
     n_beams, n_az = 32, 360
     pts = cast_lidar(town, _pose(5.0, -3.0, 0.7, h), 0.0, n_beams, n_az, np.random.default_rng(0))

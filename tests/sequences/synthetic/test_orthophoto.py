@@ -12,8 +12,14 @@ from sequences.synthetic.orthophoto import orthophoto_grid, render_orthophoto
 from sequences.synthetic.rasters import fill_polygons
 from sequences.synthetic.town import TownConfig, generate_town
 
-SMALL = TownConfig(size_m=200.0, ground_metres_per_pixel=0.1, block_length_range_m=(45.0, 70.0),
-                   block_width_range_m=(40.0, 60.0), drive_margin_m=10.0, moving_car_count=2)
+SMALL = TownConfig(
+    size_m=200.0,
+    ground_metres_per_pixel=0.1,
+    block_length_range_m=(45.0, 70.0),
+    block_width_range_m=(40.0, 60.0),
+    drive_margin_m=10.0,
+    moving_car_count=2,
+)
 MPP = 0.25
 
 

@@ -25,8 +25,26 @@ from sequences.synthetic.raycast import (
 
 
 def _boxes(spec: list[tuple[float, float, float, float, float, float, float]]) -> BoxSet:
-    rows = [(cx, cy, cz, hx, hy, hz, yaw, 0, int(Label.CAR), int(Label.ROOF), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0),
-             (0.0, 0.0, 1.0), (3.0, 3.0, 0.5, 0.5, 0.0, 0.5), k) for k, (cx, cy, cz, hx, hy, hz, yaw) in enumerate(spec)]
+    rows = [
+        (
+            cx,
+            cy,
+            cz,
+            hx,
+            hy,
+            hz,
+            yaw,
+            0,
+            int(Label.CAR),
+            int(Label.ROOF),
+            (1.0, 0.0, 0.0),
+            (0.0, 1.0, 0.0),
+            (0.0, 0.0, 1.0),
+            (3.0, 3.0, 0.5, 0.5, 0.0, 0.5),
+            k,
+        )
+        for k, (cx, cy, cz, hx, hy, hz, yaw) in enumerate(spec)
+    ]
     return BoxSet.from_rows(rows)
 
 
@@ -41,8 +59,7 @@ def _ground(size_m: float = 100.0, mpp: float = 0.5) -> GroundTexture:
 
 
 def _scene(boxes=None, ells=None, ground=None) -> Scene:
-    return Scene(boxes if boxes is not None else _boxes([]), ells if ells is not None else _ells([]), ground,
-                 np.array([0.0, 0.0, 1.0]))
+    return Scene(boxes if boxes is not None else _boxes([]), ells if ells is not None else _ells([]), ground, np.array([0.0, 0.0, 1.0]))
 
 
 def test_ray_box_against_hand_computation():
@@ -77,8 +94,7 @@ def test_ray_sphere_and_ellipsoid_against_hand_computation():
     assert h.kind[0] == HIT_ELLIPSOID and h.label[0] == Label.TREE
     np.testing.assert_allclose(h.normal[0], [0.0, -1.0, 0.0], atol=1e-6)
     e = _ells([(0.0, 0.0, 4.0, 2.0, 2.0, 1.0)])
-    t = intersect_ellipsoids(e, np.array([[0.0, 0.0, 10.0], [1.0, 0.0, 10.0]]), np.array([[0.0, 0.0, -1.0]] * 2),
-                             np.array([0, 0]))
+    t = intersect_ellipsoids(e, np.array([[0.0, 0.0, 10.0], [1.0, 0.0, 10.0]]), np.array([[0.0, 0.0, -1.0]] * 2), np.array([0, 0]))
     assert t[0] == pytest.approx(5.0)
     assert t[1] == pytest.approx(10.0 - 4.0 - math.sqrt(1.0 - 0.25))
 
@@ -109,10 +125,8 @@ def _brute_force(scene: Scene, o: np.ndarray, d: np.ndarray) -> np.ndarray:
 def test_culling_matches_brute_force(spread_m):
     rng = np.random.default_rng(4)
     m = 60
-    boxes = _boxes([(*rng.uniform(-40, 40, 2), rng.uniform(0.5, 8), *rng.uniform(0.3, 6, 3), rng.uniform(-3, 3))
-                    for _ in range(m)])
-    ells = _ells([(*rng.uniform(-40, 40, 2), rng.uniform(1, 8), r, r, rng.uniform(0.5, 3))
-                  for r in rng.uniform(0.5, 4, 30)])
+    boxes = _boxes([(*rng.uniform(-40, 40, 2), rng.uniform(0.5, 8), *rng.uniform(0.3, 6, 3), rng.uniform(-3, 3)) for _ in range(m)])
+    ells = _ells([(*rng.uniform(-40, 40, 2), rng.uniform(1, 8), r, r, rng.uniform(0.5, 3)) for r in rng.uniform(0.5, 4, 30)])
     scene = _scene(boxes, ells)
     n = 20000
     d = rng.normal(size=(n, 3))

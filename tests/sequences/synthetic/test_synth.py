@@ -82,6 +82,7 @@ def _road_overlap(log_, labels_map, i, shift_lateral_m=0.0):
     return np.mean(np.isin(sat, ROADWAY + [Label.TREE, Label.CAR]))  # canopies and cars may hide the road from above
 
 
+@pytest.mark.slow
 def test_camera_road_lands_on_satellite_road_under_the_true_pose(town, log):
     labels_map = GeoTiffMap(town.out / "map" / "labels.tif", log.local_frame)
     for i in (0, 7, 14):
@@ -91,6 +92,7 @@ def test_camera_road_lands_on_satellite_road_under_the_true_pose(town, log):
         assert shifted < at_truth - 0.15
 
 
+@pytest.mark.slow
 def test_lidar_ground_returns_project_onto_ground_pixels(log):
     frame = log[5]
     labels = _labels(log, 5)
@@ -107,6 +109,7 @@ def test_lidar_ground_returns_project_onto_ground_pixels(log):
     assert np.mean(np.isin(hit, GROUND + [Label.CAR])) > 0.9
 
 
+@pytest.mark.slow
 def test_cross_view_tiles_and_splits(town, log):
     entries = read_split_file(town.out / "splits" / "test_files.txt")
     assert town.tiles_written == len(entries) > 0
