@@ -371,7 +371,9 @@ def fuse_command(
                     f"measurements rejected {int(fused['measurements_rejected'])} of {int(fused['measurements'])}: "
                     f"{int(fused['outliers_rejected'])} of {int(fused['outliers'])} outliers, {int(fused['inliers_lost'])} inliers lost"
                 )
-        typer.echo(f"wrote fused.tum, fused.kitti, covariances.npy{', metrics.json' if result.metrics else ''} to {result.out}")
+        typer.echo(
+            f"wrote fused.tum, fused.kitti, covariances.npy, config.json{', metrics.json' if result.metrics else ''} to {result.out}"
+        )
 
 
 def _recorder(rrd: Path | None, spawn: bool, serve: bool):

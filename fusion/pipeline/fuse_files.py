@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -143,7 +143,17 @@ def _read_sequence(files: SequenceFiles, factor_cov: str = "core") -> _Sequence:
     return _Sequence(files, relative_poses(odo.poses), records, accepted, times, gt, local_frame)
 
 
-def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: GraphConfig, seed: int) -> FuseOutputs:
+def _write_config(out: Path, seq: _Sequence, config: GraphConfig, seed: int, solver: str) -> None:
+    """``config.json``: what this fusion ran on and with (inputs, graph config, solver, the gps_odometry row's seed)."""
+    from fusion import __version__
+
+    files = {k: (None if v is None else str(Path(v).resolve())) for k, v in asdict(seq.files).items()}
+    doc = {"g2s_version": __version__, "inputs": files, "graph": asdict(config), "solver": solver, "seed": seed}
+    atomic_write_text(out / "config.json", json.dumps(doc, indent=2, default=float) + "\n")
+
+
+def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: GraphConfig, seed: int, solver: str = "lm") -> FuseOutputs:
+    _write_config(out, seq, config, seed, solver)
     write_tum_trajectory(out / "fused.tum", planar_to_poses(result.poses), seq.times_s)
     write_kitti_trajectory(out / "fused.kitti", planar_to_kitti_camera_poses(result.poses))
     buffer = io.BytesIO()
@@ -212,4 +222,4 @@ def fuse_sequence_files(
         results = fuse_sequences([(r.relative, r.accepted) for r in read], config)
     else:
         results = [fuse_incremental(r.relative, r.accepted, config) for r in read]
-    return [_write_sequence(r, res, Path(o), config, seed) for r, res, o in zip(read, results, outs)]
+    return [_write_sequence(r, res, Path(o), config, seed, solver) for r, res, o in zip(read, results, outs)]

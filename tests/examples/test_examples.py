@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 
 from fusion.viz import entity_paths
-from sequences.synthetic.synth import synthesize
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
@@ -39,8 +38,8 @@ def test_refine_drive_log_runs_the_whole_pipeline(tmp_path):
 
 
 @pytest.mark.slow
-def test_rerun_timeline_logs_each_frame(tmp_path):
-    town = synthesize(tmp_path / "town", seed=79, frames=4, drives=1, town_size_m=400)
+def test_rerun_timeline_logs_each_frame(tiny_town, tmp_path):
+    town = tiny_town
     rrd = tmp_path / "t.rrd"
     out = _run("rerun_timeline.py", "--log", str(town.drives[0]), "--map", str(town.orthophoto), "--rrd", str(rrd), "--frames", "3")
     assert "logged 3 frames" in out

@@ -35,11 +35,8 @@ def test_kiss_icp_on_a_log_without_lidar_says_so(kitti_raw_0001):
 
 
 @pytest.fixture(scope="module")
-def synthetic_drive(tmp_path_factory):
-    from sequences.synthetic.synth import synthesize
-
-    town = synthesize(tmp_path_factory.mktemp("kiss") / "town", seed=8, frames=30, town_size_m=400)
-    return KittiRawLog(town.drives[0])
+def synthetic_drive(tiny_town):
+    return KittiRawLog(tiny_town.drives[0])
 
 
 @pytest.mark.slow

@@ -52,7 +52,8 @@ def _config(steps: int, batch: int = 3, every: int = 2, lr: float = 1e-3):
         min_negative_distance_m=20.0,  # small towns: 20 m stands in for the paper's 60 m
     )
     prior = dataclasses.replace(cfg.prior, max_shift_m=10.0)
-    return dataclasses.replace(cfg, geometry=geometry, training=training, prior=prior)
+    # The paper's heading (the rotation stage's): the aligned heading would sweep every sample, slow here.
+    return dataclasses.replace(cfg, geometry=geometry, training=training, prior=prior, heading="regressor")
 
 
 @pytest.fixture(scope="module")

@@ -91,7 +91,7 @@ python -c "from localizer.checkpoint import export_weights; export_weights('$WOR
 
 # 5. Calibrate the measurement model on the four validation towns under their GPS prior: about 8 minutes.
 g2s calibrate --data "$TOWNS/val_202" --data "$TOWNS/val_204" --data "$TOWNS/val_206" --data "$TOWNS/val_207" \
-    --checkpoint "$WORK/weights" --every 2 --prior file
+    --checkpoint "$WORK/weights" --every 2 --prior file --force
 
 echo "weights written to $WORK/weights; compare them with the shipped ones (docs/results.md):"
 echo "  g2s evaluate --data $TOWNS/val_204 --data $TOWNS/val_206 --data $TOWNS/val_207 --every 2 --prior uniform \\"

@@ -151,6 +151,8 @@ def test_measurements_in_another_local_frame_than_the_odometry_are_refused(tmp_p
     assert result.exit_code == 0, result.output
     written = json.loads((tmp_path / "out" / "local_frame.json").read_text())
     assert (written["origin_lat_deg"], written["origin_lon_deg"]) == (48.2, 16.37)
+    config = json.loads((tmp_path / "out" / "config.json").read_text())  # the run folder holds its effective config
+    assert (config["graph"]["robust_kernel"], config["solver"]) == ("gnc", "lm")
 
 
 def test_isam2_with_gnc_is_refused_before_anything_is_read(tmp_path):
