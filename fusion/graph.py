@@ -118,7 +118,10 @@ def fuse(
 
 def fuse_sequences(sequences: list[tuple], config: GraphConfig) -> list[FusionResult]:
     """Several sequences (each: relative poses, measurements[, extra pose factors]) solved in one graph and one call; the poses of
-    sequence k get keys X(offset_k + i). Sequences share no factor, so each result equals its own solution."""
+    sequence k get keys X(offset_k + i). Sequences share no factor, so each result equals its own solution (GNC, whose
+    schedule runs over the whole graph, solves each sequence on its own for that reason)."""
+    if config.robust_kernel == "gnc" and len(sequences) > 1:
+        return [fuse_sequences([sequence], config)[0] for sequence in sequences]
     graph = gtsam.NonlinearFactorGraph()
     initial = gtsam.Values()
     odometry_factor_indices: list[int] = []

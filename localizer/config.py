@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
+import typing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,6 +19,7 @@ from localizer.feature_extractor import FeatureExtractorConfig
 from localizer.pose_regressor import PoseRegressorConfig
 from localizer.rotation_pairs import PriorRange
 from localizer.structure_heading import StructureHeadingConfig
+from sequences.errors import DataError
 from sequences.files import atomic_write_text
 
 
@@ -107,26 +110,66 @@ class LocalizerConfig:
 
     @classmethod
     def load(cls, path: Path) -> LocalizerConfig:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """A JSON localizer config, or a run folder's ``config.json`` (its ``config`` section); errors name the file."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except OSError as e:
+            raise DataError(path, f"cannot read the config ({e.strerror})") from None
+        except ValueError as e:
+            raise DataError(path, f"not JSON ({e})") from None
+        if isinstance(data, dict) and isinstance(data.get("config"), dict):
+            data = data["config"]
+        try:
+            return cls.from_dict(data)
+        except (TypeError, ValueError) as e:
+            raise DataError(path, str(e)) from None
 
 
-def from_dict(cls: type, data: dict[str, Any]) -> Any:
-    """Build a (nested) frozen dataclass from a dict; unknown keys are an error naming them."""
+def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:
+    """Build a (nested) frozen dataclass from a dict (a JSON config); an unknown key or a value of the wrong type is a
+    ValueError naming the key (``where``: the dotted path of ``data`` in the whole config)."""
+    name = where or cls.__name__
     if not isinstance(data, dict):
-        raise ValueError(f"{cls.__name__}: expected a JSON object of its fields, got {type(data).__name__}")
+        raise ValueError(f"{name}: expected a JSON object of {cls.__name__} fields, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
     if unknown:
-        raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
+        raise ValueError(f"{name}: unknown config keys {sorted(unknown)}")
+    hints = typing.get_type_hints(cls)
     kwargs = {}
-    for name, value in data.items():
-        f = fields[name]
+    for key, value in data.items():
+        f = fields[key]
         default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        if dataclasses.is_dataclass(default) and isinstance(value, dict):
-            kwargs[name] = from_dict(type(default), value)
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = from_dict(type(default), value, f"{name}.{key}")
         else:
-            kwargs[name] = tuple(value) if isinstance(value, list) else value
+            kwargs[key] = _checked(value, hints[key], f"{name}.{key}")
     return cls(**kwargs)
+
+
+def _checked(value: Any, hint: Any, where: str) -> Any:
+    """``value`` as a field of type ``hint`` (JSON lists become tuples); a ValueError naming ``where`` if it is not one."""
+    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    if value is None and type(None) in options:
+        return None
+    for option in (o for o in options if o is not type(None)):
+        origin = typing.get_origin(option) or option
+        if origin is tuple and isinstance(value, (list, tuple)):
+            return tuple(value)
+        if origin is bool and isinstance(value, bool):
+            return value
+        if origin is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if origin is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if origin is str and isinstance(value, str):
+            return value
+        if origin not in (tuple, bool, int, float, str):
+            return value  # a type this check does not know: the dataclass's own checks decide
+    words = {bool: "true or false", int: "an integer", float: "a number", str: "a string", tuple: "a list", type(None): "null"}
+    expected = " or ".join(words.get(typing.get_origin(o) or o, str(o)) for o in options)
+    raise ValueError(f"{where}: {value!r}; expected {expected}")
 
 
 def paper_config() -> LocalizerConfig:
@@ -144,7 +187,7 @@ def cpu_config() -> LocalizerConfig:
     """Small enough to train on two CPU cores: 128x512 ground, 256-px satellite at 0.4 m, the small encoder.
 
     The shipped weights (``weights/cpu``) take the same ground images with 512-px tiles at 0.2 m (the paper's
-    satellite geometry; 0.8-m feature cells, 31 minutes of training for both stages on this machine) and the
+    satellite geometry; 0.8-m feature cells; training times in weights/cpu/README.md) and the
     ``efficientnet-lite0`` encoder: their configs are ``weights/cpu/train_rotation.json`` and
     ``weights/cpu/train_translation.json``."""
     return LocalizerConfig()

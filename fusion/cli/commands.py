@@ -12,6 +12,7 @@ from typing import Annotated, Any
 
 import typer
 
+from fusion.calibration import TAIL_BINS
 from fusion.cli.options import (
     ODOMETRY_METAVAR,
     EvaluationPrior,
@@ -29,14 +30,21 @@ from fusion.cli.options import (
 )
 from fusion.cli.progress import progress_reporter
 from fusion.graph import GraphConfig
+from fusion.pipeline.demo import DEMO_FRAMES, DEMO_SEED
 from fusion.pipeline.refine import RefineConfig
+from fusion.simulate import RegistrationErrorModel
 
 app = typer.Typer(
-    add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, help="Satellite-registered trajectory refinement."
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+    help="Satellite-registered trajectory refinement.",
 )
 log = logging.getLogger("g2s")
 
-_REFINE, _GRAPH = RefineConfig(), GraphConfig()
+_REFINE, _GRAPH, _SIMULATED = RefineConfig(), GraphConfig(), RegistrationErrorModel()
+ISAM2_ROBUST_KERNEL = "cauchy"  # the incremental solver's default kernel (GNC is a batch method)
 
 
 def _version(value: bool) -> None:
@@ -141,7 +149,7 @@ def synth(
     seed: Annotated[int, typer.Option(help="Town seed: layout, palette, drives and noise.")] = 0,
     frames: Annotated[int, typer.Option(min=1, help="Frames per drive (10 Hz).")] = 100,
     drives: Annotated[int, typer.Option(min=1, help="Number of drives through the town.")] = 1,
-    preset: Annotated[Preset, typer.Option(help="cpu: small images and scans; kitti: 256x1024 images, full scans.")] = Preset.cpu,
+    preset: Annotated[Preset, typer.Option(help="cpu: small images and scans; kitti: 1024x256 images, full scans.")] = Preset.cpu,
     tiles: Annotated[bool, typer.Option(help="Also write cross-view KITTI per-frame tiles and split files.")] = False,
     labels: Annotated[bool, typer.Option(help="Also write the class of every camera pixel (semantic_02/).")] = False,
     gps_max_error_m: Annotated[
@@ -182,6 +190,7 @@ def _training_interrupted(out: Path, **_: Any) -> str:
 @app.command("train")
 @_clear_errors(_training_interrupted)
 def train_command(
+    ctx: typer.Context,
     stage: Annotated[Stage, typer.Argument(help="rotation (self-supervised) or translation (weakly supervised).")],
     data: Annotated[list[Path], typer.Option("--data", help="A town folder written by g2s synth; repeat for more.")],
     out: Annotated[Path, typer.Option(help="Run folder: config, checkpoints; resumed if it holds this run.")],
@@ -197,15 +206,10 @@ def train_command(
 
     from localizer.config import PRESETS, LocalizerConfig
     from localizer.train import train
-    from sequences.errors import DataError
 
-    cfg = PRESETS[preset.value]()
-    if config is not None:
-        try:
-            raw = json.loads(config.read_text())
-        except ValueError as e:
-            raise DataError(config, f"not JSON ({e})") from None
-        cfg = LocalizerConfig.from_dict(raw.get("config", raw))
+    if config is not None and _given(ctx, "preset"):
+        raise ValueError("--preset and --config both name a config; give one")
+    cfg = LocalizerConfig.load(config) if config is not None else PRESETS[preset.value]()
     overrides = {k: v for k, v in (("steps", steps), ("seed", seed)) if v is not None}
     if overrides:
         cfg = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, **overrides))
@@ -220,7 +224,7 @@ def evaluate(
     data: Annotated[
         list[Path], typer.Option("--data", help="A town folder written by g2s synth, or KITTI raw with cross-view tiles; repeat for more.")
     ],
-    out: Annotated[Path, typer.Option(help="Where to write metrics.json.")],
+    out: Annotated[Path, typer.Option(dir_okay=False, help="The metrics JSON file to write (the paper's rows).")],
     checkpoint: Annotated[Path | None, typer.Option(help="A translation-stage run folder (default: the shipped weights).")] = None,
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(min=1, help="Stop after this many frames.")] = None,
@@ -275,7 +279,7 @@ def calibrate(
     tail_bins: Annotated[
         int,
         typer.Option(min=0, help="Peak-ratio bins of the variances added along and across the heading (the errors' heavy tail); 0: none."),
-    ] = 4,
+    ] = TAIL_BINS,
     force: Annotated[bool, typer.Option(help="Replace an existing calibration.json (the previous one is kept beside it).")] = False,
 ) -> None:
     """Fit the measurement model on validation frames so the measurements' NEES averages 3."""
@@ -330,8 +334,12 @@ def fuse_command(
         list[Path] | None, typer.Option(help="Ground truth (same format as --odometry), one per sequence: adds the comparison table.")
     ] = None,
     robust: Annotated[
-        RobustKernel, typer.Option(help="Robust kernel on the measurement factors (gnc: graduated non-convexity, lm only).")
-    ] = RobustKernel(_GRAPH.robust_kernel),
+        RobustKernel | None,
+        typer.Option(
+            help=f"Robust kernel on the measurement factors; default: {_GRAPH.robust_kernel} with lm, "
+            f"{ISAM2_ROBUST_KERNEL} with isam2 (GNC is batch only)."
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the simulated GPS for the gps_odometry row.")] = 0,
     times: Annotated[
         list[Path] | None, typer.Option(help="Timestamps of the odometry poses, one per line (KITTI odometry); one per sequence.")
@@ -358,7 +366,8 @@ def fuse_command(
     if len(set(names)) < k:
         names = [f"{i:02d}_{n}" for i, n in enumerate(names)]
     outs = [out] if k == 1 else [out / n for n in names]
-    config = GraphConfig(robust_kernel=robust.value, factor_covariance=factor_covariance.value)
+    kernel = robust.value if robust is not None else (ISAM2_ROBUST_KERNEL if solver == Solver.isam2 else _GRAPH.robust_kernel)
+    config = GraphConfig(robust_kernel=kernel, factor_covariance=factor_covariance.value)
     results = fuse_sequence_files(seqs, outs, config, seed, solver.value)
     for name, result in zip(names, results):
         if k > 1:
@@ -423,6 +432,7 @@ _REFINE_FIELDS: tuple[tuple[str, str, Callable[[Any], Any]], ...] = (
     ("every", "keyframe_every", int),
     ("robust", "robust_kernel", lambda v: v.value),
     ("max_frames", "max_frames", lambda v: v),
+    ("prior_seed", "prior_seed", int),
     ("prior", "prior", lambda v: v.value),
     ("gps", "use_gps", bool),
     ("satellite_features", "satellite_features", lambda v: v.value),
@@ -470,6 +480,7 @@ def refine(
     prior: Annotated[
         RefinePrior, typer.Option(help="auto: oxts_noisy/ where present, else the GPS model; file; gps; uniform.")
     ] = RefinePrior(_REFINE.prior),
+    prior_seed: Annotated[int, typer.Option(help="Seed of a simulated prior (--prior gps or uniform).")] = _REFINE.prior_seed,
     gps: Annotated[
         bool, typer.Option(help="Also use the log's GPS/compass priors as factors (default: registrations and odometry only).")
     ] = _REFINE.use_gps,
@@ -505,6 +516,7 @@ def refine(
         robust=robust,
         max_frames=max_frames,
         prior=prior,
+        prior_seed=prior_seed,
         gps=gps,
         satellite_features=satellite_features,
         factor_covariance=factor_covariance,
@@ -519,14 +531,14 @@ def refine(
 @_clear_errors(lambda out, **_: f"the demo's registrations are cached under {out}; run it again to resume")
 def demo(
     out: Annotated[Path, typer.Option(help="Where the demo writes its town, outputs and recording.")] = Path("g2s-demo"),
-    frames: Annotated[int, typer.Option(min=20, help="Frames of the demo drive.")] = 300,
-    seed: Annotated[int, typer.Option(help="Seed of the demo town (never trained on).")] = 4242,
-    rrd: Annotated[bool, typer.Option(help="Write a rerun recording.")] = True,
+    frames: Annotated[int, typer.Option(min=20, help="Frames of the demo drive.")] = DEMO_FRAMES,
+    seed: Annotated[int, typer.Option(help="Seed of the demo town (never trained on).")] = DEMO_SEED,
+    record: Annotated[bool, typer.Option(help="Write a rerun recording (OUT/demo.rrd).")] = True,
 ) -> None:
     """The main job on an embedded default: a held-out synthetic town drive, the shipped weights, KISS-ICP, fusion."""
     from fusion.pipeline.demo import run_demo
 
-    result = run_demo(out, frames=frames, seed=seed, record=rrd, progress=progress_reporter())
+    result = run_demo(out, frames=frames, seed=seed, record=record, progress=progress_reporter())
     _print_refine_result(result.refined)
     typer.echo(
         f"demo took {result.seconds:.0f} s (town {result.town_seconds:.0f} s, refinement {result.seconds - result.town_seconds:.0f} s)"
@@ -536,6 +548,7 @@ def demo(
 @app.command()
 @_clear_errors()
 def view(
+    ctx: typer.Context,
     recording: Annotated[Path, typer.Argument(help="A .rrd recording written by g2s refine or g2s demo.")],
     png: Annotated[Path | None, typer.Option(help="Render one frame of the recording to this PNG instead of opening a viewer.")] = None,
     frame: Annotated[int, typer.Option(min=0, help="The frame --png renders.")] = 0,
@@ -549,6 +562,8 @@ def view(
 
     if not recording.is_file():
         raise DataError(recording, "no such recording")
+    if png is None and _given(ctx, "frame"):
+        raise ValueError("--frame chooses the frame --png renders; the viewer shows them all (give --png OUT.png)")
     if png is not None:
         from fusion.viz.render_recording import write_frame_png
 
@@ -564,8 +579,10 @@ def simulate_command(
     gt: Annotated[Path, typer.Option(help="Ground-truth trajectory (KITTI camera convention, or .tum).")],
     out: Annotated[Path, typer.Option(help="Where to write the measurements (JSON Lines).")],
     seed: Annotated[int, typer.Option(help="Seed of the simulated errors.")] = 0,
-    outlier_rate: Annotated[float, typer.Option(min=0.0, max=1.0, help="Share of frames wrong by up to --outlier-max-m (0 to 1).")] = 0.10,
-    outlier_max_m: Annotated[float, typer.Option(min=0.0, help="Largest outlier error, metres.")] = 20.0,
+    outlier_rate: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Share of frames wrong by up to --outlier-max-m (0 to 1).")
+    ] = _SIMULATED.outlier_rate,
+    outlier_max_m: Annotated[float, typer.Option(min=0.0, help="Largest outlier error, metres.")] = _SIMULATED.outlier_max_m,
     every: Annotated[int, typer.Option(min=1, help="Simulate every k-th frame.")] = 1,
     times: Annotated[Path | None, typer.Option(help="Timestamps of the ground-truth poses, one per line (KITTI odometry).")] = None,
 ) -> None:

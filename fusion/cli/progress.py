@@ -17,7 +17,7 @@ class ProgressBars:
     def update(self, step: str, done: int, total: int) -> None:
         bar = self._bars.get(step)
         if bar is None:
-            bar = self._bars[step] = typer.progressbar(length=total, label=step)
+            bar = self._bars[step] = typer.progressbar(length=total, label=step, file=sys.stderr)
         bar.update(done - bar.pos)
         if done >= total:
             bar.render_finish()

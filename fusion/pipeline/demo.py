@@ -17,6 +17,7 @@ from fusion.viz.rerun import NullRecorder, RerunRecorder
 from sequences.synthetic.synth import synthesize
 
 DEMO_SEED = 4242  # no shipped model was trained or calibrated on this town
+DEMO_FRAMES = 300
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,7 @@ def demo_town(out: Path, frames: int, seed: int, progress=None) -> tuple[Path, f
 
 def run_demo(
     out: Path = Path("g2s-demo"),
-    frames: int = 300,
+    frames: int = DEMO_FRAMES,
     seed: int = DEMO_SEED,
     record: bool = True,
     checkpoint: Path | None = None,
@@ -48,8 +49,8 @@ def run_demo(
     started = time.perf_counter()
     drive, town_seconds = demo_town(out, frames, seed, progress)
     town = drive.parents[2]
-    recorder = RerunRecorder(save=Path(out) / "demo.rrd") if record else NullRecorder()
-    result = refine(
-        drive, town / "map" / "orthophoto.tif", Path(out) / "refined", checkpoint, RefineConfig(), progress=progress, recorder=recorder
-    )
+    name = "" if (seed, frames) == (DEMO_SEED, DEMO_FRAMES) else f"_{seed}_{frames}"  # each setting its own folder
+    recorder = RerunRecorder(save=Path(out) / f"demo{name}.rrd") if record else NullRecorder()
+    refined = Path(out) / f"refined{name}"
+    result = refine(drive, town / "map" / "orthophoto.tif", refined, checkpoint, RefineConfig(), progress=progress, recorder=recorder)
     return DemoResult(town, result, time.perf_counter() - started, town_seconds)

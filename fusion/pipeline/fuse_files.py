@@ -143,13 +143,33 @@ def _read_sequence(files: SequenceFiles, factor_cov: str = "core") -> _Sequence:
     return _Sequence(files, relative_poses(odo.poses), records, accepted, times, gt, local_frame)
 
 
-def _write_config(out: Path, seq: _Sequence, config: GraphConfig, seed: int, solver: str) -> None:
-    """``config.json``: what this fusion ran on and with (inputs, graph config, solver, the gps_odometry row's seed)."""
+def _config_doc(files: SequenceFiles, config: GraphConfig, seed: int, solver: str) -> dict:
+    """What a fusion ran on and with (inputs, graph config, solver, the gps_odometry row's seed), as JSON has it."""
     from fusion import __version__
 
-    files = {k: (None if v is None else str(Path(v).resolve())) for k, v in asdict(seq.files).items()}
-    doc = {"g2s_version": __version__, "inputs": files, "graph": asdict(config), "solver": solver, "seed": seed}
-    atomic_write_text(out / "config.json", json.dumps(doc, indent=2, default=float) + "\n")
+    inputs = {k: (None if v is None else str(Path(v).resolve())) for k, v in asdict(files).items()}
+    doc = {"g2s_version": __version__, "inputs": inputs, "graph": asdict(config), "solver": solver, "seed": seed}
+    return json.loads(json.dumps(doc))
+
+
+def _check_output_folder(out: Path, doc: dict) -> None:
+    """``out`` is new, or holds this same fusion (its ``config.json``): another run's results are never overwritten."""
+    from fusion.pipeline.registration_cache import describe_differences, differing_keys
+
+    path = Path(out) / "config.json"
+    if not path.is_file():
+        return
+    try:
+        stored = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise DataError(path, f"unreadable ({e}); pick another --out or remove the file") from None
+    keys = [k for k in differing_keys(stored, doc) if k != "g2s_version"]
+    if keys:
+        raise DataError(out, "holds the results of another run (" + describe_differences(stored, doc, keys) + "); pick another --out")
+
+
+def _write_config(out: Path, seq: _Sequence, config: GraphConfig, seed: int, solver: str) -> None:
+    atomic_write_text(out / "config.json", json.dumps(_config_doc(seq.files, config, seed, solver), indent=2) + "\n")
 
 
 def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: GraphConfig, seed: int, solver: str = "lm") -> FuseOutputs:
@@ -218,6 +238,8 @@ def fuse_sequence_files(
     if len(outs) != len(sequences):
         raise ValueError(f"{len(sequences)} sequences for {len(outs)} output folders")
     read = [_read_sequence(f, config.factor_covariance) for f in sequences]
+    for files, out in zip(sequences, outs):
+        _check_output_folder(Path(out), _config_doc(files, config, seed, solver))
     if solver == "lm":
         results = fuse_sequences([(r.relative, r.accepted) for r in read], config)
     else:

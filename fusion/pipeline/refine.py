@@ -210,10 +210,10 @@ def open_inputs(log_dir: Path, map_path: Path, checkpoint: Path | None, config: 
     odometry_file = None
     if config.odometry == "kiss-icp" and not log_.has_lidar:
         raise DataError(
-            log_.drive_dir, "--odometry kiss-icp needs velodyne_points/, which this log lacks; use --odometry oxts or a trajectory file"
+            log_.drive_dir, "odometry kiss-icp needs velodyne_points/, which this log lacks; use oxts or a trajectory file (--odometry)"
         )
     if config.odometry == "oxts" and not log_.has_ground_truth:
-        raise DataError(log_.drive_dir, "--odometry oxts integrates oxts/ (speed and yaw rate), which this log lacks")
+        raise DataError(log_.drive_dir, "odometry oxts integrates oxts/ (speed and yaw rate), which this log lacks (--odometry)")
     if config.odometry not in ODOMETRY_SOURCES:
         odometry_file = _odometry_from_file(Path(config.odometry), n)
     satellite = open_map(map_path, log_)

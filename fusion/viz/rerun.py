@@ -86,20 +86,29 @@ class RerunRecorder:
             raise ValueError("a rerun recorder needs somewhere to send the recording: save, spawn or serve")
         self.rr = rr
         self.path = Path(save) if save is not None else None
-        self.stream = rr.RecordingStream(application_id)
-        sinks = []
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._partial = self.path.with_name(self.path.name + ".partial")  # renamed when complete
-            sinks.append(rr.FileSink(str(self._partial)))
-        if spawn:
-            self.stream.spawn(connect=False)
-            sinks.append(rr.GrpcSink())
-        if serve:
-            url = self.stream.serve_grpc()
-            rr.serve_web_viewer(connect_to=url)
-        elif sinks:
-            self.stream.set_sinks(*sinks)
+        self._spawn, self._serve, self._application_id = spawn, serve, application_id
+        self._stream = None  # opened on first use: a run that fails on its inputs leaves no file and no viewer
+
+    @property
+    def stream(self):
+        """The recording stream, with its sinks opened the first time it is asked for."""
+        if self._stream is None:
+            rr = self.rr
+            self._stream = rr.RecordingStream(self._application_id)
+            sinks = []
+            if self.path is not None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._partial = self.path.with_name(self.path.name + ".partial")  # renamed when complete
+                sinks.append(rr.FileSink(str(self._partial)))
+            if self._spawn:
+                self._stream.spawn(connect=False)
+                sinks.append(rr.GrpcSink())
+            if self._serve:
+                url = self._stream.serve_grpc()
+                rr.serve_web_viewer(connect_to=url)
+            elif sinks:
+                self._stream.set_sinks(*sinks)
+        return self._stream
 
     def blueprint(self, root: str):
         import rerun.blueprint as rrb

@@ -126,15 +126,15 @@ def test_several_sequences_in_one_call_each_match_their_own_solution(kitti_odome
         write_kitti_trajectory(g, planar_to_kitti_camera_poses(gt[a:b]))
         write_kitti_trajectory(o, planar_to_kitti_camera_poses(read_odometry_file(kitti_odometry_00 / "KITTI_00_ORB.txt").poses[a:b]))
         paths.append((o, write_simulated_measurements(g, tmp_path / f"m{k}.jsonl", RegistrationErrorModel(), k), g))
-    # An M-estimator: the joint solution is each one's exactly (GNC's schedule runs over the whole graph).
-    args = ["fuse", "--out", str(tmp_path / "both"), "--robust", "cauchy"]
+    # The default kernel (GNC, whose schedule would couple one graph's sequences, solves each on its own).
+    args = ["fuse", "--out", str(tmp_path / "both")]
     for o, m, g in paths:
         args += ["--odometry", str(o), "--measurements", str(m), "--gt", str(g)]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "== odo0" in result.output and "== odo1" in result.output
     for k, (o, m, g) in enumerate(paths):
-        alone = fuse_files(o, m, tmp_path / f"alone{k}", g, GraphConfig(robust_kernel="cauchy")).metrics["fused"]
+        alone = fuse_files(o, m, tmp_path / f"alone{k}", g).metrics["fused"]
         together = np.load(tmp_path / "both" / f"odo{k}" / "covariances.npy")
         np.testing.assert_allclose(together, np.load(tmp_path / f"alone{k}" / "covariances.npy"), rtol=1e-6, atol=1e-9)
         assert (tmp_path / "both" / f"odo{k}" / "metrics.json").is_file() and alone["ate_rmse_m"] < 1.0

@@ -61,10 +61,10 @@ def test_timestamps_that_do_not_match_the_frames_are_refused(drive_copy):
 def test_a_truncated_geotiff_fails_before_anything_is_written(tiny_town, tmp_path):
     truncated = tmp_path / "map.tif"
     truncated.write_bytes(_ortho(tiny_town).read_bytes()[:300_000])
-    _refused(
-        _run("refine", tiny_town.drives[0], "--map", truncated, "--out", tmp_path / "out", "--odometry", "oxts"), "map.tif", "truncated"
-    )
-    assert not (tmp_path / "out").exists()
+    rrd = tmp_path / "rec" / "r.rrd"
+    args = ["refine", tiny_town.drives[0], "--map", truncated, "--out", tmp_path / "out", "--odometry", "oxts", "--rrd", rrd]
+    _refused(_run(*args), "map.tif", "truncated")
+    assert not (tmp_path / "out").exists() and not (tmp_path / "rec").exists()  # no recording was started either
 
 
 def test_options_out_of_range_are_named_before_any_work(tiny_town, tmp_path):
@@ -257,3 +257,50 @@ def test_a_refused_out_names_the_key_that_differs_and_config_files_are_read(tiny
         "refine.json",
         "robust_kernal",
     )
+
+
+def test_fuse_never_overwrites_another_runs_results_and_isam2_takes_its_own_default_kernel(tmp_path):
+    odometry, records = _fuse_inputs(tmp_path)
+    m = write_measurements(tmp_path / "m.jsonl", records)
+    assert _run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out").exit_code == 0
+    before = (tmp_path / "out" / "fused.tum").read_bytes()
+    _refused(
+        _run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out", "--robust", "huber"),
+        "graph.robust_kernel: 'gnc' in the folder, 'huber' now",
+    )
+    assert (tmp_path / "out" / "fused.tum").read_bytes() == before
+    assert _run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "out").exit_code == 0  # the same run again
+    result = _run("fuse", "--odometry", odometry, "--measurements", m, "--out", tmp_path / "inc", "--solver", "isam2")
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "inc" / "config.json").read_text())["graph"]["robust_kernel"] == "cauchy"
+
+
+def test_config_files_of_the_wrong_types_are_named(tiny_town, tmp_path):
+    config = tmp_path / "refine.json"
+    for bad, fragment in (
+        ({"use_gps": "no"}, "RefineConfig.use_gps: 'no'; expected true or false"),
+        ({"keyframe_every": 1.5}, "keyframe_every: 1.5; expected an integer"),
+        ({"odometry_noise": 5}, "RefineConfig.odometry_noise: expected a JSON object"),
+    ):
+        config.write_text(json.dumps(bad))
+        _refused(
+            _run("refine", tiny_town.drives[0], "--map", _ortho(tiny_town), "--out", tmp_path / "o", "--config", config),
+            "refine.json",
+            fragment,
+        )
+    config.write_text("[1, 2]")
+    _refused(
+        _run("train", "translation", "--data", tmp_path, "--out", tmp_path / "run", "--config", config),
+        "refine.json",
+        "expected a JSON object",
+    )
+    config.write_text(json.dumps({"geometry": {"satellite_px": "big"}}))
+    _refused(
+        _run("train", "rotation", "--data", tmp_path, "--out", tmp_path / "run", "--config", config),
+        "LocalizerConfig.geometry.satellite_px: 'big'; expected an integer",
+    )
+    _refused(
+        _run("train", "rotation", "--data", tmp_path, "--out", tmp_path / "run", "--config", config, "--preset", "paper"),
+        "--preset and --config",
+    )
+    assert not (tmp_path / "o").exists() and not (tmp_path / "run").exists()

@@ -168,7 +168,7 @@ def test_demo_prints_the_table_and_where_it_wrote(tmp_path):
     result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--frames", "20"])
     assert result.exit_code == 0, result.output
     assert "fused" in result.output and "gps_odometry" in result.output and "demo took" in result.output
-    assert (tmp_path / "demo" / "demo.rrd").is_file() and (tmp_path / "demo" / "refined" / "fused.tum").is_file()
+    assert (tmp_path / "demo" / "demo_4242_20.rrd").is_file() and (tmp_path / "demo" / "refined_4242_20" / "fused.tum").is_file()
 
 
 def test_cumulative_share_counts_frames_within_each_threshold():
