@@ -111,19 +111,25 @@ class LocalizerConfig:
     @classmethod
     def load(cls, path: Path) -> LocalizerConfig:
         """A JSON localizer config, or a run folder's ``config.json`` (its ``config`` section); errors name the file."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except OSError as e:
-            raise DataError(path, f"cannot read the config ({e.strerror})") from None
-        except ValueError as e:
-            raise DataError(path, f"not JSON ({e})") from None
-        if isinstance(data, dict) and isinstance(data.get("config"), dict):
-            data = data["config"]
-        try:
-            return cls.from_dict(data)
-        except (TypeError, ValueError) as e:
-            raise DataError(path, str(e)) from None
+        return load_config(cls, path, section="config")
+
+
+def load_config(cls: type, path: Path, section: str) -> Any:
+    """A config dataclass from a JSON file holding its fields, or holding them under ``section`` (a run folder's
+    ``config.json``); a DataError naming the file for an unreadable file, bad JSON, an unknown key or a wrong type."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as e:
+        raise DataError(path, f"cannot read the config ({e.strerror})") from None
+    except ValueError as e:
+        raise DataError(path, f"not JSON ({e})") from None
+    if isinstance(data, dict) and isinstance(data.get(section), dict):
+        data = data[section]
+    try:
+        return from_dict(cls, data)
+    except (TypeError, ValueError) as e:
+        raise DataError(path, str(e)) from None
 
 
 def from_dict(cls: type, data: dict[str, Any], where: str = "") -> Any:

@@ -48,7 +48,7 @@ from fusion.odometry import (
 from fusion.pipeline import registration_cache as cache
 from fusion.viz.plots import write_error_curves, write_trajectory_plot
 from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
-from localizer.config import HEADINGS, HEADINGS_FROM_TILE_PIXELS, from_dict
+from localizer.config import HEADINGS, HEADINGS_FROM_TILE_PIXELS, from_dict, load_config
 from localizer.correlation import CorrelationGrid
 from localizer.registration import Localizer, Registration
 from sequences.errors import DataError
@@ -122,19 +122,7 @@ class RefineConfig:
     @classmethod
     def load(cls, path: Path) -> RefineConfig:
         """A JSON file holding a RefineConfig, or a refine run folder's ``config.json`` (its ``refine`` section)."""
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except OSError as e:
-            raise DataError(path, f"cannot read the config ({e.strerror})") from None
-        except ValueError as e:
-            raise DataError(path, f"not JSON ({e})") from None
-        if not isinstance(data, dict):
-            raise DataError(path, "expected a JSON object of RefineConfig fields")
-        try:
-            return cls.from_dict(data.get("refine", data))
-        except (TypeError, ValueError) as e:
-            raise DataError(path, str(e)) from None
+        return load_config(cls, path, section="refine")
 
 
 @dataclass(frozen=True)
