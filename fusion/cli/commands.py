@@ -459,7 +459,9 @@ def refine(
     out: Annotated[Path, typer.Option(help="Output folder (resumed if it holds this refinement's registrations).")],
     config: Annotated[
         Path | None,
-        typer.Option(help="A refine config (JSON: RefineConfig fields, or a run folder's config.json); options given here override it."),
+        typer.Option(
+            help="A refine config (JSON: RefineConfig fields, or a run folder's config.json, whose refine section is read); options given here override it."
+        ),
     ] = None,
     odometry: Annotated[
         str,
