@@ -452,12 +452,13 @@ class RefinePipeline:
         rules = self.inputs.calibration.rules(MeasurementRules())
         floor = math.radians(self.config.heading_floor_deg(self.inputs.localizer.config.heading))
         self.rules = replace(rules, yaw_sigma_rad=max(rules.yaw_sigma_rad, floor))
+        self.identity = registration_identity(self.log_dir, self.map_path, self.inputs, self.config)  # hashes the checkpoint once
 
     def effective_config(self) -> dict[str, Any]:
         """The whole effective config of this run: inputs, refine, graph, measurement rules, localizer."""
         from fusion import __version__
 
-        ident = registration_identity(self.log_dir, self.map_path, self.inputs, self.config)
+        ident = self.identity
         return _jsonable(
             {
                 "g2s_version": __version__,
@@ -492,7 +493,7 @@ class RefinePipeline:
                 )
         elif out.exists() and not (cache.cache_dir(out) / cache.IDENTITY_NAME).is_file() and any(out.iterdir()):
             raise DataError(out, "exists and is not a g2s refine output folder; pick another --out")
-        cache.check_identity(out, registration_identity(self.log_dir, self.map_path, self.inputs, self.config))
+        cache.check_identity(out, self.identity)
 
     # 3-4. Registrations and measurements
     def _register_frames(self) -> None:
