@@ -449,7 +449,9 @@ def calibrate_checkpoint(
         data, localizer.config.geometry, every, prior, prior_seed, max_frames, progress, label="calibrate"
     ):
         regs.append(
-            localizer.register(frame, tile, heading_step_deg=HEADING_STEP_DEG, detail_tile=localizer.detail_tile(item.satellite, tile))
+            localizer.register(
+                frame, tile, heading_step_deg=HEADING_STEP_DEG, detail_tile=localizer.detail_tile(item.map_for(frame.index), tile)
+            )
         )
         truths.append(frame.ground_truth.as_array())
     if not regs:

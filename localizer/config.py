@@ -67,11 +67,21 @@ class TrainingConfig:
     tile_offset_yaw_deg: float = 0.0
     num_workers: int = 0
     accumulate_batches: int = 1  # k: a step's gradient is the mean over k batches (per process under torchrun)
+    # Where the training priors (each tile's centre and query heading, the noisy label) come from: "file" (the
+    # logs' oxts_noisy/, tiles moved by tile_offset_*), "uniform-fixed" (the paper's +-20 m / +-10 deg drawn once per
+    # frame), "uniform-per-sample" (drawn anew for every sample, as the papers' loaders do), "auto" (file where
+    # the logs have oxts_noisy/, else uniform-per-sample).
+    prior_source: str = "auto"
 
     def __post_init__(self) -> None:
         for name in ("tile_offset_m", "tile_offset_yaw_deg"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"TrainingConfig.{name}: {getattr(self, name)}; expected a number >= 0")
+        if self.prior_source not in TRAINING_PRIORS:
+            raise ValueError(f"TrainingConfig.prior_source: {self.prior_source!r}; expected one of {', '.join(TRAINING_PRIORS)}")
+
+
+TRAINING_PRIORS = ("auto", "file", "uniform-fixed", "uniform-per-sample")
 
 
 HEADINGS = ("regressor", "structure", "edges")
@@ -178,11 +188,16 @@ def _checked(value: Any, hint: Any, where: str) -> Any:
     raise ValueError(f"{where}: {value!r}; expected {expected}")
 
 
+#: The cross-view KITTI tiles' resolution at the loaders' latitude, 49.015 deg N (zoom 18 at scale 2), in m/px.
+KITTI_TILE_MPP = 0.1958
+
+
 def paper_config() -> LocalizerConfig:
-    """The paper's sizes: 256x1024 ground, 512x512 satellite at 0.2 m, VGG16, 64 channels, Swin at 1/4."""
+    """The paper's sizes: 256x1024 ground, 512x512 satellite crops at the KITTI tiles' 0.1958 m/px, VGG16, 64
+    channels, Swin at 1/4."""
     feats = FeatureExtractorConfig(backbone="vgg16", out_channels=64)
     return LocalizerConfig(
-        geometry=GeometryConfig(ground_size_wh=(1024, 256), satellite_px=512, satellite_mpp=0.2),
+        geometry=GeometryConfig(ground_size_wh=(1024, 256), satellite_px=512, satellite_mpp=KITTI_TILE_MPP),
         rotation_features=feats,
         translation_features=feats,
         regressor=PoseRegressorConfig(in_channels=64, patch_size=4, embed_dim=48, window_size=8, num_heads=3),

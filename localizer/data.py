@@ -7,20 +7,25 @@ when asked for (evaluation); the training code never asks (see ``tests/localizer
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+import logging
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from localizer.config import GeometryConfig
-from sequences.cross_view import tile_map_for_log
+from sequences.cross_view import kitti_drive_dir, own_tile_maps, read_split_file
 from sequences.drive_log import Frame
+from sequences.errors import DataError
 from sequences.geometry import wrap_angle_rad
 from sequences.images import resize_rgb
 from sequences.kitti_calib import scale_intrinsics
 from sequences.kitti_raw import NOISY_OXTS, KittiRawLog, KittiRawOptions, find_drives
 from sequences.satellite_map import GeoTiffMap, SatelliteMap, SatelliteTile, TileGrid
+
+_log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -68,7 +73,7 @@ def frame_to_sample(
     if prior_offset is not None:
         prior = prior + np.asarray(prior_offset, dtype=prior.dtype)
         prior[2] = wrap_angle_rad(prior[2])
-    tile = item.tile((prior[0], prior[1]), tile_px or geometry.satellite_px, geometry.satellite_mpp)
+    tile = item.tile((prior[0], prior[1]), tile_px or geometry.satellite_px, geometry.satellite_mpp, frame.index)
     gt = None
     if with_ground_truth:
         if frame.ground_truth is None:
@@ -101,74 +106,211 @@ def collate(samples: list[Sample]) -> Sample:
 
 @dataclass(frozen=True)
 class LogWithMap:
+    """A drive log and its satellite imagery: one map for every frame (a GeoTIFF), or each frame's own stored tile
+    (the cross-view layout: a crop is cut from that tile alone, black beyond its edge, never from another frame's)."""
+
     log: KittiRawLog
-    satellite: SatelliteMap
+    satellite: SatelliteMap | None  # the map of every frame; None with per-frame tiles
     area: int  # logs of one area (town) share a local frame; positions compare only within an area
-    tiles_may_reach_outside: bool = False  # per-frame tiles: a tile around the prior is partly black
+    frame_tiles: dict[int, SatelliteMap] | None = None  # frame index -> its own tile (frames without one are absent)
 
-    def covers(self, grid: TileGrid) -> bool:
-        return self.tiles_may_reach_outside or self.satellite.covers(grid)
+    @property
+    def tiles_may_reach_outside(self) -> bool:
+        return self.frame_tiles is not None
 
-    def tile(self, centre_en: tuple[float, float], size_px: int, metres_per_pixel: float) -> SatelliteTile:
-        return self.satellite.cut_tile(centre_en, size_px, metres_per_pixel, allow_outside=self.tiles_may_reach_outside)
+    def map_for(self, index: int) -> SatelliteMap | None:
+        """The imagery frame ``index`` is registered against, or None if it has none."""
+        return self.satellite if self.frame_tiles is None else self.frame_tiles.get(index)
+
+    def covers(self, grid: TileGrid, index: int) -> bool:
+        """Whether frame ``index`` can be given ``grid``'s tile: inside the map, or (per-frame tiles) it has its own."""
+        if self.frame_tiles is not None:
+            return index in self.frame_tiles
+        return self.satellite.covers(grid)
+
+    def tile(self, centre_en: tuple[float, float], size_px: int, metres_per_pixel: float, index: int) -> SatelliteTile:
+        satellite = self.map_for(index)
+        if satellite is None:
+            raise DataError(self.log.drive_dir, f"frame {index} ({self.log.image_path(index).stem}) has no satellite tile")
+        return satellite.cut_tile(centre_en, size_px, metres_per_pixel, allow_outside=self.tiles_may_reach_outside)
+
+
+def _area_kind(folder: Path) -> str:
+    if (folder / "map" / "orthophoto.tif").is_file():
+        return "town"
+    if (folder / "satmap").is_dir():
+        return "cross-view"
+    raise FileNotFoundError(f"{folder}: expected a g2s synth town (map/orthophoto.tif) or KITTI raw with satmap/")
+
+
+def _drive_options(geometry: GeometryConfig, source: str, prior_seed: int, area: int, k: int) -> KittiRawOptions:
+    """How the k-th drive of an area is read: at the model's ground size, with a prior stream of its own."""
+    seed = prior_seed * 1_000_000 + area * 1000 + k
+    return KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh), prior=source, prior_seed=seed)
+
+
+def _prior_source(prior: str, drive: Path) -> str:
+    return ("file" if (drive / NOISY_OXTS).is_dir() else "uniform") if prior == "auto" else prior
 
 
 def open_datasets(folders: list[Path], geometry: GeometryConfig, prior: str = "auto", prior_seed: int = 0) -> list[LogWithMap]:
     """Every drive of every folder, each with its satellite map; one folder is one area.
 
     A folder is either what ``g2s synth`` writes (``map/orthophoto.tif`` and ``raw/``) or a KITTI raw root
-    with cross-view tiles (``<date>/<drive>/`` and ``satmap/``; tiles around a prior are black where the
-    stored tile ends). ``prior``: ``auto`` reads ``oxts_noisy/`` where it exists and otherwise draws the
-    paper's uniform protocol; ``uniform`` (+-20 m, +-10 deg, from ``prior_seed``) and ``file`` force one.
+    with cross-view tiles (``[raw_data/]<date>/<drive>/`` and ``satmap/``; a frame is served by its own tile only,
+    a drive without tiles is skipped). ``prior``: ``auto`` reads ``oxts_noisy/`` where it exists and otherwise draws
+    the paper's uniform protocol; ``uniform`` (+-20 m, +-10 deg, from ``prior_seed``), ``gps`` (the GPS model) and
+    ``file`` force one.
     """
     out: list[LogWithMap] = []
     for area, folder in enumerate(Path(f) for f in folders):
-        ortho = folder / "map" / "orthophoto.tif"
-        if ortho.is_file():
+        kind = _area_kind(folder)
+        if kind == "town":
             drives = find_drives(folder / "raw" if (folder / "raw").is_dir() else folder)
-        elif (folder / "satmap").is_dir():
-            drives = [d for d in find_drives(folder) if "satmap" not in d.parts]
         else:
-            raise FileNotFoundError(f"{folder}: expected a g2s synth town (map/orthophoto.tif) or KITTI raw with satmap/")
+            drives = [d for d in find_drives(folder) if "satmap" not in d.parts]
         if not drives:
             raise FileNotFoundError(f"{folder}: no drives found")
-        source = prior
-        if source == "auto":
-            source = "file" if (drives[0] / NOISY_OXTS).is_dir() else "uniform"
-
-        def options(k: int, area: int = area, source: str = source) -> KittiRawOptions:  # a prior stream per drive
-            seed = prior_seed * 1_000_000 + area * 1000 + k
-            return KittiRawOptions(image_size_wh=tuple(geometry.ground_size_wh), prior=source, prior_seed=seed)
-
-        first = KittiRawLog(drives[0], options(0))
-        logs = [first] + [KittiRawLog(d, options(k), first.local_frame) for k, d in enumerate(drives[1:], start=1)]
-        if ortho.is_file():
-            satellite = GeoTiffMap(ortho, first.local_frame)
+        source = _prior_source(prior, drives[0])
+        first = KittiRawLog(drives[0], _drive_options(geometry, source, prior_seed, area, 0))
+        logs = [first] + [
+            KittiRawLog(d, _drive_options(geometry, source, prior_seed, area, k), first.local_frame)
+            for k, d in enumerate(drives[1:], start=1)
+        ]
+        if kind == "town":
+            satellite = GeoTiffMap(folder / "map" / "orthophoto.tif", first.local_frame)
             out += [LogWithMap(log, satellite, area) for log in logs]
-        else:
-            out += [LogWithMap(log, tile_map_for_log(folder / "satmap", log), area, True) for log in logs]
+            continue
+        for log in logs:
+            tiles = own_tile_maps(folder / "satmap", log)
+            if tiles:
+                out.append(LogWithMap(log, None, area, tiles))
+            else:
+                _log.warning("%s: no satellite tiles under %s; drive skipped", log.name, folder / "satmap")
+        if not any(item.area == area for item in out):
+            raise DataError(folder / "satmap", "no drive of this root has satellite tiles")
     return out
+
+
+@dataclass
+class SplitFrames:
+    """The frames a split file lists that are on disk with their own tiles, in the file's order, and what was skipped.
+
+    ``entries`` holds (index into ``items``, frame index, the line's offsets or None) per usable line."""
+
+    path: Path
+    lines: int
+    items: list[LogWithMap]
+    entries: list[tuple[int, int, tuple[float, float, float] | None]]
+    skipped: dict[str, int] = field(default_factory=dict)  # reason -> number of lines
+    drives_skipped: dict[str, str] = field(default_factory=dict)  # drive -> reason
+
+    def as_dict(self) -> dict:
+        return {
+            "file": str(self.path),
+            "lines": self.lines,
+            "frames": len(self.entries),
+            "skipped": dict(self.skipped),
+            "drives": len({(item.log.name) for item in self.items}),
+            "drives_skipped": dict(self.drives_skipped),
+        }
+
+    def describe(self) -> str:
+        return (
+            f"{self.path.name}: {self.lines} lines, {len(self.entries)} frames with their tiles; skipped {describe_skipped(self.skipped)}"
+        )
+
+
+SKIP_NO_DRIVE = "drive_not_on_disk"
+SKIP_NO_TILES = "drive_without_tiles"
+SKIP_NO_FRAME = "frame_not_in_drive"
+SKIP_NO_TILE = "frame_without_tile"
+SKIP_WORDS = {
+    SKIP_NO_DRIVE: "whose drive is not on disk",
+    SKIP_NO_TILES: "whose drive has no tiles",
+    SKIP_NO_FRAME: "whose frame is missing from its drive",
+    SKIP_NO_TILE: "whose frame has no tile",
+}
+
+
+def describe_skipped(skipped: dict[str, int]) -> str:
+    """``{"frame_without_tile": 2, ...}`` -> "2 lines whose frame has no tile, ..." ("nothing" when none was)."""
+    return ", ".join(f"{n} {'line' if n == 1 else 'lines'} {SKIP_WORDS[k]}" for k, n in skipped.items() if n) or "nothing"
+
+
+def open_split(root: Path, split_file: Path, geometry: GeometryConfig, prior: str = "auto", prior_seed: int = 0) -> SplitFrames:
+    """The frames of a cross-view split file under a KITTI root (``[raw_data/]<date>/<drive>/``, ``satmap/``).
+
+    Exactly the listed frames, in order; a line whose drive, frame or tile is missing is skipped and counted, never
+    an error and never served by another frame's tile. All drives share the first one's local frame (one area).
+    ``prior`` as :func:`open_datasets` (the priors of lines without offsets)."""
+    root = Path(root)
+    if not (root / "satmap").is_dir():
+        raise DataError(root, "no satmap/ folder: expected a KITTI root with cross-view tiles (raw_data/, satmap/)")
+    lines = read_split_file(split_file)
+    if not lines:
+        raise DataError(split_file, "the split file lists no frames")
+    skipped = {SKIP_NO_DRIVE: 0, SKIP_NO_TILES: 0, SKIP_NO_FRAME: 0, SKIP_NO_TILE: 0}
+    drives_skipped: dict[str, str] = {}
+    items: list[LogWithMap] = []
+    item_of_drive: dict[tuple[str, str], int | None] = {}
+    entries = []
+    for line in lines:
+        key = (line.date, line.drive)
+        if key not in item_of_drive:
+            item_of_drive[key] = None
+            folder = kitti_drive_dir(root, line.date, line.drive)
+            if folder is None:
+                drives_skipped[line.drive] = "not on disk"
+            else:
+                local_frame = items[0].log.local_frame if items else None
+                log = KittiRawLog(
+                    folder, _drive_options(geometry, _prior_source(prior, folder), prior_seed, 0, len(item_of_drive) - 1), local_frame
+                )
+                tiles = own_tile_maps(root / "satmap", log)
+                if tiles:
+                    item_of_drive[key] = len(items)
+                    items.append(LogWithMap(log, None, 0, tiles))
+                else:
+                    drives_skipped[line.drive] = "no tiles"
+        k = item_of_drive[key]
+        if k is None:
+            skipped[SKIP_NO_DRIVE if drives_skipped[line.drive] == "not on disk" else SKIP_NO_TILES] += 1
+            continue
+        i = items[k].log.frame_index(line.frame)
+        if i is None:
+            skipped[SKIP_NO_FRAME] += 1
+        elif items[k].map_for(i) is None:
+            skipped[SKIP_NO_TILE] += 1
+        else:
+            entries.append((k, i, line.offsets))
+    return SplitFrames(Path(split_file), len(lines), items, entries, skipped, drives_skipped)
 
 
 class FrameIndex:
     """(log, frame) pairs over several logs, with each frame's prior position for batch drawing.
 
-    Frames whose ``tile_px`` tile (at the configured m/px, around the prior) leaves the map are left out.
+    Frames whose ``tile_px`` tile (at the configured m/px, around the prior) leaves the map, or that have no tile of
+    their own, are left out. ``frames``: only these (log, frame) pairs, in this order (a split file's).
     """
 
-    def __init__(self, logs: list[LogWithMap], geometry: GeometryConfig, tile_px: int) -> None:
+    def __init__(self, logs: list[LogWithMap], geometry: GeometryConfig, tile_px: int, frames: list[tuple[int, int]] | None = None) -> None:
         self.logs = logs
         entries, positions, areas = [], [], []
-        for k, item in enumerate(logs):
-            priors = item.log.prior_poses()
-            if priors is None:
-                raise ValueError(f"{item.log.name}: no prior poses")
-            for i, p in enumerate(priors):
-                if not item.covers(TileGrid((p[0], p[1]), (tile_px, tile_px), geometry.satellite_mpp)):
-                    continue
-                entries.append((k, i))
-                positions.append(p[:2])
-                areas.append(item.area)
+        wanted = frames if frames is not None else [(k, i) for k, item in enumerate(logs) for i in range(len(item.log))]
+        priors_of = {}
+        for k, i in wanted:
+            item = logs[k]
+            if k not in priors_of:
+                priors_of[k] = item.log.prior_poses()
+                if priors_of[k] is None:
+                    raise ValueError(f"{item.log.name}: no prior poses")
+            p = priors_of[k][i]
+            if not item.covers(TileGrid((p[0], p[1]), (tile_px, tile_px), geometry.satellite_mpp), i):
+                continue
+            entries.append((k, i))
+            positions.append(p[:2])
+            areas.append(item.area)
         self.entries = entries
         self.positions = np.asarray(positions).reshape(-1, 2)
         self.areas = np.asarray(areas)
@@ -183,10 +325,17 @@ class FrameIndex:
         tile_px: int | None = None,
         with_ground_truth: bool = False,
         prior_offset: np.ndarray | None = None,
+        protocol_offsets: tuple[float, float, float] | None = None,
+        prior_range: tuple[float, float] = (20.0, 10.0),
     ) -> Sample:
+        """Sample ``j``; ``protocol_offsets`` (in [-1, 1]) replace the frame's prior with one that far off its truth,
+        in units of ``prior_range`` (metres, degrees), as the reader simulates a sensor (training per sample)."""
         k, i = self.entries[j]
         item = self.logs[k]
-        return frame_to_sample(item.log[i], item, geometry, tile_px, with_ground_truth, prior_offset)
+        frame = item.log[i]
+        if protocol_offsets is not None:
+            frame = dataclasses.replace(frame, prior=item.log.protocol_prior(i, protocol_offsets, *prior_range))
+        return frame_to_sample(frame, item, geometry, tile_px, with_ground_truth, prior_offset)
 
 
 def draw_separated_batches(

@@ -11,6 +11,7 @@ rotation stage's, or the edge-orientation estimate with ``heading="structure"``,
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -21,11 +22,13 @@ import torch.nn.functional as F
 
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, GeometryConfig
 from localizer.correlation import subpixel_peak, weighted_ncc
-from localizer.data import LogWithMap, body_height_m, open_datasets
+from localizer.data import LogWithMap, SplitFrames, body_height_m, describe_skipped, open_datasets, open_split
 from localizer.metrics import RECALL_HEADER, paper_metrics, recall_cells
 from localizer.model import central_crop, correlation_grid, project_ground
 from localizer.registration import Localizer
+from sequences.cross_view import PROTOCOL_SHIFT_M, PROTOCOL_YAW_DEG, camera_offset_body_m
 from sequences.drive_log import Frame
+from sequences.errors import DataError
 from sequences.files import atomic_write_text
 from sequences.satellite_map import SatelliteTile, TileGrid
 
@@ -72,6 +75,29 @@ def raw_pixel_ncc(
     return float(east), float(north)
 
 
+Job = tuple[LogWithMap, int, "tuple[float, float, float] | None"]  # a frame of a log, and a split line's offsets
+
+
+def _frames_and_tiles(
+    jobs: list[Job], geometry: GeometryConfig, progress: Progress | None, label: str
+) -> Iterator[tuple[LogWithMap, Frame, SatelliteTile]]:
+    """Each job's frame (with ground truth and a prior; a split line's offsets make its prior, about the camera) and
+    the tile cut around that prior; frames without ground truth, a prior or a tile inside their map are passed over."""
+    g = geometry
+    for done, (item, i, offsets) in enumerate(jobs, start=1):
+        frame: Frame = item.log[i]
+        if progress is not None:
+            progress(label, done, len(jobs))
+        if offsets is not None:
+            frame = dataclasses.replace(frame, prior=item.log.protocol_prior(i, offsets, PROTOCOL_SHIFT_M, PROTOCOL_YAW_DEG))
+        if frame.ground_truth is None or frame.prior is None:
+            continue
+        p = frame.prior
+        if not item.covers(TileGrid((p.x_m, p.y_m), (g.satellite_px, g.satellite_px), g.satellite_mpp), i):
+            continue
+        yield item, frame, item.tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp, i)
+
+
 def frames_with_tiles(
     data: list[Path],
     geometry: GeometryConfig,
@@ -88,22 +114,46 @@ def frames_with_tiles(
     ``prior``: ``uniform`` is the paper's protocol (+-20 m per axis along and across the heading, +-10 deg,
     drawn from ``prior_seed``); ``file`` uses the log's own noisy GPS (``oxts_noisy/``).
     """
-    g = geometry
-    items = open_datasets([Path(d) for d in data], g, prior=prior, prior_seed=prior_seed)
-    jobs = [(item, i) for item in items for i in range(0, len(item.log), every)]
-    if max_frames is not None:
-        jobs = jobs[:max_frames]
-    for done, (item, i) in enumerate(jobs, start=1):
-        frame: Frame = item.log[i]
-        if progress is not None:
-            progress(label, done, len(jobs))
-        if frame.ground_truth is None or frame.prior is None:
-            continue
+    items = open_datasets([Path(d) for d in data], geometry, prior=prior, prior_seed=prior_seed)
+    jobs: list[Job] = [(item, i, None) for item in items for i in range(0, len(item.log), every)]
+    yield from _frames_and_tiles(jobs[:max_frames], geometry, progress, label)
+
+
+def split_frames_with_tiles(
+    selection: SplitFrames,
+    geometry: GeometryConfig,
+    every: int = 1,
+    max_frames: int | None = None,
+    progress: Progress | None = None,
+    label: str = "evaluate",
+) -> Iterator[tuple[LogWithMap, Frame, SatelliteTile]]:
+    """Every ``every``-th usable line of a split file, in its order, with the prior its offsets give."""
+    jobs: list[Job] = [(selection.items[k], i, offsets) for k, i, offsets in selection.entries[::every]]
+    yield from _frames_and_tiles(jobs[:max_frames], geometry, progress, label)
+
+
+def _table(localizer: Localizer, frames: Iterator[tuple[LogWithMap, Frame, SatelliteTile]], at_camera: bool) -> dict[str, dict[str, float]]:
+    """The paper's rows over registered frames; position errors at the body origin, or ``at_camera`` at the camera."""
+    g = localizer.config.geometry
+    estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
+    truths: list[np.ndarray] = []
+    cameras: list[np.ndarray] = []
+    for item, frame, tile in frames:
         p = frame.prior
-        grid = TileGrid((p.x_m, p.y_m), (g.satellite_px, g.satellite_px), g.satellite_mpp)
-        if not item.covers(grid):
-            continue
-        yield item, frame, item.tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+        reg = localizer.register(frame, tile, regressor=True, detail_tile=localizer.detail_tile(item.map_for(frame.index), tile))
+        baseline_yaw = reg.yaw_rad if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS else p.yaw_rad
+        de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), baseline_yaw, tile, g)
+        estimates["prior"].append(p.as_array())
+        estimates["baseline_raw_ncc"].append(np.array([p.x_m + de, p.y_m + dn, baseline_yaw]))
+        estimates["regressor"].append(reg.regressor_pose.as_array())
+        estimates["method"].append(reg.pose.as_array())
+        truths.append(frame.ground_truth.as_array())
+        cameras.append(camera_offset_body_m(frame.T_cam_body))
+    if not truths:
+        return {}
+    gt = np.stack(truths)
+    point = np.stack(cameras) if at_camera else None
+    return {name: paper_metrics(np.stack(est), gt, point_body_m=point) for name, est in estimates.items()}
 
 
 def evaluate(
@@ -119,26 +169,45 @@ def evaluate(
     """The paper's table over :func:`frames_with_tiles` of ``data``; ``heading`` overrides the checkpoint's
     ``LocalizerConfig.heading`` (the ``method`` row's heading)."""
     localizer = Localizer.from_checkpoint(checkpoint, heading=heading)
-    g = localizer.config.geometry
-    estimates: dict[str, list[np.ndarray]] = {name: [] for name in ROWS}
-    truths: list[np.ndarray] = []
-    for item, frame, tile in frames_with_tiles(data, g, every, prior, prior_seed, max_frames, progress):
-        p = frame.prior
-        reg = localizer.register(frame, tile, regressor=True, detail_tile=localizer.detail_tile(item.satellite, tile))
-        baseline_yaw = reg.yaw_rad if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS else p.yaw_rad
-        de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), baseline_yaw, tile, g)
-        estimates["prior"].append(p.as_array())
-        estimates["baseline_raw_ncc"].append(np.array([p.x_m + de, p.y_m + dn, baseline_yaw]))
-        estimates["regressor"].append(reg.regressor_pose.as_array())
-        estimates["method"].append(reg.pose.as_array())
-        truths.append(frame.ground_truth.as_array())
-    if not truths:
+    rows = _table(localizer, frames_with_tiles(data, localizer.config.geometry, every, prior, prior_seed, max_frames, progress), False)
+    if not rows:
         raise ValueError(f"no frame of {[str(d) for d in data]} has ground truth and a tile inside its map")
-    gt = np.stack(truths)
-    return {name: paper_metrics(np.stack(est), gt) for name, est in estimates.items()}
+    return rows
 
 
-def write_metrics(path: Path, rows: dict[str, dict[str, float]]) -> Path:
+def evaluate_splits(
+    root: Path,
+    splits: dict[str, Path],
+    checkpoint: Path,
+    max_frames: int | None = None,
+    every: int = 1,
+    prior: str = "uniform",
+    prior_seed: int = 0,
+    progress: Progress | None = None,
+    heading: str | None = None,
+) -> dict[str, dict]:
+    """The paper's KITTI protocol: per split (name -> split file), exactly its listed frames that have their tiles, in
+    order, with its lines' fixed offsets as the prior (lines without offsets take ``prior``), position errors at the
+    camera. Returns ``{"splits": {name: {file, lines, frames, skipped, drives, drives_skipped, rows}}}``.
+
+    Every split is opened (and its skipped lines counted) before the first registration."""
+    localizer = Localizer.from_checkpoint(checkpoint, heading=heading)
+    g = localizer.config.geometry
+    selections = {name: open_split(root, path, g, prior=prior, prior_seed=prior_seed) for name, path in splits.items()}
+    for selection in selections.values():
+        if not selection.entries:
+            raise DataError(selection.path, f"none of its {selection.lines} lines has its drive and tile under {root}")
+    out: dict[str, dict] = {}
+    for name, selection in selections.items():
+        frames = split_frames_with_tiles(selection, g, every, max_frames, progress, label=f"evaluate {name}")
+        rows = _table(localizer, frames, at_camera=True)
+        if not rows:
+            raise DataError(selection.path, "no listed frame has ground truth (oxts/) and a tile")
+        out[name] = {**selection.as_dict(), "rows": rows}
+    return {"splits": out}
+
+
+def write_metrics(path: Path, rows: dict) -> Path:
     return atomic_write_text(Path(path), json.dumps(rows, indent=2) + "\n")
 
 
@@ -150,4 +219,43 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
             f"{name:18} {recall_cells(m)} {m['lateral_median_m']:8.2f} {m['longitudinal_median_m']:8.2f} {m['yaw_median_deg']:8.2f}"
         )
     lines.append(f"({int(next(iter(rows.values()))['frames'])} frames; recalls in %, medians in m and deg)")
+    return "\n".join(lines)
+
+
+def _split_title(name: str) -> str:
+    return {"test1": "Test1 (same-area)", "test2": "Test2 (cross-area)"}.get(name, name)
+
+
+def format_split_table(result: dict[str, dict]) -> str:
+    """The paper's KITTI table in its own layout: one column group per split (recalls in % within 1/3/5 m and deg),
+    then the mean and median errors, then what each split skipped."""
+    splits = result["splits"]
+    width = len(RECALL_HEADER)
+    names = list(splits)
+    rows = list(next(iter(splits.values()))["rows"])
+    lines = [f"{'':18} " + " | ".join(f"{_split_title(n):{width}}" for n in names)]
+    lines.append(f"{'row':18} " + " | ".join(RECALL_HEADER for _ in names))
+    for row in rows:
+        lines.append(f"{row:18} " + " | ".join(recall_cells(splits[n]["rows"][row]) for n in names))
+    means = f"{'lat mean':>8} {'med':>6} {'lon mean':>8} {'med':>6} {'yaw mean':>8} {'med':>6}"
+    lines += [
+        "",
+        f"{'':18} " + " | ".join(f"{_split_title(n):{len(means)}}" for n in names),
+        f"{'row':18} " + " | ".join(means for _ in names),
+    ]
+    for row in rows:
+        cells = []
+        for n in names:
+            m = splits[n]["rows"][row]
+            cells.append(
+                f"{m['lateral_mean_m']:8.2f} {m['lateral_median_m']:6.2f} {m['longitudinal_mean_m']:8.2f} "
+                f"{m['longitudinal_median_m']:6.2f} {m['yaw_mean_deg']:8.2f} {m['yaw_median_deg']:6.2f}"
+            )
+        lines.append(f"{row:18} " + " | ".join(cells))
+    lines.append("(recalls in %; errors in m and deg, at the camera)")
+    for n in names:
+        s = splits[n]
+        lines.append(
+            f"{n}: {s['frames']} of {s['lines']} lines evaluated ({Path(s['file']).name}); skipped {describe_skipped(s['skipped'])}"
+        )
     return "\n".join(lines)

@@ -35,7 +35,7 @@ import torch.distributed as dist
 from localizer.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
 from localizer.correlation import CorrelationGrid
-from localizer.data import FrameIndex, collate, draw_separated_batches, open_datasets
+from localizer.data import FrameIndex, Sample, collate, draw_separated_batches, open_datasets, open_split
 from localizer.edge_alignment import edge_alignment_batch
 from localizer.losses import rotation_l1_loss, translation_loss
 from localizer.model import RotationEstimator, TranslationEstimator
@@ -43,6 +43,7 @@ from localizer.projection import OverheadGrid
 from localizer.rotation_pairs import make_pseudo_pairs
 from localizer.structure_heading import structure_heading_batch
 from sequences.files import atomic_write_text
+from sequences.kitti_raw import NOISY_OXTS, find_drives
 
 log = logging.getLogger(__name__)
 Stage = Literal["rotation", "translation"]
@@ -167,6 +168,45 @@ def _mean_over_ranks(value: float) -> float:
     return float(t[0]) / _world()[1]
 
 
+#: How each training prior mode reads the logs' own priors: the label itself, or (per sample) the GPS-like positions
+#: that keep a batch's frames apart.
+_READER_PRIOR = {"file": "file", "uniform-fixed": "uniform", "uniform-per-sample": "gps"}
+
+
+def training_prior(config: LocalizerConfig, data: list[Path]) -> str:
+    """The training prior mode ``config.training.prior_source`` names for ``data`` ("auto": ``file`` where the first
+    folder's drives hold ``oxts_noisy/``, else ``uniform-per-sample``), checked against the config."""
+    t = config.training
+    mode = t.prior_source
+    if mode == "auto":
+        first = find_drives(Path(data[0]) / "raw" if (Path(data[0]) / "raw").is_dir() else Path(data[0]))
+        mode = "file" if first and (first[0] / NOISY_OXTS).is_dir() else "uniform-per-sample"
+    if mode == "uniform-per-sample" and (t.tile_offset_m or t.tile_offset_yaw_deg or t.lambda_weight):
+        raise ValueError(
+            "training prior uniform-per-sample: each sample's tile is centred on a prior drawn anew within "
+            f"+-{config.prior.max_shift_m:g} m / +-{config.prior.max_yaw_deg:g} deg, and that prior is its label; set "
+            "training.tile_offset_m, tile_offset_yaw_deg and lambda_weight to 0, or train with --prior file"
+        )
+    return mode
+
+
+def _training_index(config: LocalizerConfig, data: list[Path], split: Path | None, mode: str, tile_px: int) -> FrameIndex:
+    g = config.geometry
+    if split is None:
+        return FrameIndex(open_datasets([Path(d) for d in data], g, prior=_READER_PRIOR[mode]), g, tile_px)
+    if len(data) != 1:
+        raise ValueError(f"--split names the frames of one KITTI root; {len(data)} --data folders given")
+    selection = open_split(Path(data[0]), split, g, prior=_READER_PRIOR[mode])
+    log.info("%s", selection.describe())
+    return FrameIndex(selection.items, g, tile_px, frames=[(k, i) for k, i, _ in selection.entries])
+
+
+def sample_prior_offsets(n: int, seed: int, slot: int) -> np.ndarray:
+    """(n, 3) offsets in [-1, 1] (along, across, yaw; in units of the prior's range) of batch ``slot``'s samples under
+    ``uniform-per-sample``: a pure function of the seed and the slot, so a resumed run draws the same."""
+    return np.random.default_rng([seed, slot, 31]).uniform(-1.0, 1.0, (n, 3))
+
+
 def train(
     stage: Stage,
     data: list[Path],
@@ -174,23 +214,30 @@ def train(
     config: LocalizerConfig,
     rotation_run: Path | None = None,
     progress: Progress | None = None,
+    split: Path | None = None,
 ) -> TrainResult:
-    """Train one stage into ``out`` (resuming what is there); returns the run folder and the loss history."""
+    """Train one stage into ``out`` (resuming what is there); returns the run folder and the loss history.
+
+    ``split``: only the frames a cross-view split file lists (``data`` is then one KITTI root)."""
     if config.training.accumulate_batches < 1:
         raise ValueError(f"training.accumulate_batches must be >= 1, got {config.training.accumulate_batches}")
+    mode = training_prior(config, data)
     _maybe_init_distributed()
     rank, _ = _world()
     torch.manual_seed(config.training.seed)
-    extra = {"data": [str(Path(d)) for d in data]}
+    extra = {"data": [str(Path(d)) for d in data], "prior": mode}
+    if split is not None:
+        extra["split"] = str(Path(split))
     if stage == "translation":
         if rotation_run is None:
             raise ValueError("the translation stage needs a trained rotation stage (--rotation RUN)")
         extra["rotation_run"] = str(Path(rotation_run))
-    resume = _prepare_run_dir(out, stage, config, extra)
     tile_px = rotation_tile_px(config) if stage == "rotation" else translation_coverage_px(config)
-    index = FrameIndex(open_datasets([Path(d) for d in data], config.geometry), config.geometry, tile_px)
+    index = _training_index(config, data, split, mode, tile_px)
     if len(index) == 0:
         raise ValueError(f"no frame of {[str(d) for d in data]} has a {tile_px}-px tile inside its map")
+    resume = _prepare_run_dir(out, stage, config, extra)
+    per_sample = mode == "uniform-per-sample"
 
     rotation = RotationEstimator(config)
     translation = TranslationEstimator(config) if stage == "translation" else None
@@ -232,11 +279,12 @@ def train(
             if micro:
                 stats.restore(before)
             batch = _batch_at(slot, make_epoch, cache)
+            priors = sample_prior_offsets(len(batch), t.seed, slot) if per_sample else None
             if stage == "rotation":
-                loss = _rotation_step(model, index, batch, config, torch.Generator().manual_seed(t.seed * 1_000_003 + slot))
+                loss = _rotation_step(model, index, batch, config, torch.Generator().manual_seed(t.seed * 1_000_003 + slot), priors)
             else:
                 offsets = tile_offsets(len(batch), config, torch.Generator().manual_seed(t.seed * 1_000_003 + slot))
-                loss = _translation_step(model, rotation, translation.grid, index, batch, offsets, config)
+                loss = _translation_step(model, rotation, translation.grid, index, batch, offsets, config, priors)
             sync = model.no_sync() if world > 1 and micro < k - 1 else contextlib.nullcontext()
             with sync:
                 (loss / k).backward()
@@ -277,11 +325,35 @@ def rotation_tile_px(config: LocalizerConfig) -> int:
     return int(math.ceil(2 * reach_m / g.satellite_mpp / 4) * 4)
 
 
+def _samples(
+    index: FrameIndex,
+    batch: list[int],
+    config: LocalizerConfig,
+    priors: np.ndarray | None,
+    tile_px: int | None = None,
+    offsets: np.ndarray | None = None,
+) -> Sample:
+    """The batch's samples; ``priors`` (B, 3) in [-1, 1] draw each one's prior anew (``uniform-per-sample``)."""
+    g = config.geometry
+    prior_range = (config.prior.max_shift_m, config.prior.max_yaw_deg)
+    out = []
+    for b, j in enumerate(batch):
+        offset = None if offsets is None or not offsets[b].any() else offsets[b]
+        protocol = None if priors is None else tuple(priors[b])
+        out.append(index.sample(j, g, tile_px=tile_px, prior_offset=offset, protocol_offsets=protocol, prior_range=prior_range))
+    return collate(out)
+
+
 def _rotation_step(
-    model: torch.nn.Module, index: FrameIndex, batch: list[int], config: LocalizerConfig, generator: torch.Generator
+    model: torch.nn.Module,
+    index: FrameIndex,
+    batch: list[int],
+    config: LocalizerConfig,
+    generator: torch.Generator,
+    priors: np.ndarray | None = None,
 ) -> torch.Tensor:
     g = config.geometry
-    samples = collate([index.sample(j, g, tile_px=rotation_tile_px(config)) for j in batch])
+    samples = _samples(index, batch, config, priors, tile_px=rotation_tile_px(config))
     grid = OverheadGrid((g.satellite_px, g.satellite_px), g.satellite_mpp)
     half_fov = float(torch.atan(samples.K[0, 0, 2].new_tensor(g.ground_size_wh[0] / 2) / samples.K[0, 0, 0]))
     query, reference, mask, target = make_pseudo_pairs(
@@ -320,9 +392,10 @@ def _translation_step(
     batch: list[int],
     offsets: np.ndarray,
     config: LocalizerConfig,
+    priors: np.ndarray | None = None,
 ) -> torch.Tensor:
     g, t = config.geometry, config.training
-    s = collate([index.sample(j, g, prior_offset=o if o.any() else None) for j, o in zip(batch, offsets)])
+    s = _samples(index, batch, config, priors, offsets=offsets)
     if config.heading in HEADINGS_FROM_TILE_PIXELS:  # a no-learning heading instead of the rotation stage's
         yaw = structure_heading_batch(
             s.ground,

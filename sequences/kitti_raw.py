@@ -184,6 +184,23 @@ class KittiRawLog(DriveLog):
     def image_path(self, index: int) -> Path:
         return self._image_paths[self._check_index(index)]
 
+    def frame_index(self, stem: str) -> int | None:
+        """The index of the frame whose image is ``<stem>.png`` (e.g. ``0000000042``), or None if the drive lacks it."""
+        if not hasattr(self, "_index_of_stem"):
+            self._index_of_stem = {s: i for i, s in enumerate(self._stems)}
+        return self._index_of_stem.get(stem)
+
+    def protocol_prior(self, index: int, offsets: tuple[float, float, float], shift_m: float, yaw_deg: float) -> PlanarPose:
+        """Frame ``index``'s prior moved off its ground truth by the cross-view protocol's offsets (dx, dy, dtheta) in
+        [-1, 1], about the camera (:func:`sequences.cross_view.protocol_prior`): a simulated sensor, like ``uniform``."""
+        from sequences.cross_view import camera_offset_body_m, protocol_prior
+
+        if self._gt is None:
+            raise DataError(self.drive_dir, "the protocol's offsets are applied to the ground truth (oxts/), which this log lacks")
+        i = self._check_index(index)
+        camera = camera_offset_body_m(self.calibration.T_cam_body)
+        return PlanarPose.from_array(protocol_prior(self._gt[i], offsets, camera, shift_m, yaw_deg))
+
     def lidar(self, index: int) -> np.ndarray | None:
         """(N, 4) float32 scan of frame ``index`` in the lidar frame, or None if the frame has none."""
         path = self._velo_paths.get(self._stems[self._check_index(index)])

@@ -26,6 +26,12 @@ def kitti_raw_0001() -> Path:
 
 
 @pytest.fixture(scope="session")
+def kitti_split_files() -> Path:
+    """The folder of the real KITTI cross-view split files (train, test1, test2)."""
+    return _sample("kitti_cross_view_splits")
+
+
+@pytest.fixture(scope="session")
 def kitti_lidar_sample() -> Path:
     return _sample("kitti_lidar_sample/2011_09_26_unknown_drive")
 
@@ -45,13 +51,20 @@ TINY_TOWN_FRAMES = 24
 
 @pytest.fixture(scope="session")
 def tiny_town(tmp_path_factory):
-    """The suite's one small synthetic town (what ``g2s synth`` writes): a 400-m town, one 24-frame drive,
-    cross-view tiles and split files. Read it; tests that damage a drive copy it first (``drive_copy``)."""
+    """The suite's one small synthetic town (what ``g2s synth`` writes): a 400-m town, one 24-frame drive.
+    Read it; tests that damage a drive copy it first (``drive_copy``)."""
     from sequences.synthetic.synth import synthesize
 
-    return synthesize(
-        tmp_path_factory.mktemp("tiny") / "town", seed=77, frames=TINY_TOWN_FRAMES, drives=1, town_size_m=400, cross_view_tiles=True
-    )
+    return synthesize(tmp_path_factory.mktemp("tiny") / "town", seed=77, frames=TINY_TOWN_FRAMES, drives=1, town_size_m=400)
+
+
+@pytest.fixture(scope="session")
+def tiny_kitti_root(tmp_path_factory):
+    """The tiny town (the same seed and size, so the same orthophoto) as a cross-view KITTI root (``g2s synth
+    --tiles``): ``raw_data/`` with two 12-frame drives, 1280-px ``satmap/`` tiles, ``splits/``. Read it only."""
+    from sequences.synthetic.synth import synthesize
+
+    return synthesize(tmp_path_factory.mktemp("tiny_kitti") / "KITTI", seed=77, frames=12, drives=2, town_size_m=400, cross_view_tiles=True)
 
 
 @pytest.fixture(scope="session")
@@ -79,3 +92,34 @@ def drive_copy(tiny_town, tmp_path) -> Path:
         shutil.copy(calib, date)
     shutil.copytree(drive, date / drive.name)
     return date / drive.name
+
+
+@pytest.fixture
+def real_kitti_layout(kitti_raw_0001, kitti_split_files, tmp_path) -> Path:
+    """A KITTI root in the real cross-view layout holding the one real drive here (2011_09_26_drive_0001_sync,
+    linked) and the real split files, with stand-in tiles (96-px noise) for the frames of that drive that the train
+    and test1 files list, but for the first two test1 frames."""
+    import shutil
+
+    import numpy as np
+
+    from sequences.cross_view import read_split_file, tile_path
+    from sequences.images import write_png
+
+    root = tmp_path / "KITTI"
+    date = root / "raw_data" / "2011_09_26"
+    date.mkdir(parents=True)
+    for item in kitti_raw_0001.parent.iterdir():
+        (date / item.name).symlink_to(item)
+    for name in ("train", "test1", "test2"):
+        shutil.copy(kitti_split_files / f"{name}_files.txt", root)
+    lines = [
+        e for name in ("train", "test1") for e in read_split_file(root / f"{name}_files.txt") if e.drive == "2011_09_26_drive_0001_sync"
+    ]
+    rng = np.random.default_rng(0)
+    test1 = [e for e in lines if e.offsets is not None]
+    skip = {e.frame for e in test1[:2]}
+    for e in lines:
+        if e.frame not in skip:
+            write_png(tile_path(root / "satmap", e.date, e.drive, e.frame), rng.integers(0, 255, (96, 96, 3), dtype=np.uint8))
+    return root

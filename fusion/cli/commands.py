@@ -26,6 +26,7 @@ from fusion.cli.options import (
     SatelliteFeatures,
     Solver,
     Stage,
+    TrainingPrior,
     odometry_source,
 )
 from fusion.cli.progress import progress_reporter
@@ -150,7 +151,12 @@ def synth(
     frames: Annotated[int, typer.Option(min=1, help="Frames per drive (10 Hz).")] = 100,
     drives: Annotated[int, typer.Option(min=1, help="Number of drives through the town.")] = 1,
     preset: Annotated[Preset, typer.Option(help="cpu: small images and scans; kitti: 1024x256 images, full scans.")] = Preset.cpu,
-    tiles: Annotated[bool, typer.Option(help="Also write cross-view KITTI per-frame tiles and split files.")] = False,
+    tiles: Annotated[
+        bool,
+        typer.Option(
+            help="Write the cross-view KITTI root instead: raw_data/, satmap/ tiles (1280 px, zoom 18), splits/ (train, test1, test2)."
+        ),
+    ] = False,
     labels: Annotated[bool, typer.Option(help="Also write the class of every camera pixel (semantic_02/).")] = False,
     gps_max_error_m: Annotated[
         float | None,
@@ -199,22 +205,42 @@ def train_command(
     rotation: Annotated[Path | None, typer.Option(help="The rotation stage's run folder (translation stage only).")] = None,
     steps: Annotated[int | None, typer.Option(min=1, help="Override the number of training steps.")] = None,
     seed: Annotated[int | None, typer.Option(help="Override the training seed.")] = None,
+    prior: Annotated[
+        TrainingPrior | None,
+        typer.Option(
+            help="The training priors (tile centres, noisy labels): uniform-per-sample (+-20 m / +-10 deg drawn anew for "
+            "every sample, the papers' loaders), uniform-fixed (drawn once per frame), file (the logs' oxts_noisy/); "
+            "default: the config's (auto: file where the logs have oxts_noisy/, else uniform-per-sample)."
+        ),
+    ] = None,
+    split: Annotated[
+        str | None, typer.Option(help="Only the frames of a cross-view split: a file, or train|test1|test2 under the root (--data).")
+    ] = None,
+    splits_dir: Annotated[
+        Path | None, typer.Option(help="Where --split train|test1|test2 is looked for (default: the root, root/splits).")
+    ] = None,
 ) -> None:
-    """Train one stage of the localizer on synthetic towns (noisy priors only; no ground truth is read)."""
+    """Train one stage of the localizer on synthetic towns or KITTI (noisy priors only; no ground truth is read)."""
     import dataclasses
     import json
 
     from localizer.config import PRESETS, LocalizerConfig
     from localizer.train import train
+    from sequences.cross_view import resolve_split
 
     if config is not None and _given(ctx, "preset"):
         raise ValueError("--preset and --config both name a config; give one")
     cfg = LocalizerConfig.load(config) if config is not None else PRESETS[preset.value]()
-    overrides = {k: v for k, v in (("steps", steps), ("seed", seed)) if v is not None}
+    overrides = {k: v for k, v in (("steps", steps), ("seed", seed), ("prior_source", prior and prior.value)) if v is not None}
     if overrides:
         cfg = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, **overrides))
+    split_file = None
+    if split is not None:
+        if len(data) != 1:
+            raise ValueError(f"--split names the frames of one KITTI root; {len(data)} --data folders given")
+        split_file = resolve_split(split, data[0], splits_dir)
     typer.echo(json.dumps(cfg.to_dict(), indent=1))
-    result = train(stage.value, data, out, cfg, rotation_run=rotation, progress=progress_reporter())
+    result = train(stage.value, data, out, cfg, rotation_run=rotation, progress=progress_reporter(), split=split_file)
     typer.echo(f"{stage.value}: {result.steps} steps, last loss {result.losses[-1]:.4f}; run in {result.run_dir}")
 
 
@@ -229,7 +255,7 @@ def evaluate(
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(min=1, help="Stop after this many frames.")] = None,
     prior: Annotated[
-        EvaluationPrior, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")
+        EvaluationPrior, TrainingPrior, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")
     ] = EvaluationPrior.uniform,
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
     heading: Annotated[
@@ -239,12 +265,41 @@ def evaluate(
             "(edge orientations) or edges (those aligned in place); default: the checkpoint's."
         ),
     ] = None,
+    split: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="The KITTI protocol: only the frames of this split file (or train|test1|test2 under the root), with its "
+            "lines' fixed offsets as the prior; repeat for the paper's Test1 and Test2 columns."
+        ),
+    ] = None,
+    splits_dir: Annotated[
+        Path | None, typer.Option(help="Where --split train|test1|test2 is looked for (default: the root, root/splits).")
+    ] = None,
 ) -> None:
     """The paper's table (prior, raw-pixel baseline, regressor, method) on held-out frames."""
     from localizer.checkpoint import default_checkpoint
     from localizer.evaluate import evaluate as run_evaluation
-    from localizer.evaluate import format_table, write_metrics
+    from localizer.evaluate import evaluate_splits, format_split_table, format_table, write_metrics
+    from sequences.cross_view import resolve_split
 
+    if split:
+        if len(data) != 1:
+            raise ValueError(f"--split names the frames of one KITTI root; {len(data)} --data folders given")
+        files = {Path(name).stem.removesuffix("_files"): resolve_split(name, data[0], splits_dir) for name in split}
+        result = evaluate_splits(
+            data[0],
+            files,
+            default_checkpoint(checkpoint),
+            max_frames=max_frames,
+            every=every,
+            prior=prior.value,
+            prior_seed=prior_seed,
+            progress=progress_reporter(),
+            heading=heading.value if heading else None,
+        )
+        typer.echo(format_split_table(result))
+        typer.echo(f"wrote {write_metrics(out, result)}")
+        return
     rows = run_evaluation(
         data,
         default_checkpoint(checkpoint),
@@ -267,7 +322,7 @@ def calibrate(
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(min=1, help="Stop after this many frames.")] = None,
     prior: Annotated[
-        EvaluationPrior, typer.Option(help="uniform: +-20 m / +-10 deg; file: the log's noisy GPS.")
+        EvaluationPrior, TrainingPrior, typer.Option(help="uniform: +-20 m / +-10 deg; file: the log's noisy GPS.")
     ] = EvaluationPrior.uniform,
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
     scale_covariance: Annotated[

@@ -63,6 +63,13 @@ class RefinePrior(str, Enum):
     uniform = "uniform"
 
 
+class TrainingPrior(str, Enum):
+    auto = "auto"
+    file = "file"
+    uniform_fixed = "uniform-fixed"
+    uniform_per_sample = "uniform-per-sample"
+
+
 class EvaluationPrior(str, Enum):
     uniform = "uniform"
     file = "file"

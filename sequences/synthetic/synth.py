@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from pyproj import Transformer
 
-from sequences.cross_view import SplitEntry, tile_path, web_mercator_metres_per_pixel, write_split_file
+from sequences.cross_view import KITTI_TILE_SIZE_PX, SplitEntry, tile_path, web_mercator_metres_per_pixel, write_split_file
 from sequences.files import atomic_write_text
 from sequences.geometry import planar_to_matrix
 from sequences.geotiff import write_geotiff
@@ -71,11 +71,14 @@ class SynthSummary:
         lines = [
             f"town           seed {self.seed}, preset {self.preset}, at lat {self.origin_lat_lon_deg[0]:.6f}, "
             f"lon {self.origin_lat_lon_deg[1]:.6f}",
-            f"orthophoto     {self.orthophoto}",
         ]
+        if self.orthophoto is not None:
+            lines.append(f"orthophoto     {self.orthophoto}")
         lines += [f"drive          {d} ({self.frames_per_drive} frames)" for d in self.drives]
         if self.tiles_written:
-            lines.append(f"tiles          {self.tiles_written} cross-view tiles under {self.out / 'satmap'}")
+            lines.append(
+                f"tiles          {self.tiles_written} cross-view tiles under {self.out / 'satmap'}, splits in {self.out / 'splits'}"
+            )
         lines.append(f"time           {self.seconds:.1f} s")
         return "\n".join(lines)
 
@@ -197,27 +200,51 @@ def _write_drive(
     return drive_dir
 
 
-def _write_cross_view_tiles(staging: Path, drive_dirs: list[Path], orthophoto: Path, seed: int) -> int:
-    """Per-frame 512-px tiles (zoom-18 resolution at the frame's latitude) and train/test split files."""
-    entries: list[SplitEntry] = []
+#: Every TEST1_EVERY-th frame of a training drive is held out into test1 (same-area), as the real test1 shares drives.
+TEST1_EVERY = 5
+
+
+def _write_cross_view_tiles(staging: Path, drive_dirs: list[Path], orthophoto: Path, seed: int, tile_px: int) -> int:
+    """Per-frame tiles as the cross-view KITTI layout stores them: ``satmap/<date>/<drive>/<frame>.png``, north up,
+    ``tile_px`` a side at the zoom-18 resolution of the frame's latitude, centred on its OXTS position (black where
+    it reaches beyond the town); and the three split files in the real format (``splits/``).
+
+    The last drive (of several) is test2's, the cross-area list for a model trained on another town; the others are
+    training drives, every ``TEST1_EVERY``-th frame of them held out into test1 with its fixed offsets. A town of
+    one drive lists it in train and test1 that way, and whole in test2 (for a model that never saw this town)."""
+    train, test1, test2 = [], [], []
     written = 0
     rng = _stream(seed, 9)
-    for drive_dir in drive_dirs:
+    for k, drive_dir in enumerate(drive_dirs):
         log_ = KittiRawLog(drive_dir, KittiRawOptions(prior="none"))
         sat = GeoTiffMap(orthophoto, log_.local_frame)
         gt = log_.ground_truth_poses()
+        held_out = len(drive_dirs) > 1 and k == len(drive_dirs) - 1
         for i in range(len(log_)):
             mpp = web_mercator_metres_per_pixel(float(log_.oxts_values[i, 0]))
-            try:
-                tile = sat.cut_tile((gt[i, 0], gt[i, 1]), 512, mpp)
-            except ValueError:
-                continue  # too near the town's edge for a full tile
+            tile = sat.cut_tile((gt[i, 0], gt[i, 1]), tile_px, mpp, allow_outside=True)
             write_png(tile_path(staging / "satmap", SYNTH_DATE, log_.name, frame_stem(i)), tile.image)
-            entries.append(SplitEntry(SYNTH_DATE, log_.name, frame_stem(i), tuple(rng.uniform(-1, 1, 3))))
             written += 1
-    write_split_file(staging / "splits" / "test_files.txt", entries)
-    write_split_file(staging / "splits" / "train_files.txt", [SplitEntry(e.date, e.drive, e.frame) for e in entries])
+            if held_out or len(drive_dirs) == 1:
+                test2.append(SplitEntry(SYNTH_DATE, log_.name, frame_stem(i), tuple(rng.uniform(-1, 1, 3))))
+            if not held_out:
+                if i % TEST1_EVERY == TEST1_EVERY // 2:
+                    test1.append(SplitEntry(SYNTH_DATE, log_.name, frame_stem(i), tuple(rng.uniform(-1, 1, 3))))
+                else:
+                    train.append(SplitEntry(SYNTH_DATE, log_.name, frame_stem(i)))
+    for name, entries in (("train", train), ("test1", test1), ("test2", test2)):
+        write_split_file(staging / "splits" / f"{name}_files.txt", entries)
     return written
+
+
+def _to_real_layout(staging: Path, drive_dirs: list[Path]) -> list[Path]:
+    """What the real cross-view KITTI root holds: ``raw_data/`` (no noisy GPS: KITTI has only its RTK poses) beside
+    ``satmap/``, no orthophoto."""
+    for drive_dir in drive_dirs:
+        shutil.rmtree(drive_dir / "oxts_noisy")
+    os.replace(staging / "raw", staging / "raw_data")
+    shutil.rmtree(staging / "map")
+    return [staging / "raw_data" / d.relative_to(staging / "raw") for d in drive_dirs]
 
 
 def synthesize(
@@ -232,8 +259,12 @@ def synthesize(
     progress: Progress | None = None,
     gps_max_error_m: float | None = None,
     ground_appearance: GroundAppearanceConfig | None = GroundAppearanceConfig(),
+    tile_px: int = KITTI_TILE_SIZE_PX,
 ) -> SynthSummary:
     """Write one town with ``drives`` drives of ``frames`` frames into ``out`` (which must not hold anything).
+
+    ``cross_view_tiles`` writes the cross-view KITTI root instead (``raw_data/``, ``satmap/`` tiles of ``tile_px``,
+    ``splits/``; no orthophoto, no noisy GPS), as the papers' loaders read the real one.
 
     ``write_labels`` adds ``semantic_02/`` (the class of every camera pixel, values as in ``town.json``);
     ``town_size_m`` overrides the preset's town size (small towns for tests); ``gps_max_error_m`` bounds the
@@ -265,15 +296,19 @@ def synthesize(
             _write_drive(staging, town, town_frame, spec, seed, k, frames, write_labels, progress, gps, appearances[k - 1])
             for k in range(1, drives + 1)
         ]
-        tiles = _write_cross_view_tiles(staging, drive_dirs, ortho, seed) if cross_view_tiles else 0
+        tiles = 0
+        if cross_view_tiles:
+            tiles = _write_cross_view_tiles(staging, drive_dirs, ortho, seed, tile_px)
+            drive_dirs = _to_real_layout(staging, drive_dirs)
         manifest = {
             "generator_version": GENERATOR_VERSION,
             "seed": seed,
             "preset": asdict(spec),
             "frames_per_drive": frames,
             "town_origin_lat_lon_deg": [town_frame.origin_lat_deg, town_frame.origin_lon_deg],
-            "orthophoto": "map/orthophoto.tif",
-            "labels": "map/labels.tif",
+            "orthophoto": None if cross_view_tiles else "map/orthophoto.tif",
+            "labels": None if cross_view_tiles else "map/labels.tif",
+            "layout": "cross-view KITTI (raw_data/, satmap/, splits/)" if cross_view_tiles else "town (map/, raw/)",
             "orthophoto_epsg": UTM_32N_EPSG,
             "drives": [str(d.relative_to(staging)) for d in drive_dirs],
             "ground_appearance": [a.as_dict() for a in appearances],
@@ -294,7 +329,7 @@ def synthesize(
         origin_lat_lon_deg=(town_frame.origin_lat_deg, town_frame.origin_lon_deg),
         drives=[out / d.relative_to(staging) for d in drive_dirs],
         frames_per_drive=frames,
-        orthophoto=out / "map" / "orthophoto.tif",
+        orthophoto=None if cross_view_tiles else out / "map" / "orthophoto.tif",
         seconds=time.perf_counter() - started,
         tiles_written=tiles,
     )

@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fusion.cli import app
-from sequences.cross_view import read_split_file, tile_map_for_log
+from sequences.cross_view import own_tile_maps, read_split_file, tile_path, web_mercator_metres_per_pixel
 from sequences.images import read_rgb
 from sequences.kitti_raw import KittiRawLog, find_drives
 from sequences.satellite_map import GeoTiffMap
@@ -24,7 +24,7 @@ ROADWAY = [Label.ROAD, Label.LANE_MARKING, Label.CROSSWALK]
 @pytest.fixture(scope="module")
 def town(tmp_path_factory):
     out = tmp_path_factory.mktemp("synth") / "town"
-    return synthesize(out, seed=5, frames=15, preset="cpu", write_labels=True, cross_view_tiles=True, town_size_m=300)
+    return synthesize(out, seed=5, frames=15, preset="cpu", write_labels=True, town_size_m=300)
 
 
 @pytest.fixture(scope="module")
@@ -110,16 +110,32 @@ def test_lidar_ground_returns_project_onto_ground_pixels(log):
 
 
 @pytest.mark.slow
-def test_cross_view_tiles_and_splits(town, log):
-    entries = read_split_file(town.out / "splits" / "test_files.txt")
-    assert town.tiles_written == len(entries) > 0
-    assert all(e.offsets is not None and max(map(abs, e.offsets)) <= 1 for e in entries)
-    tiles = tile_map_for_log(town.out / "satmap", log)
-    ortho = GeoTiffMap(town.out / "map" / "orthophoto.tif", log.local_frame)
-    x, y, _ = log.ground_truth_poses()[0]
-    a = tiles.cut_tile((x + 3.0, y - 2.0), 128, 0.4).image.astype(float)
+def test_tiles_write_the_real_cross_view_layout(tiny_kitti_root, tiny_town):
+    root = tiny_kitti_root.out
+    assert sorted(p.name for p in root.iterdir()) == ["raw_data", "satmap", "splits", "town.json"]  # no orthophoto
+    drives = find_drives(root)
+    assert [d.relative_to(root).parts[0] for d in drives] == ["raw_data", "raw_data"]
+    assert not any((d / "oxts_noisy").exists() for d in drives)  # KITTI has its RTK poses only
+    splits = {name: read_split_file(root / "splits" / f"{name}_files.txt") for name in ("train", "test1", "test2")}
+    assert all(e.offsets is None for e in splits["train"])
+    assert all(e.offsets is not None and max(map(abs, e.offsets)) <= 1 for e in splits["test1"] + splits["test2"])
+    assert {e.drive for e in splits["test2"]} == {drives[1].name}  # cross-area: a drive no training line lists
+    assert {e.drive for e in splits["train"]} == {e.drive for e in splits["test1"]} == {drives[0].name}
+    assert len(splits["train"]) + len(splits["test1"]) + len(splits["test2"]) == tiny_kitti_root.tiles_written == 24
+    # Each tile: 1280 px at its latitude's zoom-18 resolution, north up, centred on its frame, the orthophoto's ground.
+    log = KittiRawLog(drives[0])
+    i = 4
+    path = tile_path(root / "satmap", "2030_06_01", log.name, f"{i:010d}")
+    assert read_rgb(path).shape == (1280, 1280, 3)
+    tile = own_tile_maps(root / "satmap", log)[i]
+    assert tile.tiles[0][2] == pytest.approx(web_mercator_metres_per_pixel(log.oxts_values[i, 0]))
+    ortho = GeoTiffMap(tiny_town.out / "map" / "orthophoto.tif", log.local_frame)
+    x, y, _ = log.ground_truth_poses()[i]
+    a = tile.cut_tile((x + 3.0, y - 2.0), 128, 0.4).image.astype(float)
     b = ortho.cut_tile((x + 3.0, y - 2.0), 128, 0.4).image.astype(float)
     assert np.abs(a - b).mean() < 6.0  # the same ground, through two resamplings
+    c = ortho.cut_tile((x + 13.0, y - 2.0), 128, 0.4).image.astype(float)
+    assert np.abs(a - c).mean() > 2 * np.abs(a - b).mean()
 
 
 def _tree_digest(root: Path) -> dict[str, str]:
