@@ -198,7 +198,10 @@ def _training_interrupted(out: Path, **_: Any) -> str:
 def train_command(
     ctx: typer.Context,
     stage: Annotated[Stage, typer.Argument(help="rotation (self-supervised) or translation (weakly supervised).")],
-    data: Annotated[list[Path], typer.Option("--data", help="A town folder written by g2s synth; repeat for more.")],
+    data: Annotated[
+        list[Path],
+        typer.Option("--data", help="A town folder written by g2s synth, or a KITTI root (raw_data/, satmap/); repeat for more."),
+    ],
     out: Annotated[Path, typer.Option(help="Run folder: config, checkpoints; resumed if it holds this run.")],
     config: Annotated[Path | None, typer.Option(help="A JSON localizer config (as a run folder's config.json holds).")] = None,
     preset: Annotated[LocalizerPreset, typer.Option(help="Config preset when --config is not given.")] = LocalizerPreset.cpu,

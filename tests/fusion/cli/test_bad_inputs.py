@@ -304,3 +304,19 @@ def test_config_files_of_the_wrong_types_are_named(tiny_town, tmp_path):
         "--preset and --config",
     )
     assert not (tmp_path / "o").exists() and not (tmp_path / "run").exists()
+
+
+def test_kitti_protocol_inputs_are_named_before_any_registration(real_kitti_layout, tmp_path):
+    out = tmp_path / "m.json"
+    _refused(_run("evaluate", "--data", real_kitti_layout, "--split", "test3_files.txt", "--out", out), "test3_files.txt", "split file not found")
+    (real_kitti_layout / "test2_files.txt").unlink()
+    _refused(_run("evaluate", "--data", real_kitti_layout, "--split", "test2", "--out", out), "no 'test2' split file: looked for")
+    _refused(
+        _run("evaluate", "--data", real_kitti_layout, "--data", real_kitti_layout, "--split", "test1", "--out", out),
+        "--split names the frames of one KITTI root; 2 --data folders given",
+    )
+    # The real train file lists only frames whose drives are not here but 2011_09_26_drive_0001_sync, whose tiles are gone.
+    shutil.rmtree(real_kitti_layout / "satmap" / "2011_09_26")
+    _refused(_run("evaluate", "--data", real_kitti_layout, "--split", "train", "--out", out), "train_files.txt", "none of its 19655 lines")
+    _refused(_run("train", "rotation", "--data", real_kitti_layout, "--split", "train", "--out", tmp_path / "run"), "no frame of")
+    assert not out.exists() and not (tmp_path / "run").exists()
