@@ -7,15 +7,19 @@ Sigma_body = J Sigma_world J^T with J = blockdiag(R(yaw)^T, 1), and marginals ar
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import B, X
 
+from fusion.error_model import CorrelatedErrors, estimate_correlated_errors, road_frame_sigmas
 from fusion.odometry import OdometryNoise, compose_relative
+from sequences.geometry import wrap_angle_rad
 
 ROBUST_KERNELS = ("gnc", "cauchy", "huber", "none")
+CORRELATED_ERRORS = ("bias-states", "inflate", "none")
 
 
 @dataclass(frozen=True)
@@ -30,8 +34,15 @@ class GraphConfig:
     factor_covariance: str = "core"
     gps_sigma_m: float = 3.0  # GPS/compass prior factors (refine --gps, the gps_odometry row): sigma per axis
     gps_yaw_sigma_deg: float = 3.0
+    # Registration errors shared from frame to frame (fusion/error_model.py), estimated from each drive: modelled by
+    # inflating each factor's covariance ("inflate"), by Gauss-Markov bias states ("bias-states"), or ignored
+    # ("none"). Inflation measured better on both test drives (docs/results.md, "Correlated registration errors").
+    correlated_errors: str = "inflate"
+    correlation_max_lag: int = 40  # frames of the structure function the correlation is fitted over
 
     def __post_init__(self) -> None:
+        if self.correlated_errors not in CORRELATED_ERRORS:
+            raise ValueError(f"GraphConfig.correlated_errors: {self.correlated_errors!r}; expected one of {', '.join(CORRELATED_ERRORS)}")
         if self.robust_kernel not in ROBUST_KERNELS:
             raise ValueError(f"GraphConfig.robust_kernel: {self.robust_kernel!r}; expected one of {', '.join(ROBUST_KERNELS)}")
         if self.factor_covariance not in ("core", "calibrated"):
@@ -48,6 +59,8 @@ class GraphConfig:
 class FusionResult:
     poses: np.ndarray  # (N, 3)
     covariances: np.ndarray  # (N, 3, 3) world frame (x, y, yaw)
+    correlation: CorrelatedErrors | None = None  # the registrations' error persistence estimated for this drive
+    inliers: tuple[int, ...] | None = None  # the measured frames the final solve kept (None: all, robustly weighted)
 
 
 def _to_body(cov_world: np.ndarray, yaw: float) -> np.ndarray:
@@ -117,11 +130,23 @@ def fuse(
 
 
 def fuse_sequences(sequences: list[tuple], config: GraphConfig) -> list[FusionResult]:
-    """Several sequences (each: relative poses, measurements[, extra pose factors]) solved in one graph and one call; the poses of
-    sequence k get keys X(offset_k + i). Sequences share no factor, so each result equals its own solution (GNC, whose
-    schedule runs over the whole graph, solves each sequence on its own for that reason)."""
+    """Several sequences (each: relative poses, measurements[, extra pose factors]), each solved as its own graph.
+
+    With ``config.correlated_errors`` other than "none", each sequence is solved twice: first with independent
+    factors (robust, as configured), whose inliers give the drive's error persistence
+    (:func:`fusion.error_model.estimate_correlated_errors`); then again on those inliers with that persistence
+    modelled (:func:`fuse_correlated`)."""
+    if config.correlated_errors == "none":
+        return _fuse_independent(sequences, config)
+    return [fuse_correlated(sequence, config) for sequence in sequences]
+
+
+def _fuse_independent(sequences: list[tuple], config: GraphConfig) -> list[FusionResult]:
+    """Sequences solved in one graph and one call with independent factors; the poses of sequence k get keys
+    X(offset_k + i). Sequences share no factor, so each result equals its own solution (GNC, whose schedule runs
+    over the whole graph, solves each sequence on its own for that reason)."""
     if config.robust_kernel == "gnc" and len(sequences) > 1:
-        return [fuse_sequences([sequence], config)[0] for sequence in sequences]
+        return [_fuse_independent([sequence], config)[0] for sequence in sequences]
     graph = gtsam.NonlinearFactorGraph()
     initial = gtsam.Values()
     odometry_factor_indices: list[int] = []
@@ -164,10 +189,137 @@ def fuse_sequences(sequences: list[tuple], config: GraphConfig) -> list[FusionRe
     return out
 
 
+def correlation_figures(result: FusionResult) -> dict[str, float]:
+    """The drive's estimated error persistence as flat ``metrics.json`` figures (none when it was not estimated)."""
+    if result.correlation is None:
+        return {}
+    c = result.correlation
+    out = {}
+    for k, axis in enumerate(("along", "across", "yaw")):
+        out[f"error_rho_{axis}"] = float(c.rho[k])
+        out[f"error_slow_share_{axis}"] = float(c.slow_share[k])
+        out[f"error_variance_scale_{axis}"] = float(c.variance_scale[k])
+        out[f"error_inflation_{axis}"] = float(c.inflation()[k])
+    out["measurements_kept"] = float(len(result.inliers or ()))
+    return out
+
+
 def gps_odometry_poses(relative: np.ndarray, gps_poses: np.ndarray, config: GraphConfig) -> np.ndarray:
     """The usual alternative without a satellite: a GPS/compass prior factor on every pose, with odometry -> (N, 3)."""
     cov = config.gps_covariance()
-    return fuse(relative, {i: (p, cov) for i, p in enumerate(gps_poses)}, config).poses
+    return fuse(relative, {i: (p, cov) for i, p in enumerate(gps_poses)}, dataclasses.replace(config, correlated_errors="none")).poses
+
+
+INLIER_CHI2_3DOF = 11.345  # 99 % quantile of chi-square with 3 degrees of freedom
+
+
+def inlier_frames(poses: np.ndarray, measured: dict[int, tuple[np.ndarray, np.ndarray]]) -> list[int]:
+    """The measured frames whose measurement lies inside the 99 % region of its own covariance about ``poses``."""
+    keep = []
+    for i, (z, cov) in measured.items():
+        d = np.asarray(z, dtype=np.float64) - poses[i]
+        d[2] = wrap_angle_rad(d[2])
+        if float(d @ np.linalg.solve(cov, d)) <= INLIER_CHI2_3DOF:
+            keep.append(i)
+    return sorted(keep)
+
+
+def _road_rotation(yaw: float) -> np.ndarray:
+    """(3, 3) road frame (along, across, yaw) -> world (x, y, yaw)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _scaled_in_road_frame(cov_world: np.ndarray, yaw: float, scale: np.ndarray) -> np.ndarray:
+    """``cov_world`` with its road-frame standard deviations multiplied by ``scale`` (3,), correlations kept."""
+    R = _road_rotation(yaw)
+    S = np.diag(scale)
+    return R @ (S @ (R.T @ cov_world @ R) @ S) @ R.T
+
+
+BIAS_ROTATION_VARIANCE = 1e-10  # rad^2: a bias state is a translation; its rotation is held at zero
+BIAS_PINNED_VARIANCE_M2 = 1e-6  # an axis without a slow part keeps its bias at zero (1 mm)
+
+
+def _bias_covariance(sd_road: np.ndarray, yaw: float, variance_share: np.ndarray) -> gtsam.noiseModel.Base:
+    """A bias state's (world x, y) covariance: ``variance_share`` (2,) of the road-frame variances, rotated."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s], [s, c]])
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = R @ np.diag(np.maximum(variance_share * sd_road[:2] ** 2, BIAS_PINNED_VARIANCE_M2)) @ R.T
+    cov[2, 2] = BIAS_ROTATION_VARIANCE
+    return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+
+def _add_bias_states(
+    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, measured: dict, frames: list[int], corr: CorrelatedErrors
+) -> None:
+    """Measurement factors on inlier ``frames`` through Gauss-Markov translation bias states.
+
+    Measurement k (frame i) reads X_i = V_k o z_i: the pose is the measurement moved by a world-frame translation
+    V_k (a BetweenFactorPose2 from V_k to X_i with the white part of the covariance). Along and across the road the
+    slow part of the error is V_k, a stationary AR(1) over the measured frames (coefficient rho^gap), variances at
+    the estimated scale (never below the stated ones). Its density
+    p(v_1) prod_k N(v_k+1 - a_k v_k; 0, (1 - a_k^2) P) is exactly a sum of native factors: a between factor
+    per pair with variance (1 - a^2) P / a, and a prior on each state with information 1 / ((1 + a_k-1) P) -
+    a_k / ((1 + a_k) P) (1 / P and the edge terms at the ends), all non-negative. Yaw keeps no state: its
+    persistence inflates the white yaw variance instead."""
+    f = np.asarray(corr.slow_share, dtype=np.float64)
+    rho = np.asarray(corr.rho, dtype=np.float64)
+    scale = np.maximum(1.0, np.asarray(corr.variance_scale, dtype=np.float64))  # never tighter than stated
+    white = np.array([np.sqrt(scale[0] * (1.0 - f[0])), np.sqrt(scale[1] * (1.0 - f[1])), np.sqrt(corr.inflation()[2])])
+    for k, i in enumerate(frames):
+        z, cov = measured[i]
+        sd = road_frame_sigmas(z, cov) * np.sqrt(scale)
+        body = _to_body(_scaled_in_road_frame(cov, float(z[2]), white), float(z[2]))
+        graph.add(gtsam.BetweenFactorPose2(B(k), X(i), gtsam.Pose2(*z), gtsam.noiseModel.Gaussian.Covariance(body)))
+        initial.insert(B(k), gtsam.Pose2(0.0, 0.0, 0.0))
+        a_prev = rho[:2] ** (i - frames[k - 1]) if k > 0 else None
+        a_next = rho[:2] ** (frames[k + 1] - i) if k + 1 < len(frames) else None
+        info = np.ones(2) if a_prev is None else 1.0 / (1.0 + a_prev)
+        if a_next is not None:
+            info = info - a_next / (1.0 + a_next)
+            linked = (a_next > 1e-6) & (f[:2] > 0)
+            if np.any(linked):
+                share = np.where(linked, f[:2] * (1.0 - a_next**2) / np.maximum(a_next, 1e-6), 1e6)
+                graph.add(gtsam.BetweenFactorPose2(B(k), B(k + 1), gtsam.Pose2(0.0, 0.0, 0.0), _bias_covariance(sd, float(z[2]), share)))
+        share = f[:2] / np.maximum(info, 1e-9)
+        graph.add(gtsam.PriorFactorPose2(B(k), gtsam.Pose2(0.0, 0.0, 0.0), _bias_covariance(sd, float(z[2]), np.maximum(share, 1e-12))))
+
+
+def fuse_correlated(sequence: tuple, config: GraphConfig) -> FusionResult:
+    """One sequence (relative poses, measurements[, extra pose factors]) fused with its registrations' shared errors
+    modelled: a first independent solve picks the inliers and the drive's error persistence is estimated from
+    them; the final solve keeps the inliers only, through bias states or inflated covariances (``config``)."""
+    relative, measured = sequence[0], sequence[1]
+    extra = sequence[2] if len(sequence) > 2 else []
+    first = _fuse_independent([sequence], config)[0]
+    frames = inlier_frames(first.poses, measured)
+    if len(frames) < 3:
+        return first
+    corr = estimate_correlated_errors(relative, measured, frames, config.correlation_max_lag, config.odometry_noise)
+    graph = gtsam.NonlinearFactorGraph()
+    initial = gtsam.Values()
+    for i, step in enumerate(relative):
+        graph.add(odometry_factor(i, step, config))
+    for i, pose in enumerate(first.poses):
+        initial.insert(X(i), gtsam.Pose2(*pose))
+    plain = dataclasses.replace(config, robust_kernel="none")
+    if config.correlated_errors == "bias-states":
+        _add_bias_states(graph, initial, measured, frames, corr)
+    else:
+        scale = np.sqrt(corr.inflation())
+        for i in frames:
+            z, cov = measured[i]
+            graph.add(measurement_factor(i, z, _scaled_in_road_frame(cov, float(z[2]), scale), plain))
+    for i, pose, cov_world in extra:
+        graph.add(measurement_factor(i, pose, cov_world, plain if config.robust_kernel == "gnc" else config))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
+    marginals = gtsam.Marginals(graph, result)
+    n = len(relative) + 1
+    poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(n))])
+    covs = np.stack([_to_world(marginals.marginalCovariance(X(i)), poses[i, 2]) for i in range(n)])
+    return FusionResult(poses, covs, corr, tuple(frames))
 
 
 GNC_INLIER_PROBABILITY = 0.99  # a measurement factor counts as inlier below this chi-square quantile (3 DoF)

@@ -33,6 +33,14 @@ class OdometryNoise:
     yaw_per_rad: float = 0.02
     yaw_per_m_rad: float = float(np.deg2rad(0.02))
 
+    def scaled(self, factor: float) -> OdometryNoise:
+        """Every standard deviation times ``factor`` (an odometry noisier than the default model, e.g. S-PTAM on KITTI 00)."""
+        if not factor > 0:
+            raise ValueError(f"odometry noise scale: {factor}; expected a positive number")
+        return OdometryNoise(
+            *(factor * v for v in (self.xy_floor_m, self.xy_per_m, self.yaw_floor_rad, self.yaw_per_rad, self.yaw_per_m_rad))
+        )
+
     def covariance(self, step_m: float, turn_rad: float) -> np.ndarray:
         """(3, 3) covariance of a relative pose (x, y, yaw in the first pose's frame)."""
         s_xy = self.xy_floor_m + self.xy_per_m * step_m

@@ -3,6 +3,11 @@
 Per frame: a longitudinal error along the heading (standard deviation ``longitudinal_sigma_m``), a lateral
 error across it, a yaw error; a share ``outlier_rate`` of frames is wrong by up to ``outlier_max_m`` in a
 random direction while reporting the usual confident covariance. Seeded.
+
+Each error may be correlated in time, as real registrations' are (a stretch of similar road, a wandering
+compass): a stationary first-order autoregression per axis, frame to frame coefficient ``*_correlation`` (0:
+independent), whose marginal standard deviation stays the axis's sigma; each measurement's covariance states
+that honest per-frame marginal, never the correlation.
 """
 
 from __future__ import annotations
@@ -22,6 +27,26 @@ class RegistrationErrorModel:
     yaw_sigma_deg: float = 0.5
     outlier_rate: float = 0.10
     outlier_max_m: float = 20.0
+    lateral_correlation: float = 0.0  # AR(1) coefficient from one frame to the next, in [0, 1)
+    longitudinal_correlation: float = 0.0
+    yaw_correlation: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("lateral_correlation", "longitudinal_correlation", "yaw_correlation"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"RegistrationErrorModel.{name}: {getattr(self, name)}; expected a number in [0, 1)")
+
+
+def ar1_series(n: int, sigma: float, correlation: float, rng: np.random.Generator) -> np.ndarray:
+    """(n,) a stationary first-order autoregression with marginal standard deviation ``sigma`` (white when 0)."""
+    out = np.empty(n)
+    innovations = rng.normal(0.0, sigma, n)
+    if n:
+        out[0] = innovations[0]
+    scale = np.sqrt(1.0 - correlation**2)
+    for i in range(1, n):
+        out[i] = correlation * out[i - 1] + scale * innovations[i]
+    return out
 
 
 @dataclass(frozen=True)
@@ -34,13 +59,14 @@ class SimulatedMeasurements:
 def simulate_registrations(ground_truth: np.ndarray, model: RegistrationErrorModel, rng: np.random.Generator) -> SimulatedMeasurements:
     gt = np.asarray(ground_truth, dtype=np.float64).reshape(-1, 3)
     n = len(gt)
-    lon = rng.normal(0.0, model.longitudinal_sigma_m, n)
-    lat = rng.normal(0.0, model.lateral_sigma_m, n)
+    lon = ar1_series(n, model.longitudinal_sigma_m, model.longitudinal_correlation, rng)
+    lat = ar1_series(n, model.lateral_sigma_m, model.lateral_correlation, rng)
+    yaw = ar1_series(n, model.yaw_sigma_deg, model.yaw_correlation, rng)
     c, s = np.cos(gt[:, 2]), np.sin(gt[:, 2])
     poses = gt.copy()
     poses[:, 0] += c * lon - s * lat
     poses[:, 1] += s * lon + c * lat
-    poses[:, 2] = wrap_angle_rad(gt[:, 2] + np.deg2rad(rng.normal(0.0, model.yaw_sigma_deg, n)))
+    poses[:, 2] = wrap_angle_rad(gt[:, 2] + np.deg2rad(yaw))
     outlier = rng.random(n) < model.outlier_rate
     k = int(outlier.sum())
     angle = rng.uniform(0, 2 * np.pi, k)

@@ -15,6 +15,7 @@ import typer
 from fusion.calibration import TAIL_BINS
 from fusion.cli.options import (
     ODOMETRY_METAVAR,
+    CorrelatedErrors,
     EvaluationPrior,
     FactorCovariance,
     Heading,
@@ -409,6 +410,16 @@ def fuse_command(
             help="core: a measurement line's cov_core where it has one (under the robust kernel), else its cov; calibrated: always cov."
         ),
     ] = FactorCovariance(_GRAPH.factor_covariance),
+    correlated_errors: Annotated[
+        CorrelatedErrors,
+        typer.Option(
+            help="Registration errors shared from frame to frame, estimated from each sequence: inflate each factor's covariance, "
+            "model them with bias states, or none (independent factors; iSAM2 always)."
+        ),
+    ] = CorrelatedErrors(_GRAPH.correlated_errors),
+    odometry_sigma_scale: Annotated[
+        float, typer.Option(min=1e-6, help="Multiply the odometry noise model's standard deviations (S-PTAM on KITTI 00: 2).")
+    ] = 1.0,
 ) -> None:
     """Fuse odometry with per-frame measurements in a GTSAM factor graph (several sequences in one call)."""
     from fusion.metrics import format_table
@@ -425,7 +436,12 @@ def fuse_command(
         names = [f"{i:02d}_{n}" for i, n in enumerate(names)]
     outs = [out] if k == 1 else [out / n for n in names]
     kernel = robust.value if robust is not None else (ISAM2_ROBUST_KERNEL if solver == Solver.isam2 else _GRAPH.robust_kernel)
-    config = GraphConfig(robust_kernel=kernel, factor_covariance=factor_covariance.value)
+    config = GraphConfig(
+        robust_kernel=kernel,
+        factor_covariance=factor_covariance.value,
+        correlated_errors=correlated_errors.value,
+        odometry_noise=_GRAPH.odometry_noise.scaled(odometry_sigma_scale),
+    )
     results = fuse_sequence_files(seqs, outs, config, seed, solver.value)
     for name, result in zip(names, results):
         if k > 1:
@@ -469,7 +485,7 @@ def _print_refine_result(result) -> None:
     typer.echo(f"registered {result.registered_now} frames now, {len(result.measurements) - result.registered_now} from the cache")
     typer.echo(
         f"wrote fused.tum, fused.kitti, local_frame.json, covariances.npy, frames.csv, measurements.jsonl, similarity_maps.npz, "
-        f"trajectories.png, config.json{', metrics.json, table.txt, errors.png' if fused else ''} to {result.out}"
+        f"trajectories.png, config.json{', metrics.json, table.txt, errors.png, consistency.png' if fused else ''} to {result.out}"
     )
     if result.recording is not None:
         typer.echo(f"rerun recording: {result.recording} (open it with: g2s view {result.recording})")
@@ -496,6 +512,7 @@ _REFINE_FIELDS: tuple[tuple[str, str, Callable[[Any], Any]], ...] = (
     ("satellite_features", "satellite_features", lambda v: v.value),
     ("factor_covariance", "factor_covariance", lambda v: v.value),
     ("heading", "heading", lambda v: v.value if v else None),
+    ("correlated_errors", "correlated_errors", lambda v: v.value),
 )
 
 
@@ -563,6 +580,13 @@ def refine(
             "(edge orientations) or edges (those aligned in place); default: the checkpoint's."
         ),
     ] = None,
+    correlated_errors: Annotated[
+        CorrelatedErrors,
+        typer.Option(
+            help="Registration errors shared from frame to frame, estimated from the drive: inflate each factor's covariance, "
+            "model them with bias states, or none (independent factors)."
+        ),
+    ] = CorrelatedErrors(_REFINE.correlated_errors),
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
@@ -581,6 +605,7 @@ def refine(
         satellite_features=satellite_features,
         factor_covariance=factor_covariance,
         heading=heading,
+        correlated_errors=correlated_errors,
     )
     cfg = refine_config(ctx, config, values)
     result = run_refine(log, map, out, checkpoint, cfg, progress=progress_reporter(), recorder=_recorder(rrd, spawn, serve))
@@ -645,11 +670,37 @@ def simulate_command(
     outlier_max_m: Annotated[float, typer.Option(min=0.0, help="Largest outlier error, metres.")] = _SIMULATED.outlier_max_m,
     every: Annotated[int, typer.Option(min=1, help="Simulate every k-th frame.")] = 1,
     times: Annotated[Path | None, typer.Option(help="Timestamps of the ground-truth poses, one per line (KITTI odometry).")] = None,
+    lateral_sigma_m: Annotated[
+        float, typer.Option(min=0.0, help="Standard deviation of the error across the road.")
+    ] = _SIMULATED.lateral_sigma_m,
+    longitudinal_sigma_m: Annotated[
+        float, typer.Option(min=0.0, help="Standard deviation of the error along the road.")
+    ] = _SIMULATED.longitudinal_sigma_m,
+    yaw_sigma_deg: Annotated[float, typer.Option(min=0.0, help="Standard deviation of the heading error.")] = _SIMULATED.yaw_sigma_deg,
+    lateral_correlation: Annotated[
+        float, typer.Option(min=0.0, max=0.999999, help="Frame-to-frame AR(1) coefficient of the lateral error (0: independent).")
+    ] = 0.0,
+    longitudinal_correlation: Annotated[
+        float, typer.Option(min=0.0, max=0.999999, help="Frame-to-frame AR(1) coefficient of the longitudinal error.")
+    ] = 0.0,
+    yaw_correlation: Annotated[
+        float, typer.Option(min=0.0, max=0.999999, help="Frame-to-frame AR(1) coefficient of the heading error.")
+    ] = 0.0,
 ) -> None:
-    """Registrations simulated from ground truth (lateral 1 m, longitudinal 5 m, yaw 0.5 deg, outliers)."""
+    """Registrations simulated from ground truth (lateral 1 m, longitudinal 5 m, yaw 0.5 deg, outliers; errors
+    independent frame to frame unless given correlations)."""
     from fusion.simulate import RegistrationErrorModel, write_simulated_measurements
 
-    model = RegistrationErrorModel(outlier_rate=outlier_rate, outlier_max_m=outlier_max_m)
+    model = RegistrationErrorModel(
+        lateral_sigma_m=lateral_sigma_m,
+        longitudinal_sigma_m=longitudinal_sigma_m,
+        yaw_sigma_deg=yaw_sigma_deg,
+        outlier_rate=outlier_rate,
+        outlier_max_m=outlier_max_m,
+        lateral_correlation=lateral_correlation,
+        longitudinal_correlation=longitudinal_correlation,
+        yaw_correlation=yaw_correlation,
+    )
     typer.echo(f"wrote {write_simulated_measurements(gt, out, model, seed, every, times)}")
 
 

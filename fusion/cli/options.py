@@ -35,6 +35,12 @@ class RobustKernel(str, Enum):
     none = "none"
 
 
+class CorrelatedErrors(str, Enum):
+    inflate = "inflate"
+    bias_states = "bias-states"
+    none = "none"
+
+
 class Solver(str, Enum):
     lm = "lm"
     isam2 = "isam2"

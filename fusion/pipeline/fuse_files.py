@@ -15,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion.graph import FusionResult, GraphConfig, fuse_incremental, fuse_sequences, gps_odometry_poses
+from fusion.graph import FusionResult, GraphConfig, correlation_figures, fuse_incremental, fuse_sequences, gps_odometry_poses
 from fusion.measurement_io import FACTOR_COVARIANCES, factor_covariance, read_measurements
 from fusion.metrics import comparison_rows
 from fusion.odometry import compose_relative, read_odometry_file, relative_poses
+from fusion.viz.plots import write_consistency_plot
 from sequences.errors import DataError
 from sequences.files import atomic_write_bytes, atomic_write_text
 from sequences.geometry import wrap_angle_rad
@@ -198,7 +199,9 @@ def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: Gra
     }
     rows = comparison_rows(estimates, seq.gt, result.covariances)
     rows["fused"].update(_rejections(seq.records, result.poses, result.covariances))
+    rows["fused"].update(correlation_figures(result))
     atomic_write_text(out / "metrics.json", json.dumps(rows, indent=2) + "\n")
+    write_consistency_plot(out / "consistency.png", result.poses, result.covariances, seq.gt)
     return FuseOutputs(out, rows)
 
 

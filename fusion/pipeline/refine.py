@@ -12,7 +12,7 @@ Every input is opened and checked before the first frame is registered, so a bad
 5. ``_compute_odometry``: KISS-ICP on the lidar, OXTS dead reckoning, or a trajectory file (cached).
 6. ``_fuse``: the GTSAM factor graph (``fusion.graph``).
 7. ``_write_trajectories``: ``fused.tum``, ``fused.kitti``, ``local_frame.json``, ``covariances.npy``, ``frames.csv``.
-8. ``_evaluate``: with ground truth, ``metrics.json``, ``table.txt``, ``errors.png``.
+8. ``_evaluate``: with ground truth, ``metrics.json``, ``table.txt``, ``errors.png``, ``consistency.png``.
 9. ``_write_plots``, ``_write_config`` (the whole effective config), ``_write_recording`` (rerun).
 """
 
@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from fusion.calibration import Calibration, load_calibration, measurement_nees
-from fusion.graph import FusionResult, GraphConfig, fuse, gps_odometry_poses
+from fusion.graph import CORRELATED_ERRORS, FusionResult, GraphConfig, correlation_figures, fuse, gps_odometry_poses
 from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
 from fusion.measurement_io import FACTOR_COVARIANCES, MeasurementRecord, write_measurements
 from fusion.metrics import comparison_rows, format_table
@@ -46,7 +46,7 @@ from fusion.odometry import (
     relative_poses,
 )
 from fusion.pipeline import registration_cache as cache
-from fusion.viz.plots import write_error_curves, write_trajectory_plot
+from fusion.viz.plots import write_consistency_plot, write_error_curves, write_trajectory_plot
 from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
 from localizer.config import HEADINGS, HEADINGS_FROM_TILE_PIXELS, from_dict, load_config
 from localizer.correlation import CorrelationGrid
@@ -89,6 +89,7 @@ class RefineConfig:
     satellite_features: str = "per-frame"  # per-frame (the paper's, per pair) | per-area (once per map block: faster)
     factor_covariance: str = GraphConfig.factor_covariance  # core (a right registration's) | calibrated (NEES 3)
     heading: str | None = None  # regressor | structure | edges; None: the checkpoint's
+    correlated_errors: str = GraphConfig.correlated_errors  # inflate | bias-states | none (fusion.graph, fusion.error_model)
 
     def __post_init__(self) -> None:
         checks = [
@@ -99,6 +100,7 @@ class RefineConfig:
             ("factor_covariance", self.factor_covariance in FACTOR_COVARIANCES, " | ".join(FACTOR_COVARIANCES)),
             ("heading", self.heading is None or self.heading in HEADINGS, "None | " + " | ".join(HEADINGS)),
             ("odometry", bool(self.odometry), "kiss-icp | oxts | a trajectory file"),
+            ("correlated_errors", self.correlated_errors in CORRELATED_ERRORS, " | ".join(CORRELATED_ERRORS)),
         ]
         for name, ok, expected in checks:
             if not ok:
@@ -106,7 +108,12 @@ class RefineConfig:
         self.graph()  # checks the robust kernel
 
     def graph(self) -> GraphConfig:
-        return GraphConfig(robust_kernel=self.robust_kernel, odometry_noise=self.odometry_noise, factor_covariance=self.factor_covariance)
+        return GraphConfig(
+            robust_kernel=self.robust_kernel,
+            odometry_noise=self.odometry_noise,
+            factor_covariance=self.factor_covariance,
+            correlated_errors=self.correlated_errors,
+        )
 
     def heading_floor_deg(self, heading: str) -> float:
         """The floor of the heading measurements' sigma for registrations made at ``heading``."""
@@ -619,11 +626,13 @@ class RefinePipeline:
                 "measurements_inlier": float(len(self.accepted)),
                 "keyframes_outside_map": float(keyframes_all - len(self.inputs.keyframes)),
                 **_measurement_nees(self.measurements, self.gt),
+                **correlation_figures(self.fused),
             }
         )
         atomic_write_text(self.out / "metrics.json", json.dumps(self.metrics, indent=2) + "\n")
         atomic_write_text(self.out / "table.txt", format_table(self.metrics) + "\n")
         write_error_curves(self.out / "errors.png", self.estimates, self.gt)
+        write_consistency_plot(self.out / "consistency.png", self.fused.poses, self.fused.covariances, self.gt)
 
     # 9. Plots, config, recording
     def _write_plots(self) -> None:

@@ -110,3 +110,40 @@ def write_error_curves(path, estimates: dict[str, np.ndarray], ground_truth: np.
             canvas, name.replace("_", " "), (x + 20, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA
         )
     return _write_png(path, canvas)
+
+
+def write_consistency_plot(
+    path, estimate: np.ndarray, covariances: np.ndarray, ground_truth: np.ndarray, frames_s: np.ndarray | None = None
+):
+    """The fused covariances' honesty over the drive: per frame, the squared Mahalanobis distance of the position
+    error under its covariance (log scale), with the 95 % line (5.99): honest covariances keep 95 % of the frames
+    under it. The title gives the mean NEES and that share."""
+    from fusion.metrics import CHI2_2DOF_95, ellipse95_coverage, nees, position_mahalanobis2
+
+    m2 = position_mahalanobis2(estimate, covariances, ground_truth)
+    mean_nees = float(np.mean(nees(estimate, covariances, ground_truth)))
+    width, height, pad = 900, 300, 60
+    canvas = np.full((height + 2 * pad, width + 2 * pad, 3), 255, np.uint8)
+    lo, hi = -2.0, 4.0  # log10 range of the axis
+    x0, y0 = pad, pad
+
+    def y_of(v: np.ndarray) -> np.ndarray:
+        return y0 + height - (np.clip(np.log10(np.maximum(v, 1e-12)), lo, hi) - lo) / (hi - lo) * height
+
+    cv2.rectangle(canvas, (x0, y0), (x0 + width, y0 + height), (0, 0, 0), 1)
+    for decade in range(int(lo), int(hi) + 1):
+        y = int(y_of(np.array(10.0**decade)))
+        cv2.line(canvas, (x0, y), (x0 + width, y), (225, 225, 225), 1)
+        cv2.putText(canvas, f"1e{decade}", (x0 - 45, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    y95 = int(y_of(np.array(CHI2_2DOF_95)))
+    cv2.line(canvas, (x0, y95), (x0 + width, y95), (0, 0, 200), 1)
+    cv2.putText(canvas, "95 %", (x0 + width + 5, y95 + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 200), 1, cv2.LINE_AA)
+    n = len(m2)
+    xs = x0 + np.arange(n) / max(n - 1, 1) * width
+    pts = np.stack([xs, y_of(m2)], axis=1)
+    cv2.polylines(canvas, [pts.round().astype(np.int32).reshape(-1, 1, 2)], False, _bgr("fused", (0, 0, 0)), 1, cv2.LINE_AA)
+    cover = ellipse95_coverage(estimate, covariances, ground_truth)
+    title = f"fused position error / its covariance per frame: mean NEES {mean_nees:.2f} (3 if honest), {100 * cover:.1f} % inside the 95 % ellipse"
+    cv2.putText(canvas, title, (x0, y0 - 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(canvas, f"frame 0 .. {n - 1}", (x0, y0 + height + 25), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return _write_png(path, canvas)

@@ -57,9 +57,15 @@ def test_kitti_00_targets(kitti_odometry_00, tmp_path, odometry, seed):
 def test_more_outliers_still_hold_with_the_robust_kernel_and_break_without(kitti_odometry_00, tmp_path):
     gt = kitti_odometry_00 / "KITTI_00_gt.txt"
     meas = write_simulated_measurements(gt, tmp_path / "m.jsonl", RegistrationErrorModel(outlier_rate=0.2), 3)
-    robust = fuse_files(kitti_odometry_00 / "KITTI_00_ORB.txt", meas, tmp_path / "a", gt).metrics["fused"]
-    plain = fuse_files(kitti_odometry_00 / "KITTI_00_ORB.txt", meas, tmp_path / "b", gt, GraphConfig(robust_kernel="none")).metrics["fused"]
+    odometry = kitti_odometry_00 / "KITTI_00_ORB.txt"
+    # One solve of independent factors: the kernel alone stands between the outliers and the trajectory.
+    independent = GraphConfig(correlated_errors="none")
+    robust = fuse_files(odometry, meas, tmp_path / "a", gt, independent).metrics["fused"]
+    plain = fuse_files(odometry, meas, tmp_path / "b", gt, GraphConfig(robust_kernel="none", correlated_errors="none")).metrics["fused"]
     assert robust["ate_rmse_m"] <= 0.7 and robust["ate_rmse_m"] < plain["ate_rmse_m"]
+    # The default second solve keeps only the first solve's inliers, so even a plain first solve recovers.
+    gated = fuse_files(odometry, meas, tmp_path / "c", gt, GraphConfig(robust_kernel="none")).metrics["fused"]
+    assert gated["ate_rmse_m"] < plain["ate_rmse_m"] and gated["ate_rmse_m"] <= 1.1 * robust["ate_rmse_m"]
     # Outliers are uniform within 20 m, so the smallest cannot be told apart; most are rejected, few inliers lost.
     assert robust["outliers_rejected"] > 0.6 * robust["outliers"]
     assert robust["inliers_lost"] < 0.03 * (robust["measurements"] - robust["outliers"])
@@ -94,7 +100,7 @@ def test_isam2_ends_where_batch_levenberg_marquardt_does(kitti_odometry_00):
     odo = read_odometry_file(kitti_odometry_00 / "KITTI_00_ORB.txt").poses[:800]
     sim = simulate_registrations(gt, RegistrationErrorModel(), np.random.default_rng(4))
     measured = {i: (sim.poses[i], sim.covariances[i]) for i in range(3, 800, 5)}  # every 5th frame, none at first
-    cauchy = GraphConfig(robust_kernel="cauchy")  # GNC is batch only
+    cauchy = GraphConfig(robust_kernel="cauchy", correlated_errors="none")  # GNC is batch only; iSAM2 keeps factors independent
     batch = fuse(relative_poses(odo), measured, cauchy)
     incremental = fuse_incremental(relative_poses(odo), measured, cauchy)
     assert np.abs(batch.poses[:, :2] - incremental.poses[:, :2]).max() < 0.05

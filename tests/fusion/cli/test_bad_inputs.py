@@ -308,7 +308,9 @@ def test_config_files_of_the_wrong_types_are_named(tiny_town, tmp_path):
 
 def test_kitti_protocol_inputs_are_named_before_any_registration(real_kitti_layout, tmp_path):
     out = tmp_path / "m.json"
-    _refused(_run("evaluate", "--data", real_kitti_layout, "--split", "test3_files.txt", "--out", out), "test3_files.txt", "split file not found")
+    _refused(
+        _run("evaluate", "--data", real_kitti_layout, "--split", "test3_files.txt", "--out", out), "test3_files.txt", "split file not found"
+    )
     (real_kitti_layout / "test2_files.txt").unlink()
     _refused(_run("evaluate", "--data", real_kitti_layout, "--split", "test2", "--out", out), "no 'test2' split file: looked for")
     _refused(
