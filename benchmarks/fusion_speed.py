@@ -3,9 +3,11 @@
     python benchmarks/fusion_speed.py --kitti-00 ../shared/data/kitti_odometry_00 \
         [--lidar ../shared/data/kitti_lidar_sample --calib ../shared/data/kitti_raw_0001/2011_09_26]
 
-Rows: graph construction + LM + all marginals (``fusion.graph.fuse``, the figure issue 4 asks for), the same
-with GNC, iSAM2 over the whole sequence with its per-update latency (median, 95th percentile), and KISS-ICP
-frames per second on the 20 real velodyne scans. Best of ``--repeats`` runs.
+Rows: graph construction + LM + all marginals (``fusion.graph.fuse``) with independent factors under Cauchy and
+under GNC; the two-solve graph that estimates the registrations' shared errors and widens their factors (after
+a Cauchy or a GNC first solve; the latter is the default); iSAM2 over the whole sequence with its per-update
+latency (median, 95th percentile); and KISS-ICP frames per second on the 20 real velodyne scans. Best of
+``--repeats`` runs (one run for the GNC rows).
 """
 
 from __future__ import annotations
@@ -58,16 +60,21 @@ def main() -> None:
     relative = relative_poses(read_odometry_file(args.kitti_00 / "KITTI_00_ORB.txt").poses)
     sim = simulate_registrations(gt, RegistrationErrorModel(), np.random.default_rng(0))
     measured = {i: (sim.poses[i], sim.covariances[i]) for i in range(len(gt))}
-    config = GraphConfig()
+    config = GraphConfig(robust_kernel="cauchy", correlated_errors="none")
     print(f"{len(gt)} poses, a measurement on every pose (KITTI 00, ORB odometry)")
-    print(f"{'what':42} {'seconds':>9}")
-    print(f"{'LM + all marginals (cauchy)':42} {best_of(lambda: fuse(relative, measured, config), args.repeats):9.3f}")
-    gnc = GraphConfig(robust_kernel="gnc")
-    print(f"{'GNC (TLS) + all marginals':42} {best_of(lambda: fuse(relative, measured, gnc), 1):9.3f}")
+    print(f"{'what':52} {'seconds':>9}")
+    print(f"{'LM + all marginals (cauchy, independent factors)':52} {best_of(lambda: fuse(relative, measured, config), args.repeats):9.3f}")
+    gnc = GraphConfig(robust_kernel="gnc", correlated_errors="none")
+    print(f"{'GNC (TLS) + all marginals (independent factors)':52} {best_of(lambda: fuse(relative, measured, gnc), 1):9.3f}")
+    shared = GraphConfig(robust_kernel="cauchy")
+    print(f"{'cauchy, then shared errors inflated + marginals':52} {best_of(lambda: fuse(relative, measured, shared), 1):9.3f}")
+    print(
+        f"{'GNC, then shared errors inflated + marginals (default)':52} {best_of(lambda: fuse(relative, measured, GraphConfig()), 1):9.3f}"
+    )
     lat = isam2_latencies(relative, measured, config)
-    print(f"{'iSAM2, whole sequence':42} {lat.sum():9.3f}")
-    print(f"{'iSAM2 per update, median':42} {np.median(lat):9.5f}")
-    print(f"{'iSAM2 per update, 95th percentile':42} {np.quantile(lat, 0.95):9.5f}")
+    print(f"{'iSAM2, whole sequence':52} {lat.sum():9.3f}")
+    print(f"{'iSAM2 per update, median':52} {np.median(lat):9.5f}")
+    print(f"{'iSAM2 per update, 95th percentile':52} {np.quantile(lat, 0.95):9.5f}")
     if args.lidar is not None and args.calib is not None:
         from sequences.kitti_calib import load_kitti_calibration
         from sequences.lidar_io import read_velodyne_bin
@@ -75,7 +82,7 @@ def main() -> None:
         scans = [read_velodyne_bin(p) for p in sorted(args.lidar.rglob("*.bin"))]
         calib = load_kitti_calibration(args.calib, 2)
         t = best_of(lambda: kiss_icp_poses(scans, calib.T_velo_body), args.repeats)
-        print(f"{f'KISS-ICP, {len(scans)} real scans (frames per second)':42} {len(scans) / t:9.1f}")
+        print(f"{f'KISS-ICP, {len(scans)} real scans (frames per second)':52} {len(scans) / t:9.1f}")
 
 
 if __name__ == "__main__":

@@ -233,6 +233,11 @@ def open_inputs(log_dir: Path, map_path: Path, checkpoint: Path | None, config: 
     return RefineInputs(log_, satellite, localizer, calibration, checkpoint, n, inside, odometry_file)
 
 
+def inference_config(localizer: dict[str, Any]) -> dict[str, Any]:
+    """A localizer config without its ``training`` section: how the weights were trained does not change a registration."""
+    return {k: v for k, v in localizer.items() if k != "training"}
+
+
 def registration_identity(log_dir: Path, map_path: Path, inputs: RefineInputs, config: RefineConfig) -> dict[str, Any]:
     """What a cached registration depends on: a cache of another identity does not apply."""
     ckpt_file = inputs.checkpoint / CHECKPOINT_NAME if inputs.checkpoint.is_dir() else inputs.checkpoint
@@ -241,7 +246,7 @@ def registration_identity(log_dir: Path, map_path: Path, inputs: RefineInputs, c
             "log": str(Path(log_dir).resolve()),
             "map": str(Path(map_path).resolve()),
             "checkpoint_sha256": _file_digest(ckpt_file),
-            "localizer": inputs.localizer.config.to_dict(),
+            "localizer": inference_config(inputs.localizer.config.to_dict()),
             "prior": config.prior,
             "prior_seed": config.prior_seed,
             "satellite_features": _features_mode(inputs, config),

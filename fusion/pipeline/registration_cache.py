@@ -75,6 +75,8 @@ def check_identity(out: Path, identity: dict[str, Any]) -> None:
             stored = json.loads(path.read_text())
         except (OSError, ValueError) as e:
             raise DataError(path, f"unreadable registration cache identity ({e}); remove {cache_dir(out)} to register again") from None
+        if isinstance(stored.get("localizer"), dict):
+            stored["localizer"].pop("training", None)  # caches of g2s-refine 0.2.0 recorded it
         keys = differing_keys(stored, identity)
         if keys:
             raise DataError(
