@@ -95,7 +95,7 @@ def test_the_bias_state_factors_are_the_exact_gauss_markov_density():
     assert along == pytest.approx(expected, rel=1e-6, abs=1e-9)
 
 
-@pytest.mark.parametrize("mode", ["bias-states", "inflate"])
+@pytest.mark.parametrize("mode", [pytest.param("bias-states", marks=pytest.mark.slow), "inflate"])
 def test_shared_errors_modelled_make_the_fused_covariances_honest(mode):
     gt = _drive(n=900, seed=3)
     noise = OdometryNoise()

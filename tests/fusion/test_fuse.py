@@ -120,6 +120,7 @@ def test_gnc_holds_against_30_percent_confident_outliers(kitti_odometry_00, tmp_
         fuse_incremental(np.zeros((3, 3)), {0: (np.zeros(3), np.eye(3))}, GraphConfig(robust_kernel="gnc"))
 
 
+@pytest.mark.slow
 def test_several_sequences_in_one_call_each_match_their_own_solution(kitti_odometry_00, tmp_path):
     from fusion.odometry import read_odometry_file
     from sequences.trajectory_io import planar_to_kitti_camera_poses, write_kitti_trajectory
