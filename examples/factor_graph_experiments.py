@@ -26,7 +26,9 @@ def experiment(odometry: np.ndarray, gt: np.ndarray, kernel: str, every: int, mo
     sim = simulate_registrations(gt, model, np.random.default_rng(seed))
     measured = {i: (sim.poses[i], sim.covariances[i]) for i in range(0, len(gt), every)}
     started = time.perf_counter()
-    result = fuse(relative_poses(odometry), measured, GraphConfig(robust_kernel=kernel))
+    # One solve of independent factors, so that the kernel alone faces the outliers (the default second solve, on the
+    # first one's inliers with their shared errors modelled, would mask the difference: docs/method.md).
+    result = fuse(relative_poses(odometry), measured, GraphConfig(robust_kernel=kernel, correlated_errors="none"))
     seconds = time.perf_counter() - started
     return {**trajectory_metrics(result.poses, gt, result.covariances), "seconds": seconds}
 
