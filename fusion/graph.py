@@ -3,6 +3,9 @@
 Read like GTSAM's own examples: noise models, then factors, then the optimizer, then marginals. GTSAM's
 Pose2 error lives in the pose's own (body) frame, so a world-frame covariance is rotated into it,
 Sigma_body = J Sigma_world J^T with J = blockdiag(R(yaw)^T, 1), and marginals are rotated back.
+
+By default each sequence is solved twice (``fuse_correlated``): a robust solve of independent factors picks the
+inliers, whose shared errors are then estimated (``fusion.error_model``) and modelled in the final solve.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ class GraphConfig:
     gps_yaw_sigma_deg: float = 3.0
     # Registration errors shared from frame to frame (fusion/error_model.py), estimated from each drive: modelled by
     # inflating each factor's covariance ("inflate"), by Gauss-Markov bias states ("bias-states"), or ignored
-    # ("none"). Inflation measured better on both test drives (docs/results.md, "Correlated registration errors").
+    # ("none"). Inflation measured as well or better on every drive tried (docs/results.md, "Correlated registration errors").
     correlated_errors: str = "inflate"
     correlation_max_lag: int = 40  # frames of the structure function the correlation is fitted over
 

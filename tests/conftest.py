@@ -61,10 +61,10 @@ def tiny_town(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_kitti_root(tmp_path_factory):
     """The tiny town (the same seed and size, so the same orthophoto) as a cross-view KITTI root (``g2s synth
-    --tiles``): ``raw_data/`` with two 12-frame drives, 1280-px ``satmap/`` tiles, ``splits/``. Read it only."""
+    --tiles``): ``raw_data/`` with two 8-frame drives, 1280-px ``satmap/`` tiles, ``splits/``. Read it only."""
     from sequences.synthetic.synth import synthesize
 
-    return synthesize(tmp_path_factory.mktemp("tiny_kitti") / "KITTI", seed=77, frames=12, drives=2, town_size_m=400, cross_view_tiles=True)
+    return synthesize(tmp_path_factory.mktemp("tiny_kitti") / "KITTI", seed=77, frames=8, drives=2, town_size_m=400, cross_view_tiles=True)
 
 
 @pytest.fixture(scope="session")

@@ -47,7 +47,7 @@ def test_synthetic_town_and_cross_view_layout_both_open(town, tiny_kitti_root):
     items = open_datasets([tiny_kitti_root.out], g, prior_seed=1)
     assert len(items) == 2 and all(item.tiles_may_reach_outside for item in items)
     index = FrameIndex(items, g, g.satellite_px)
-    assert len(index) == 24
+    assert len(index) == 16
     sample = index.sample(2, g, with_ground_truth=True)
     assert sample.satellite.shape == (3, g.satellite_px, g.satellite_px)
     shift = np.hypot(*(sample.prior[:2] - sample.ground_truth[:2]).numpy())

@@ -121,7 +121,7 @@ def test_tiles_write_the_real_cross_view_layout(tiny_kitti_root, tiny_town):
     assert all(e.offsets is not None and max(map(abs, e.offsets)) <= 1 for e in splits["test1"] + splits["test2"])
     assert {e.drive for e in splits["test2"]} == {drives[1].name}  # cross-area: a drive no training line lists
     assert {e.drive for e in splits["train"]} == {e.drive for e in splits["test1"]} == {drives[0].name}
-    assert len(splits["train"]) + len(splits["test1"]) + len(splits["test2"]) == tiny_kitti_root.tiles_written == 24
+    assert len(splits["train"]) + len(splits["test1"]) + len(splits["test2"]) == tiny_kitti_root.tiles_written == 16
     # Each tile: 1280 px at its latitude's zoom-18 resolution, north up, centred on its frame, the orthophoto's ground.
     log = KittiRawLog(drives[0])
     i = 4
