@@ -259,7 +259,7 @@ def evaluate(
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(min=1, help="Stop after this many frames.")] = None,
     prior: Annotated[
-        EvaluationPrior, TrainingPrior, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")
+        EvaluationPrior, typer.Option(help="uniform: the paper's +-20 m / +-10 deg protocol; file: the log's noisy GPS.")
     ] = EvaluationPrior.uniform,
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
     heading: Annotated[
@@ -286,27 +286,7 @@ def evaluate(
     from localizer.evaluate import evaluate_splits, format_split_table, format_table, write_metrics
     from sequences.cross_view import resolve_split
 
-    if split:
-        if len(data) != 1:
-            raise ValueError(f"--split names the frames of one KITTI root; {len(data)} --data folders given")
-        files = {Path(name).stem.removesuffix("_files"): resolve_split(name, data[0], splits_dir) for name in split}
-        result = evaluate_splits(
-            data[0],
-            files,
-            default_checkpoint(checkpoint),
-            max_frames=max_frames,
-            every=every,
-            prior=prior.value,
-            prior_seed=prior_seed,
-            progress=progress_reporter(),
-            heading=heading.value if heading else None,
-        )
-        typer.echo(format_split_table(result))
-        typer.echo(f"wrote {write_metrics(out, result)}")
-        return
-    rows = run_evaluation(
-        data,
-        default_checkpoint(checkpoint),
+    frames = dict(
         max_frames=max_frames,
         every=every,
         prior=prior.value,
@@ -314,6 +294,15 @@ def evaluate(
         progress=progress_reporter(),
         heading=heading.value if heading else None,
     )
+    if split:
+        if len(data) != 1:
+            raise ValueError(f"--split names the frames of one KITTI root; {len(data)} --data folders given")
+        files = {Path(name).stem.removesuffix("_files"): resolve_split(name, data[0], splits_dir) for name in split}
+        result = evaluate_splits(data[0], files, default_checkpoint(checkpoint), **frames)
+        typer.echo(format_split_table(result))
+        typer.echo(f"wrote {write_metrics(out, result)}")
+        return
+    rows = run_evaluation(data, default_checkpoint(checkpoint), **frames)
     typer.echo(format_table(rows))
     typer.echo(f"wrote {write_metrics(out, rows)}")
 
@@ -326,7 +315,7 @@ def calibrate(
     every: Annotated[int, typer.Option(min=1, help="Register every k-th frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(min=1, help="Stop after this many frames.")] = None,
     prior: Annotated[
-        EvaluationPrior, TrainingPrior, typer.Option(help="uniform: +-20 m / +-10 deg; file: the log's noisy GPS.")
+        EvaluationPrior, typer.Option(help="uniform: +-20 m / +-10 deg; file: the log's noisy GPS.")
     ] = EvaluationPrior.uniform,
     prior_seed: Annotated[int, typer.Option(help="Seed of the uniform prior.")] = 0,
     scale_covariance: Annotated[
