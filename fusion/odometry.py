@@ -20,6 +20,7 @@ from sequences.oxts import OXTS_INDEX
 from sequences.trajectory_io import kitti_camera_poses_to_planar, poses_to_planar, read_kitti_trajectory, read_tum_trajectory
 
 if TYPE_CHECKING:
+    from sequences.drive_log import DriveLog
     from sequences.kitti_raw import KittiRawLog
 
 
@@ -141,21 +142,21 @@ def kiss_icp_poses(
     return np.stack(out)
 
 
-def kiss_icp_odometry(log: KittiRawLog, ground_band_m: float | None = None, frames: int | None = None) -> Odometry:
+def kiss_icp_odometry(log: DriveLog, ground_band_m: float | None = None, frames: int | None = None) -> Odometry:
     """KISS-ICP over a log's velodyne scans (the first ``frames``, or all), in the body frame, each scan read once;
     a log without lidar, or a frame without its scan, is an error naming it."""
     if not log.has_lidar:
-        raise DataError(log.drive_dir, "KISS-ICP odometry needs velodyne_points/, which this log lacks")
+        raise DataError(log.path, "KISS-ICP odometry needs lidar scans, which this log lacks")
     n = len(log) if frames is None else min(frames, len(log))
 
     def scans():
         for i in range(n):
             scan = log.lidar(i)
             if scan is None:
-                raise DataError(log.drive_dir, f"frame {i} has no velodyne scan")
+                raise DataError(log.path, f"frame {i} has no lidar scan")
             yield scan
 
-    body_height = log.options.camera_height_m - np.linalg.inv(log.calibration.T_cam_body)[2, 3]
-    lidar_height = body_height + np.linalg.inv(log.calibration.T_velo_body)[2, 3]
-    poses = kiss_icp_poses(scans(), log.calibration.T_velo_body, ground_band_m=ground_band_m, lidar_height_m=lidar_height)
+    body_height = log.camera_height_m - np.linalg.inv(log.T_cam_body)[2, 3]
+    lidar_height = body_height + np.linalg.inv(log.T_lidar_body)[2, 3]
+    poses = kiss_icp_poses(scans(), log.T_lidar_body, ground_band_m=ground_band_m, lidar_height_m=lidar_height)
     return Odometry(poses, log.timestamps_s[:n].copy())

@@ -5,6 +5,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -44,6 +45,12 @@ class DriveLog(ABC):
 
     name: str
     local_frame: LocalFrame
+    path: Path  # where the log is stored (a drive folder, a bag file or folder): errors name it
+    prior_source: str  # where the priors come from, in words (``g2s info``)
+    ground_truth_source: str  # where the ground truth comes from, in words
+    camera_height_m: float  # camera centre above the road
+    T_cam_body: np.ndarray  # (4, 4) body -> camera (OpenCV axes)
+    T_lidar_body: np.ndarray | None  # (4, 4) body -> lidar, where the log has a lidar
 
     @abstractmethod
     def __len__(self) -> int: ...
@@ -72,6 +79,22 @@ class DriveLog(ABC):
     @abstractmethod
     def sensors(self) -> tuple[str, ...]:
         """Names of the sensors this log holds, e.g. ``("image_02", "oxts", "velodyne_points")``."""
+
+    @property
+    def has_ground_truth(self) -> bool:
+        return self.ground_truth_poses() is not None
+
+    @property
+    def has_lidar(self) -> bool:
+        return False
+
+    def lidar(self, index: int) -> np.ndarray | None:
+        """(N, 4) float32 scan of frame ``index`` in the lidar frame (x, y, z, reflectance), or None."""
+        return None
+
+    def describe_camera(self) -> str:
+        """The camera in a few words (``g2s info``)."""
+        return ""
 
     def _check_index(self, index: int) -> int:
         n = len(self)

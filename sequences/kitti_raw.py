@@ -94,6 +94,9 @@ class KittiRawLog(DriveLog):
         if not self.drive_dir.is_dir():
             raise DataError(self.drive_dir, "drive folder not found (expected <root>/<date>/<date>_drive_XXXX_sync)")
         self.name = self.drive_dir.name
+        self.path = self.drive_dir
+        self.ground_truth_source = "oxts/"
+        self.camera_height_m = self.options.camera_height_m
         self.camera = self._choose_camera(self.options.camera)
         self._image_paths = _sorted_files(self.drive_dir / self.camera / "data", ".png")
         if not self._image_paths:
@@ -101,16 +104,18 @@ class KittiRawLog(DriveLog):
         check_consecutive_frames(self.drive_dir / self.camera / "data", self._image_paths)
         stems = [p.stem for p in self._image_paths]
         # A log may lack ground truth (oxts/) when it has a prior (oxts_noisy/): what a deployed car records.
-        self.has_ground_truth = (self.drive_dir / "oxts").is_dir() or not (self.drive_dir / NOISY_OXTS).is_dir()
-        oxts_dir = self.drive_dir / ("oxts" if self.has_ground_truth else NOISY_OXTS) / "data"
+        self._has_oxts = (self.drive_dir / "oxts").is_dir() or not (self.drive_dir / NOISY_OXTS).is_dir()
+        oxts_dir = self.drive_dir / ("oxts" if self._has_oxts else NOISY_OXTS) / "data"
         self.oxts_values = _read_oxts_folder(oxts_dir, stems)  # the accurate records where the log has them
         self._timestamps = self._read_timestamps(len(stems))
         self.local_frame = local_frame or LocalFrame(float(self.oxts_values[0, 0]), float(self.oxts_values[0, 1]))
-        self._gt = self._oxts_to_poses(self.oxts_values) if self.has_ground_truth else None
+        self._gt = self._oxts_to_poses(self.oxts_values) if self._has_oxts else None
         self._prior, self.prior_source = self._make_priors(stems)
         velo_dir = self.drive_dir / "velodyne_points" / "data"
         self._velo_paths = {p.stem: p for p in _sorted_files(velo_dir, ".bin")} if velo_dir.is_dir() else {}
         self.calibration: KittiCalibration = load_kitti_calibration(self.drive_dir.parent, int(self.camera[-1]))
+        self.T_cam_body = self.calibration.T_cam_body
+        self.T_lidar_body = self.calibration.T_velo_body
         self._stems = stems
 
     # -- construction steps -------------------------------------------------------------------------
@@ -170,7 +175,7 @@ class KittiRawLog(DriveLog):
 
     @property
     def sensors(self) -> tuple[str, ...]:
-        found = [self.camera] + (["oxts"] if self.has_ground_truth else [])
+        found = [self.camera] + (["oxts"] if self._has_oxts else [])
         if (self.drive_dir / NOISY_OXTS).is_dir():
             found.append(NOISY_OXTS)
         if self._velo_paths:
@@ -180,6 +185,15 @@ class KittiRawLog(DriveLog):
     @property
     def has_lidar(self) -> bool:
         return bool(self._velo_paths)
+
+    @property
+    def has_oxts(self) -> bool:
+        """Whether the drive has ``oxts/`` (speed and yaw rate for dead reckoning, and the ground truth)."""
+        return self._has_oxts
+
+    def describe_camera(self) -> str:
+        c = self.calibration
+        return f"{self.camera}, {c.image_size_wh[0]}x{c.image_size_wh[1]} px, fx {c.K[0, 0]:.2f} px"
 
     def image_path(self, index: int) -> Path:
         return self._image_paths[self._check_index(index)]

@@ -15,10 +15,16 @@ import typer
 from fusion.calibration import TAIL_BINS
 from fusion.cli.options import (
     ODOMETRY_METAVAR,
+    CameraHeight,
+    CameraInfoTopic,
+    CameraTopic,
     CorrelatedErrors,
     EvaluationPrior,
     FactorCovariance,
+    GnssTopic,
     Heading,
+    ImuTopic,
+    LidarTopic,
     LocalizerPreset,
     PoseSource,
     Preset,
@@ -27,7 +33,9 @@ from fusion.cli.options import (
     SatelliteFeatures,
     Solver,
     Stage,
+    StampGap,
     TrainingPrior,
+    bag_options,
     odometry_source,
 )
 from fusion.cli.progress import progress_reporter
@@ -120,24 +128,40 @@ def _given(ctx: typer.Context, name: str) -> bool:
 @app.command()
 @_clear_errors()
 def info(
-    log: Annotated[Path, typer.Argument(help="A KITTI raw drive folder (<date>/<date>_drive_XXXX_sync), or a folder of drives.")],
+    log: Annotated[
+        Path,
+        typer.Argument(
+            help="A KITTI raw drive folder (<date>/<date>_drive_XXXX_sync), a folder of drives, or a ROS bag "
+            "(.bag, .mcap, or a ROS 2 bag folder)."
+        ),
+    ],
     trajectory: Annotated[
         Path | None, typer.Option(help="Write the log's poses in the local frame to this TUM file (with NAME.local_frame.json beside it).")
     ] = None,
     source: Annotated[PoseSource, typer.Option(help="Which poses --trajectory writes.")] = PoseSource.gt,
+    camera_topic: CameraTopic = None,
+    camera_info_topic: CameraInfoTopic = None,
+    gnss_topic: GnssTopic = None,
+    imu_topic: ImuTopic = None,
+    lidar_topic: LidarTopic = None,
+    camera_height_m: CameraHeight = None,
+    max_stamp_gap_s: StampGap = 0.05,
 ) -> None:
     """What a drive log holds: frames, time span, sensors, the local frame's origin."""
     from sequences.errors import DataError
     from sequences.info import describe_log, write_log_trajectory
-    from sequences.kitti_raw import KittiRawLog, find_drives
+    from sequences.kitti_raw import find_drives
+    from sequences.logs import open_log
+    from sequences.ros_bag import is_ros_bag
 
-    drives = find_drives(log)
+    bag = bag_options(camera_topic, camera_info_topic, gnss_topic, imu_topic, lidar_topic, camera_height_m, max_stamp_gap_s)
+    drives = [log] if is_ros_bag(log) else find_drives(log)
     if not drives:
-        raise DataError(log, "no KITTI raw drive found (expected <date>/<date>_drive_XXXX_sync with oxts/)")
+        raise DataError(log, "no drive log found (expected a ROS bag, or <date>/<date>_drive_XXXX_sync with oxts/)")
     if trajectory is not None and len(drives) > 1:
         raise DataError(log, f"{len(drives)} drives found; give one drive folder with --trajectory")
     for drive in drives:
-        drive_log = KittiRawLog(drive)
+        drive_log = open_log(drive, bag=bag)
         typer.echo(describe_log(drive_log))
         if trajectory is not None:
             path = write_log_trajectory(drive_log, trajectory, source.value)
@@ -518,7 +542,13 @@ def refine_config(ctx: typer.Context, file: Path | None, values: dict[str, Any])
 @_clear_errors(_refine_interrupted)
 def refine(
     ctx: typer.Context,
-    log: Annotated[Path, typer.Argument(help="A drive folder in the KITTI raw layout (what g2s synth writes, or a real one).")],
+    log: Annotated[
+        Path,
+        typer.Argument(
+            help="A drive folder in the KITTI raw layout (what g2s synth writes, or a real one), or a ROS bag "
+            "(.bag, .mcap, or a ROS 2 bag folder: sqlite3 or MCAP)."
+        ),
+    ],
     map: Annotated[Path, typer.Option("--map", help="A GeoTIFF orthophoto, or a cross-view satmap/ folder.")],
     out: Annotated[Path, typer.Option(help="Output folder (resumed if it holds this refinement's registrations).")],
     config: Annotated[
@@ -579,6 +609,13 @@ def refine(
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
+    camera_topic: CameraTopic = None,
+    camera_info_topic: CameraInfoTopic = None,
+    gnss_topic: GnssTopic = None,
+    imu_topic: ImuTopic = None,
+    lidar_topic: LidarTopic = None,
+    camera_height_m: CameraHeight = None,
+    max_stamp_gap_s: StampGap = 0.05,
 ) -> None:
     """Refine a drive log against a satellite map: registrations, calibrated measurements, odometry, factor graph."""
     from fusion.pipeline.refine import refine as run_refine
@@ -597,7 +634,8 @@ def refine(
         correlated_errors=correlated_errors,
     )
     cfg = refine_config(ctx, config, values)
-    result = run_refine(log, map, out, checkpoint, cfg, progress=progress_reporter(), recorder=_recorder(rrd, spawn, serve))
+    bag = bag_options(camera_topic, camera_info_topic, gnss_topic, imu_topic, lidar_topic, camera_height_m, max_stamp_gap_s)
+    result = run_refine(log, map, out, checkpoint, cfg, progress=progress_reporter(), recorder=_recorder(rrd, spawn, serve), bag=bag)
     _print_refine_result(result)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from enum import Enum
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -89,3 +90,49 @@ def odometry_source(value: str) -> str:
     if value in ("kiss-icp", "oxts") or Path(value).is_file():
         return value
     raise typer.BadParameter(f"{value!r} is neither kiss-icp, oxts nor an existing trajectory file")
+
+
+# ROS bag logs: which topics (found by message type where there is one of each) ----------------------------
+CameraTopic = Annotated[str | None, typer.Option(help="ROS bag: the camera's Image or CompressedImage topic.", rich_help_panel="ROS bags")]
+CameraInfoTopic = Annotated[str | None, typer.Option(help="ROS bag: the camera's CameraInfo topic.", rich_help_panel="ROS bags")]
+GnssTopic = Annotated[str | None, typer.Option(help="ROS bag: the NavSatFix topic (the prior's position).", rich_help_panel="ROS bags")]
+ImuTopic = Annotated[
+    str | None, typer.Option(help="ROS bag: the Imu topic (its ENU orientation is the prior's heading).", rich_help_panel="ROS bags")
+]
+LidarTopic = Annotated[str | None, typer.Option(help="ROS bag: the PointCloud2 topic (for KISS-ICP).", rich_help_panel="ROS bags")]
+CameraHeight = Annotated[
+    float | None,
+    typer.Option(
+        help="ROS bag: the camera's height above the road in metres (default: from /tf_static's base_footprint).",
+        rich_help_panel="ROS bags",
+    ),
+]
+StampGap = Annotated[
+    float,
+    typer.Option(
+        help="ROS bag: the largest stamp difference in seconds at which a message pairs with a camera frame.", rich_help_panel="ROS bags"
+    ),
+]
+
+
+def bag_options(
+    camera_topic: str | None,
+    camera_info_topic: str | None,
+    gnss_topic: str | None,
+    imu_topic: str | None,
+    lidar_topic: str | None,
+    camera_height_m: float | None,
+    max_stamp_gap_s: float,
+):
+    """The ROS bag reader's options from the command line."""
+    from sequences.ros_bag import RosBagOptions
+
+    return RosBagOptions(
+        camera_topic=camera_topic,
+        camera_info_topic=camera_info_topic,
+        gnss_topic=gnss_topic,
+        imu_topic=imu_topic,
+        lidar_topic=lidar_topic,
+        camera_height_m=camera_height_m,
+        max_stamp_gap_s=max_stamp_gap_s,
+    )

@@ -51,11 +51,13 @@ from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
 from localizer.config import HEADINGS, HEADINGS_FROM_TILE_PIXELS, from_dict, load_config
 from localizer.correlation import CorrelationGrid
 from localizer.registration import Localizer, Registration
+from sequences.drive_log import DriveLog
 from sequences.errors import DataError
 from sequences.files import atomic_write, atomic_write_bytes, atomic_write_text
-from sequences.kitti_raw import NOISY_OXTS, KittiRawLog, KittiRawOptions
 from sequences.local_frame import write_local_frame
+from sequences.logs import open_log
 from sequences.maps import open_map
+from sequences.ros_bag import RosBagLog, RosBagOptions
 from sequences.satellite_map import GeoTiffMap, SatelliteMap, TileGrid
 from sequences.trajectory_io import planar_to_kitti_camera_poses, planar_to_poses, write_kitti_trajectory, write_tum_trajectory
 
@@ -134,7 +136,7 @@ class RefineConfig:
 
 @dataclass(frozen=True)
 class RefineInputs:
-    log: KittiRawLog
+    log: DriveLog
     satellite: SatelliteMap
     localizer: Localizer
     calibration: Calibration
@@ -191,37 +193,34 @@ def _odometry_from_file(path: Path, frames: int) -> Odometry:
     return odo
 
 
-def open_inputs(log_dir: Path, map_path: Path, checkpoint: Path | None, config: RefineConfig) -> RefineInputs:
-    """Open and check every input; nothing is registered or written yet."""
+def open_inputs(
+    log_dir: Path, map_path: Path, checkpoint: Path | None, config: RefineConfig, bag: RosBagOptions | None = None
+) -> RefineInputs:
+    """Open and check every input (``bag``: which topics of a ROS bag log); nothing is registered or written yet."""
     checkpoint = default_checkpoint(checkpoint)
     localizer = Localizer.from_checkpoint(checkpoint, heading=config.heading)
     calibration = load_calibration(checkpoint)
     g = localizer.config.geometry
-    prior = config.prior
-    if prior == "auto":
-        prior = "file" if (Path(log_dir) / NOISY_OXTS).is_dir() else "gps"
-    log_ = KittiRawLog(Path(log_dir), KittiRawOptions(image_size_wh=tuple(g.ground_size_wh), prior=prior, prior_seed=config.prior_seed))
+    log_ = open_log(Path(log_dir), tuple(g.ground_size_wh), config.prior, config.prior_seed, bag)
     n = len(log_) if config.max_frames is None else min(len(log_), config.max_frames)
     odometry_file = None
     if config.odometry == "kiss-icp" and not log_.has_lidar:
-        raise DataError(
-            log_.drive_dir, "odometry kiss-icp needs velodyne_points/, which this log lacks; use oxts or a trajectory file (--odometry)"
-        )
-    if config.odometry == "oxts" and not log_.has_ground_truth:
-        raise DataError(log_.drive_dir, "odometry oxts integrates oxts/ (speed and yaw rate), which this log lacks (--odometry)")
+        raise DataError(log_.path, "odometry kiss-icp needs lidar scans, which this log lacks; use oxts or a trajectory file (--odometry)")
+    if config.odometry == "oxts" and not getattr(log_, "has_oxts", False):
+        raise DataError(log_.path, "odometry oxts integrates a KITTI drive's oxts/ (speed and yaw rate), which this log lacks (--odometry)")
     if config.odometry not in ODOMETRY_SOURCES:
         odometry_file = _odometry_from_file(Path(config.odometry), n)
     satellite = open_map(map_path, log_)
     priors = log_.prior_poses()
     if priors is None:
-        raise DataError(log_.drive_dir, "no prior poses (GPS/compass) to refine")
+        raise DataError(log_.path, "no prior poses (GPS/compass) to refine")
     keyframes = list(range(0, n, config.keyframe_every))
     inside = [i for i in keyframes if satellite.covers(TileGrid(tuple(priors[i, :2]), (g.satellite_px,) * 2, g.satellite_mpp))]
     if not inside:
         raise DataError(
             Path(map_path),
             f"does not cover the drive: no keyframe's {g.satellite_px}-px tile at "
-            f"{g.satellite_mpp} m/px lies inside it ({log_.drive_dir.name}, {len(keyframes)} keyframes)",
+            f"{g.satellite_mpp} m/px lies inside it ({log_.name}, {len(keyframes)} keyframes)",
         )
     if len(inside) < len(keyframes):
         log.warning(
@@ -241,8 +240,10 @@ def inference_config(localizer: dict[str, Any]) -> dict[str, Any]:
 def registration_identity(log_dir: Path, map_path: Path, inputs: RefineInputs, config: RefineConfig) -> dict[str, Any]:
     """What a cached registration depends on: a cache of another identity does not apply."""
     ckpt_file = inputs.checkpoint / CHECKPOINT_NAME if inputs.checkpoint.is_dir() else inputs.checkpoint
+    topics = {"bag_topics": inputs.log.topics} if isinstance(inputs.log, RosBagLog) else {}
     return _jsonable(
         {
+            **topics,
             "log": str(Path(log_dir).resolve()),
             "map": str(Path(map_path).resolve()),
             "checkpoint_sha256": _file_digest(ckpt_file),
@@ -434,9 +435,11 @@ class RefinePipeline:
         config: RefineConfig = RefineConfig(),
         progress: Progress | None = None,
         recorder=None,
+        bag: RosBagOptions | None = None,
     ) -> None:
         self.log_dir, self.map_path, self.out = Path(log_dir), Path(map_path), Path(out)
         self.checkpoint, self.config, self.progress, self.recorder = checkpoint, config, progress, recorder
+        self.bag = bag
 
     def run(self) -> RefineResult:
         self._open_inputs()
@@ -456,7 +459,7 @@ class RefinePipeline:
 
     # 1-2. Inputs and the output folder
     def _open_inputs(self) -> None:
-        self.inputs = open_inputs(self.log_dir, self.map_path, self.checkpoint, self.config)
+        self.inputs = open_inputs(self.log_dir, self.map_path, self.checkpoint, self.config, self.bag)
         n, log_ = self.inputs.frames, self.inputs.log
         self.times = log_.timestamps_s[:n]
         self.priors = log_.prior_poses()[:n]
@@ -698,6 +701,8 @@ def refine(
     config: RefineConfig = RefineConfig(),
     progress: Progress | None = None,
     recorder=None,
+    bag: RosBagOptions | None = None,
 ) -> RefineResult:
-    """Refine one drive log against a satellite map (:class:`RefinePipeline`); returns what it wrote."""
-    return RefinePipeline(log_dir, map_path, out, checkpoint, config, progress, recorder).run()
+    """Refine one drive log (a KITTI raw drive or a ROS bag, ``bag`` choosing its topics) against a satellite map
+    (:class:`RefinePipeline`); returns what it wrote."""
+    return RefinePipeline(log_dir, map_path, out, checkpoint, config, progress, recorder, bag).run()
