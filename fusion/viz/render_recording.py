@@ -1,8 +1,10 @@
 """Render one frame of a saved rerun recording to a PNG, without a viewer (headless machines, docs, tests).
 
 Everything drawn is read back from the ``.rrd`` file through ``rerun.chunk``: the camera image and its
-confidence, the satellite tile with the similarity overlay and the positions, the overhead features, and
-the trajectories (static line strips) with the current poses. The layout follows the recording's blueprint.
+confidence, the satellite tile with the similarity overlay and the positions (with the recording's legend rather
+than a label on each marker), the overhead features, and the trajectories (static line strips) with the current
+poses over the recording's satellite map of the drive (``map2d/satellite``, where it has one). The layout follows
+the recording's blueprint.
 """
 
 from __future__ import annotations
@@ -89,6 +91,34 @@ def _fit(img: np.ndarray, width: int) -> np.ndarray:
     return cv2.resize(img, (width, h), interpolation=cv2.INTER_NEAREST if img.shape[1] < width else cv2.INTER_AREA)
 
 
+def _legend(canvas: np.ndarray, labels: list[str], colours: list[int]) -> None:
+    """A colour key in the top-left corner: a filled square and the row's name per line, on a dark band."""
+    if not labels:
+        return
+    width = 16 + max(cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] for label in labels) + 12
+    band = canvas[: 8 + 18 * len(labels), : min(width + 8, canvas.shape[1])]
+    band[:] = (0.4 * band).astype(np.uint8)
+    for k, (label, colour) in enumerate(zip(labels, colours)):
+        y = 18 + 18 * k
+        cv2.rectangle(canvas, (8, y - 10), (18, y), _rgba(colour)[::-1], -1)
+        cv2.putText(canvas, label, (24, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+def _map_background(rows: dict[str, dict], lo: np.ndarray, hi: np.ndarray, scale: float, size: int) -> np.ndarray | None:
+    """The recording's satellite image under the 2-D map view (``map2d/satellite``, placed in metres by its transform:
+    x east, y south), resampled onto the canvas whose pixel (c, r) is (lo_e + c / scale, hi_n - r / scale); darkened."""
+    sat = rows.get("map2d/satellite", {})
+    if "Image:buffer" not in sat or not sat.get("Transform3D:translation") or not sat.get("Transform3D:scale"):
+        return None
+    image = _bgr(_image(sat))
+    tx, ty = sat["Transform3D:translation"][0][:2]
+    s = float(sat["Transform3D:scale"][0][0])
+    # canvas (c, r) -> east, -north -> image pixel u = (east - tx) / s, v = (-north - ty) / s; OpenCV's centres at u - 0.5.
+    m = np.array([[1 / (scale * s), 0, (lo[0] - tx) / s - 0.5], [0, 1 / (scale * s), (-hi[1] - ty) / s - 0.5]])
+    warped = cv2.warpAffine(image, m, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=(255, 255, 255))
+    return (0.6 * warped).astype(np.uint8)
+
+
 def _trajectories(rows: dict[str, dict], size: int = 512, margin_m: float = 10.0) -> np.ndarray:
     canvas = np.full((size, size, 3), 255, np.uint8)
     strips = {k: v for k, v in rows.items() if k.startswith("world/trajectory/") and "LineStrips3D:strips" in v}
@@ -98,6 +128,9 @@ def _trajectories(rows: dict[str, dict], size: int = 512, margin_m: float = 10.0
     xy = np.vstack(pts_all)
     lo, hi = xy.min(0) - margin_m, xy.max(0) + margin_m
     scale = (size - 1) / max(float((hi - lo).max()), 1e-6)
+    background = _map_background(rows, lo, hi, scale, size)
+    if background is not None:
+        canvas = background
 
     def px(p: np.ndarray) -> np.ndarray:
         return np.stack([(p[:, 0] - lo[0]) * scale, (hi[1] - p[:, 1]) * scale], 1).round().astype(np.int32)
@@ -111,6 +144,8 @@ def _trajectories(rows: dict[str, dict], size: int = 512, margin_m: float = 10.0
             colour = _rgba(v["Points3D:colors"][0])[::-1] if v.get("Points3D:colors") else (0, 0, 0)
             for c, r in px(np.array(v["Points3D:positions"], float)):
                 cv2.circle(canvas, (int(c), int(r)), 5, colour, -1, cv2.LINE_AA)
+    legend = rows.get("map2d/legend", {})
+    _legend(canvas, legend.get("Points2D:labels") or [], legend.get("Points2D:colors") or [])
     return canvas
 
 
@@ -136,10 +171,11 @@ def render_frame(rrd: Path, frame: int) -> np.ndarray:
         scale = width / tile.shape[1]
         tile = _fit(tile, width)
         pos = rows.get("satellite/positions", {})
-        for (c, r), colour, label in zip(pos.get("Points2D:positions", []), pos.get("Points2D:colors", []), pos.get("Points2D:labels", [])):
-            bgr = _rgba(colour)[::-1]
-            cv2.circle(tile, (int(c * scale), int(r * scale)), 6, bgr, -1, cv2.LINE_AA)
-            cv2.putText(tile, label, (int(c * scale) + 8, int(r * scale) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.45, bgr, 1, cv2.LINE_AA)
+        for (c, r), colour in zip(pos.get("Points2D:positions", []), pos.get("Points2D:colors", [])):
+            cv2.circle(tile, (int(c * scale), int(r * scale)), 6, _rgba(colour)[::-1], -1, cv2.LINE_AA)
+        # One label per row, in a legend (labels beside the markers pile up where the rows agree).
+        legend = rows.get("satellite/legend", pos)
+        _legend(tile, legend.get("Points2D:labels") or [], legend.get("Points2D:colors") or [])
         middle.append(_title(tile, "satellite tile + similarity map"))
     right = [_title(_trajectories(rows), "trajectories (local metres)")]
 

@@ -106,7 +106,7 @@ def test_the_recording_holds_every_entity_and_a_blueprint(refined):
         "errors/yaw_deg/fused",
     ):
         assert f"{root}/{entity}" in paths, entity
-    assert rc.RrdReader(str(rrd)).blueprints
+    assert rc.RrdReader(str(rrd)).blueprints()  # a method: the bare attribute is always truthy
     assert not rrd.with_name(rrd.name + ".partial").exists()
 
 
