@@ -159,7 +159,7 @@ def decode_image(msg: Any, msgtype: str) -> np.ndarray:
         raise ValueError(f"image encoding {msg.encoding!r}; expected one of mono8, {', '.join(_ENCODINGS)}")
     channels, conversion = _ENCODINGS[msg.encoding]
     pixels = np.ascontiguousarray(rows[:, : w * channels].reshape(h, w, channels))
-    return pixels if conversion is None else cv2.cvtColor(pixels, conversion)
+    return pixels.copy() if conversion is None else cv2.cvtColor(pixels, conversion)  # a copy: the message's buffer is read-only
 
 
 def decode_point_cloud(msg: Any) -> np.ndarray:

@@ -468,7 +468,8 @@ def fuse_command(
                     f"{int(fused['outliers_rejected'])} of {int(fused['outliers'])} outliers, {int(fused['inliers_lost'])} inliers lost"
                 )
         typer.echo(
-            f"wrote fused.tum, fused.kitti, covariances.npy, config.json{', metrics.json' if result.metrics else ''} to {result.out}"
+            f"wrote fused.tum, fused.kitti, covariances.npy, config.json{', metrics.json' if result.metrics else ''} "
+            f"(and local_frame.json, fused_wgs84.csv, fused.geojson where the input states its local frame) to {result.out}"
         )
 
 
@@ -497,7 +498,8 @@ def _print_refine_result(result) -> None:
             )
     typer.echo(f"registered {result.registered_now} frames now, {len(result.measurements) - result.registered_now} from the cache")
     typer.echo(
-        f"wrote fused.tum, fused.kitti, local_frame.json, covariances.npy, frames.csv, measurements.jsonl, similarity_maps.npz, "
+        f"wrote fused.tum, fused.kitti, local_frame.json, fused_wgs84.csv, fused.geojson, covariances.npy, frames.csv, "
+        f"measurements.jsonl, similarity_maps.npz, "
         f"trajectories.png, config.json{', metrics.json, table.txt, errors.png, consistency.png' if fused else ''} to {result.out}"
     )
     if result.recording is not None:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fusion.geo_export import write_geo_outputs
 from fusion.graph import FusionResult, GraphConfig, correlation_figures, fuse_incremental, fuse_sequences, gps_odometry_poses
 from fusion.measurement_io import FACTOR_COVARIANCES, factor_covariance, read_measurements
 from fusion.metrics import comparison_rows
@@ -182,6 +183,7 @@ def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: Gra
     atomic_write_bytes(out / "covariances.npy", buffer.getvalue())
     if seq.local_frame is not None:
         write_local_frame(out / "local_frame.json", seq.local_frame)
+        write_geo_outputs(out, seq.times_s, result.poses, result.covariances, seq.local_frame)
     if seq.gt is None:
         return FuseOutputs(out, None)
     n, relative = len(seq.gt), seq.relative

@@ -11,7 +11,8 @@ Every input is opened and checked before the first frame is registered, so a bad
 4. ``_write_measurements``: ``measurements.jsonl`` and ``similarity_maps.npz``.
 5. ``_compute_odometry``: KISS-ICP on the lidar, OXTS dead reckoning, or a trajectory file (cached).
 6. ``_fuse``: the GTSAM factor graph (``fusion.graph``).
-7. ``_write_trajectories``: ``fused.tum``, ``fused.kitti``, ``local_frame.json``, ``covariances.npy``, ``frames.csv``.
+7. ``_write_trajectories``: ``fused.tum``, ``fused.kitti``, ``local_frame.json``, ``covariances.npy``, ``frames.csv``,
+   ``fused_wgs84.csv`` and ``fused.geojson`` (``fusion.geo_export``: latitude, longitude, heading in true ENU).
 8. ``_evaluate``: with ground truth, ``metrics.json``, ``table.txt``, ``errors.png``, ``consistency.png``.
 9. ``_write_plots``, ``_write_config`` (the whole effective config), ``_write_recording`` (rerun).
 """
@@ -32,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from fusion.calibration import Calibration, load_calibration, measurement_nees
+from fusion.geo_export import write_geo_outputs
 from fusion.graph import CORRELATED_ERRORS, FusionResult, GraphConfig, correlation_figures, fuse, gps_odometry_poses
 from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
 from fusion.measurement_io import FACTOR_COVARIANCES, MeasurementRecord, write_measurements
@@ -609,6 +611,11 @@ class RefinePipeline:
     def _write_trajectories(self) -> None:
         write_trajectories(self.out, self.fused.poses, self.times, self.inputs.log.local_frame)
         write_covariances(self.out / "covariances.npy", self.fused.covariances)
+        inlier = np.full(self.inputs.frames, np.nan)
+        for m in self.measurements:
+            inlier[m.frame] = float(m.inlier)
+        frame = self.inputs.log.local_frame
+        write_geo_outputs(self.out, self.times, self.fused.poses, self.fused.covariances, frame, {"inlier": inlier})
         write_frames_csv(self.out / "frames.csv", self.times, self.priors, self.fused, {m.frame: m for m in self.measurements}, self.gt)
 
     # 8. Against ground truth
