@@ -1,28 +1,28 @@
-"""GeoTIFF orthophotos: pixels and their georeference (pixel-scale + tiepoint, or a transformation matrix).
+"""GeoTIFF orthophotos through rasterio (GDAL): any CRS GDAL reads (EPSG codes, WKT, PROJ), Cloud-Optimized
+GeoTIFFs and their overviews, windowed reads, so a map of any size is read a tile at a time.
 
 Continuous raster coordinates put (0, 0) at the top-left *corner* of the top-left pixel; the centre of
 pixel (row r, col c) is at (c + 0.5, r + 0.5). ``affine_crs_from_px`` maps [col, row, 1] to the CRS's
-(x, y), whatever the raster type (PixelIsArea or PixelIsPoint) the file declares.
+(x, y) whatever raster type (PixelIsArea or PixelIsPoint) the file declares: GDAL reads the declaration.
 """
 
 from __future__ import annotations
 
-import zlib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
-import tifffile
+import rasterio
 from pyproj import CRS
 from pyproj.exceptions import CRSError
+from rasterio.enums import Resampling
+from rasterio.errors import NotGeoreferencedWarning, RasterioError
+from rasterio.transform import Affine
+from rasterio.windows import Window
 
 from sequences.errors import DataError
 from sequences.files import atomic_write
-
-_PIXEL_SCALE, _TIEPOINT, _TRANSFORMATION, _GEOKEYS = 33550, 33922, 34264, 34735
-_PROJECTED_CRS_KEY, _GEOGRAPHIC_CRS_KEY, _RASTER_TYPE_KEY = 3072, 2048, 1025
-_USER_DEFINED = 32767
 
 
 @dataclass(frozen=True)
@@ -44,98 +44,125 @@ class Georeference:
         return Ai[0, 0] * x + Ai[0, 1] * y + Ai[0, 2], Ai[1, 0] * x + Ai[1, 1] * y + Ai[1, 2]
 
 
-def _geokeys(values: tuple[int, ...]) -> dict[int, int]:
-    """GeoKeyDirectory (header + 4 shorts per key) -> {key id: value} for keys stored inline."""
-    keys = {}
-    count = values[3]
-    for i in range(count):
-        key, location, _, value = values[4 + 4 * i : 8 + 4 * i]
-        if location == 0:
-            keys[key] = value
-    return keys
+def open_raster(path: Path) -> rasterio.DatasetReader:
+    """Open a GeoTIFF for reading; a DataError naming the file where GDAL cannot."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "GeoTIFF not found")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            return rasterio.open(path)
+    except RasterioError as e:
+        raise DataError(path, f"not a readable GeoTIFF ({e})") from None
+
+
+def georeference_of(dataset: rasterio.DatasetReader, path: Path) -> Georeference:
+    """The CRS (as pyproj reads GDAL's WKT) and pixel -> CRS affine of an open raster."""
+    if dataset.crs is None:
+        raise DataError(path, "no georeference (the file states no CRS; expected a GeoTIFF with its CRS and geotransform)")
+    if dataset.transform == Affine.identity() and not dataset.gcps[0]:
+        raise DataError(path, "no georeference (the file states a CRS but no geotransform)")
+    if dataset.gcps[0] and dataset.transform == Affine.identity():
+        raise DataError(path, "georeferenced by ground control points only; warp it to a geotransform first (gdalwarp)")
+    try:
+        crs = CRS.from_wkt(dataset.crs.to_wkt())
+    except (CRSError, RasterioError) as e:
+        raise DataError(path, f"a CRS pyproj does not read ({e})") from None
+    if not (crs.is_projected or crs.is_geographic):  # GDAL's LOCAL_CS: what an unknown EPSG code reads as
+        raise DataError(path, f"its CRS ({crs.name}) is not tied to the Earth (an unknown or user-defined EPSG code?)")
+    t = dataset.transform
+    return Georeference(crs, np.array([[t.a, t.b, t.c], [t.d, t.e, t.f]], np.float64))
 
 
 def read_georeference(path: Path) -> Georeference:
     """Read the CRS and pixel -> CRS affine of a GeoTIFF; errors name the file and what is missing."""
-    path = Path(path)
+    with open_raster(path) as dataset:
+        return georeference_of(dataset, Path(path))
+
+
+def check_pixels(dataset: rasterio.DatasetReader, path: Path) -> tuple[int, ...]:
+    """The band indexes that give RGB (grey: one band, used three times); 8-bit pixels required."""
+    if any(dtype != "uint8" for dtype in dataset.dtypes):
+        raise DataError(path, f"expected 8-bit pixels, found {', '.join(sorted(set(dataset.dtypes)))}")
+    if dataset.count >= 3:
+        return (1, 2, 3)
+    if dataset.count in (1, 2):  # grey, or grey and alpha
+        return (1, 1, 1)
+    raise DataError(path, f"expected an RGB or grey raster, found {dataset.count} bands")
+
+
+def check_readable(dataset: rasterio.DatasetReader, path: Path) -> None:
+    """Read the first and the last block of every band: a truncated file (the usual damage) fails here, in
+    milliseconds, before any work starts, and not at the first tile that reaches its end."""
+    rows, cols = dataset.block_shapes[0]
+    last_col, last_row = (dataset.width - 1) // cols, (dataset.height - 1) // rows
+    for block_row, block_col in ((0, 0), (last_row, last_col)):
+        window = dataset.block_window(1, block_row, block_col)
+        try:
+            dataset.read(window=window)
+        except RasterioError as e:
+            raise DataError(path, f"GeoTIFF pixels do not decode ({e}); the file may be truncated") from None
+
+
+def read_window(
+    dataset: rasterio.DatasetReader, path: Path, bands: tuple[int, ...], window_colrow: tuple[int, int, int, int], decimation: int = 1
+) -> np.ndarray:
+    """Pixels of the window (col0, row0, width, height), every ``decimation``-th pixel's area average (GDAL takes an
+    overview where the file has one) -> (ceil(height / d), ceil(width / d), 3) uint8 RGB."""
+    c0, r0, w, h = window_colrow
+    out_hw = (-(-h // decimation), -(-w // decimation))
     try:
-        with tifffile.TiffFile(path) as tif:
-            tags = {tag.code: tag.value for tag in tif.pages[0].tags.values()}
-    except (OSError, tifffile.TiffFileError) as e:
-        raise DataError(path, f"not a readable TIFF ({e})") from None
-    if _GEOKEYS not in tags or (_TRANSFORMATION not in tags and not (_PIXEL_SCALE in tags and _TIEPOINT in tags)):
-        raise DataError(path, "no georeference (expected GeoKeyDirectory and ModelPixelScale+ModelTiepoint or ModelTransformation)")
-    keys = _geokeys(tuple(tags[_GEOKEYS]))
-    code = keys.get(_PROJECTED_CRS_KEY, keys.get(_GEOGRAPHIC_CRS_KEY))
-    if code is None or code == _USER_DEFINED:
-        raise DataError(path, "the GeoTIFF's CRS is not an EPSG code (user-defined CRSs are not supported)")
-    try:
-        crs = CRS.from_epsg(code)
-    except CRSError:
-        raise DataError(path, f"unknown CRS EPSG:{code} (pyproj does not know it)") from None
-    if not crs.is_projected:
-        raise DataError(path, f"CRS EPSG:{code} is not a projected CRS in metres (reproject the orthophoto first)")
-    if _TRANSFORMATION in tags:
-        M = np.asarray(tags[_TRANSFORMATION], dtype=np.float64).reshape(4, 4)
-        A = np.array([[M[0, 0], M[0, 1], M[0, 3]], [M[1, 0], M[1, 1], M[1, 3]]])
-    else:
-        sx, sy = tags[_PIXEL_SCALE][:2]
-        i, j, _, x, y, _ = tags[_TIEPOINT][:6]
-        A = np.array([[sx, 0.0, x - sx * i], [0.0, -sy, y + sy * j]])
-    if keys.get(_RASTER_TYPE_KEY, 1) == 2:  # PixelIsPoint: the tiepoint names a pixel centre
-        A[:, 2] -= 0.5 * (A[:, 0] + A[:, 1])
-    return Georeference(crs, A)
+        pixels = dataset.read(
+            list(bands),
+            window=Window(c0, r0, w, h),
+            out_shape=(len(bands),) + out_hw,
+            resampling=Resampling.average if decimation > 1 else Resampling.nearest,
+        )
+    except RasterioError as e:
+        raise DataError(path, f"GeoTIFF pixels do not decode ({e}); the file may be truncated") from None
+    return np.ascontiguousarray(np.moveaxis(pixels, 0, -1))
 
 
 def read_geotiff_pixels(path: Path) -> np.ndarray:
-    """-> (H, W, 3) uint8 RGB (grey repeated, alpha dropped)."""
+    """The whole raster -> (H, W, 3) uint8 RGB (grey repeated, alpha dropped). For small maps: a city's does not fit."""
     path = Path(path)
-    try:
-        image = tifffile.imread(path)
-    except (zlib.error, EOFError, IndexError, OSError) as e:  # a truncated or damaged file
-        raise DataError(path, f"GeoTIFF pixels do not decode ({e}); the file may be truncated") from None
-    except (ValueError, tifffile.TiffFileError):  # a codec tifffile lacks (JPEG): libtiff in OpenCV has it
-        previous = cv2.utils.logging.getLogLevel()
-        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # libtiff warns about GeoTIFF tags
-        try:
-            bgr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        finally:
-            cv2.utils.logging.setLogLevel(previous)
-        if bgr is None:
-            raise DataError(
-                path, "GeoTIFF pixels do not decode; the file may be truncated or use a codec neither tifffile nor OpenCV reads"
-            ) from None
-        image = bgr if bgr.ndim == 2 else cv2.cvtColor(bgr[:, :, :3], cv2.COLOR_BGR2RGB)
-    if image.dtype != np.uint8:
-        raise DataError(path, f"expected 8-bit pixels, found {image.dtype}")
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if image.ndim != 3 or image.shape[2] < 3:
-        raise DataError(path, f"expected an RGB or grey raster, found shape {image.shape}")
-    return np.ascontiguousarray(image[:, :, :3])
+    with open_raster(path) as dataset:
+        bands = check_pixels(dataset, path)
+        return read_window(dataset, path, bands, (0, 0, dataset.width, dataset.height))
 
 
-def write_geotiff(path: Path, rgb: np.ndarray, epsg: int, top_left_xy: tuple[float, float], metres_per_pixel: float) -> Path:
-    """Write a north-up (H, W, 3) uint8 raster in a projected EPSG CRS, deflate-compressed, tiled, atomically."""
+def write_geotiff(
+    path: Path, rgb: np.ndarray, crs: int | str, top_left_xy: tuple[float, float], metres_per_pixel: float, overviews: bool = False
+) -> Path:
+    """Write a north-up (H, W[, 3]) uint8 raster in a projected CRS (an EPSG code or any string pyproj reads),
+    deflate-compressed, tiled 256 x 256, atomically; ``overviews`` adds 2x..32x averaged overviews."""
     rgb = np.ascontiguousarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim not in (2, 3):
         raise ValueError(f"write_geotiff({path}): expected (H, W[, 3]) uint8, got {rgb.shape} {rgb.dtype}")
+    bands = rgb[None] if rgb.ndim == 2 else np.moveaxis(rgb, -1, 0)
     x0, y0 = top_left_xy
-    geokeys = (1, 1, 0, 3, 1024, 0, 1, 1, 1025, 0, 1, 1, 3072, 0, 1, int(epsg))
-    extratags = [
-        (_PIXEL_SCALE, "d", 3, (metres_per_pixel, metres_per_pixel, 0.0), False),
-        (_TIEPOINT, "d", 6, (0.0, 0.0, 0.0, float(x0), float(y0), 0.0), False),
-        (_GEOKEYS, "H", len(geokeys), geokeys, False),
-    ]
+    crs_text = CRS.from_user_input(f"EPSG:{crs}" if isinstance(crs, int) else crs).to_wkt()
+    profile = dict(
+        driver="GTiff",
+        width=bands.shape[2],
+        height=bands.shape[1],
+        count=bands.shape[0],
+        dtype="uint8",
+        crs=rasterio.crs.CRS.from_wkt(crs_text),
+        transform=Affine(metres_per_pixel, 0.0, float(x0), 0.0, -metres_per_pixel, float(y0)),
+        compress="deflate",
+        tiled=True,
+        blockxsize=256,
+        blockysize=256,
+        photometric="RGB" if bands.shape[0] == 3 else "MINISBLACK",
+    )
 
     def write(tmp: Path) -> None:
-        tifffile.imwrite(
-            tmp,
-            rgb,
-            photometric="rgb" if rgb.ndim == 3 else "minisblack",
-            compression="zlib",
-            tile=(256, 256),
-            extratags=extratags,
-        )
+        with rasterio.open(tmp, "w", **profile) as dst:
+            dst.write(bands)
+            if overviews:
+                factors = [f for f in (2, 4, 8, 16, 32) if min(bands.shape[1:]) // f >= 64]
+                dst.build_overviews(factors, Resampling.average)
 
     return atomic_write(Path(path), write)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from sequences.errors import DataError
-from sequences.geotiff import Georeference, read_georeference, read_geotiff_pixels
+from sequences.geotiff import Georeference, check_pixels, check_readable, georeference_of, open_raster, read_window
 from sequences.images import read_rgb
 from sequences.local_frame import LocalFrame
 
@@ -161,27 +161,47 @@ def _size_hw(size_px: int | tuple[int, int]) -> tuple[int, int]:
 
 
 class GeoTiffMap(SatelliteMap):
-    """A georeferenced orthophoto in any projected CRS, cut into local-frame tiles through pyproj.
+    """A georeferenced orthophoto in any CRS GDAL reads, cut into local-frame tiles through pyproj.
 
-    The local -> raster mapping is fitted as an affine on a grid of exactly transformed control points
-    over each tile (the residual over a 100 m tile is far below a millimetre); tiles whose fit is worse
-    than ``max_affine_error_px`` are refused rather than silently misplaced.
+    Pixels are read per tile (a window of the file, from an overview where the tile is coarser than the map
+    and the file has one), so memory does not grow with the map. The local -> raster mapping is fitted as an
+    affine on a grid of exactly transformed control points over each tile (the residual over a 100 m tile is
+    far below a millimetre); tiles whose fit is worse than ``max_affine_error_px`` are refused rather than
+    silently misplaced.
     """
 
     def __init__(self, path: Path, local_frame: LocalFrame, max_affine_error_px: float = 0.05) -> None:
         self.path = Path(path)
-        if not self.path.is_file():
-            raise DataError(self.path, "GeoTIFF not found")
         self.name = self.path.name
         self.local_frame = local_frame
-        self.georeference: Georeference = read_georeference(self.path)
-        self.image = read_geotiff_pixels(self.path)
+        with open_raster(self.path) as dataset:
+            self.georeference: Georeference = georeference_of(dataset, self.path)
+            self._bands = check_pixels(dataset, self.path)
+            check_readable(dataset, self.path)
+            self._size_hw = (int(dataset.height), int(dataset.width))
+            self.overview_factors: list[int] = list(dataset.overviews(1))
+        self._dataset = None
         self._to_crs = local_frame.transformer_to(self.georeference.crs)
         self.max_affine_error_px = max_affine_error_px
 
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_dataset"] = None  # an open GDAL dataset does not pickle: a worker opens its own
+        return state
+
+    def _open(self):
+        if self._dataset is None:
+            self._dataset = open_raster(self.path)
+        return self._dataset
+
     @property
     def size_hw(self) -> tuple[int, int]:
-        return int(self.image.shape[0]), int(self.image.shape[1])
+        return self._size_hw
+
+    def read_pixels(self) -> np.ndarray:
+        """The whole raster, (H, W, 3) uint8 RGB: for a small map only."""
+        h, w = self._size_hw
+        return read_window(self._open(), self.path, self._bands, (0, 0, w, h))
 
     def en_to_raster_px(self, east_m: np.ndarray, north_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Local (east, north) -> continuous raster coordinates (col, row), exactly through pyproj."""
@@ -195,10 +215,9 @@ class GeoTiffMap(SatelliteMap):
         return np.asarray(east), np.asarray(north)
 
     def extent_m(self) -> tuple[float, float]:
-        """(width, height) of the raster in metres along its own axes."""
-        A = self.georeference.affine_crs_from_px
-        h, w = self.size_hw
-        return float(np.hypot(A[0, 0], A[1, 0]) * w), float(np.hypot(A[0, 1], A[1, 1]) * h)
+        """(width, height) of the raster in local metres, along its top and left edges."""
+        corners = self.bounds_en()
+        return float(np.hypot(*(corners[1] - corners[0]))), float(np.hypot(*(corners[3] - corners[0])))
 
     def bounds_en(self) -> np.ndarray:
         """(4, 2) local east/north of the raster's outer corners (top-left, top-right, bottom-right, bottom-left)."""
@@ -232,7 +251,32 @@ class GeoTiffMap(SatelliteMap):
                 f"a {grid.size_hw[1]}x{grid.size_hw[0]} px tile at {metres_per_pixel} m/px centred on "
                 f"east {centre_en[0]:.1f} m, north {centre_en[1]:.1f} m extends outside the map",
             )
-        return SatelliteTile(warp_to_tile(self.image, self._fit_affine(grid), grid), grid)
+        A = self._fit_affine(grid)  # raster corner coordinates from local (east, north)
+        window, decimation = self._window_for(A, grid)
+        if window is None:  # wholly outside the map
+            return SatelliteTile(np.zeros(grid.size_hw + (3,), np.uint8), grid)
+        c0, r0, w, h = window
+        pixels = read_window(self._open(), self.path, self._bands, window, decimation)
+        A_window = A.copy()
+        A_window[:, 2] -= (c0, r0)
+        A_window[0] *= pixels.shape[1] / w  # window corner coordinates -> read-pixel corner coordinates
+        A_window[1] *= pixels.shape[0] / h
+        return SatelliteTile(warp_to_tile(pixels, A_window, grid), grid)
+
+    def _window_for(self, A_px_from_en: np.ndarray, grid: TileGrid) -> tuple[tuple[int, int, int, int] | None, int]:
+        """The raster window (col0, row0, width, height) a tile reads, clipped to the raster, and the decimation
+        that brings the raster to at most twice the tile's resolution."""
+        corners = grid.corners_en()
+        cols, rows = A_px_from_en @ np.vstack([corners.T, np.ones(4)])
+        scale = float(np.sqrt(abs(np.linalg.det(A_px_from_en[:, :2])))) * grid.metres_per_pixel  # raster px per tile px
+        decimation = max(1, int(scale // 2))
+        pad = 4 + 4 * int(np.ceil(scale))  # the bilinear taps and the anti-aliasing blur reach this far
+        h, w = self.size_hw
+        c0, r0 = max(int(np.floor(cols.min())) - pad, 0), max(int(np.floor(rows.min())) - pad, 0)
+        c1, r1 = min(int(np.ceil(cols.max())) + pad, w), min(int(np.ceil(rows.max())) + pad, h)
+        if c1 <= c0 or r1 <= r0:
+            return None, decimation
+        return (c0, r0, c1 - c0, r1 - r0), decimation
 
 
 class TileFolderMap(SatelliteMap):

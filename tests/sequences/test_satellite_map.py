@@ -45,7 +45,7 @@ def test_vienna_geotiff_extent(vienna_geotiff):
 def test_vienna_crop_at_lat_lon_lands_where_the_georeference_says(vienna_geotiff):
     frame = _vienna_frame()
     m = GeoTiffMap(vienna_geotiff, frame)
-    image = m.image
+    image = m.read_pixels()
     to_crs = Transformer.from_crs("EPSG:4326", "EPSG:31256", always_xy=True)
     for lat, lon in [
         (frame.origin_lat_deg + 0.0009, frame.origin_lon_deg - 0.0011),
@@ -83,7 +83,7 @@ def test_written_geotiff_reads_back_exactly(tmp_path):
     assert ref.crs.to_epsg() == 32632
     np.testing.assert_allclose(ref.px_to_crs(0.0, 0.0), (x0 - 50.0, y0 + 40.0))
     m = GeoTiffMap(path, frame)
-    np.testing.assert_array_equal(m.image, rgb)
+    np.testing.assert_array_equal(m.read_pixels(), rgb)
     # The origin (lat 49, lon 8.5) is raster point (250, 200) (continuous coordinates).
     col, row = m.en_to_raster_px(0.0, 0.0)
     assert col == pytest.approx(250.0, abs=1e-6) and row == pytest.approx(200.0, abs=1e-6)
@@ -94,9 +94,11 @@ def test_geotiff_without_georeference_or_with_unknown_crs(tmp_path):
     tifffile.imwrite(plain, np.zeros((8, 8, 3), np.uint8), photometric="rgb")
     with pytest.raises(DataError, match=r"plain\.tif: no georeference"):
         read_georeference(plain)
-    bogus = tmp_path / "bogus.tif"
-    write_geotiff(bogus, np.zeros((8, 8, 3), np.uint8), 9999, (0.0, 0.0), 1.0)
-    with pytest.raises(DataError, match=r"bogus\.tif: unknown CRS EPSG:9999"):
+    bogus = tmp_path / "bogus.tif"  # GeoKeys naming EPSG:9999, which does not exist
+    geokeys = (1, 1, 0, 3, 1024, 0, 1, 1, 1025, 0, 1, 1, 3072, 0, 1, 9999)
+    tags = [(33550, "d", 3, (1.0, 1.0, 0.0), False), (33922, "d", 6, (0.0,) * 6, False), (34735, "H", len(geokeys), geokeys, False)]
+    tifffile.imwrite(bogus, np.zeros((8, 8, 3), np.uint8), photometric="rgb", extratags=tags)
+    with pytest.raises(DataError, match=r"bogus\.tif: its CRS .* is not tied to the Earth"):
         read_georeference(bogus)
 
 
@@ -118,10 +120,24 @@ def test_tile_folder_map_serves_from_nearest_tile(tmp_path):
         m.cut_tile((30.0, 0.0), 100, 0.5)
 
 
-def test_geographic_geotiff_is_refused_with_reason(tmp_path):
-    path = write_geotiff(tmp_path / "geo.tif", np.zeros((8, 8, 3), np.uint8), 4326, (8.0, 49.0), 1e-5)
-    with pytest.raises(DataError, match="not a projected CRS"):
-        read_georeference(path)
+def test_geographic_and_wkt_geotiffs_cut_where_their_georeference_says(tmp_path):
+    """A map in lat/lon (EPSG:4326) and one whose CRS is WKT only (no EPSG code): the local origin lands on the raster
+    point the georeference puts it at, computed here by hand."""
+    frame = LocalFrame(49.0, 8.5)
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 255, (200, 300, 3), dtype=np.uint8)
+    geo = GeoTiffMap(write_geotiff(tmp_path / "geo.tif", rgb, 4326, (8.499, 49.0005), 1e-5), frame)
+    col, row = geo.en_to_raster_px(0.0, 0.0)
+    assert col == pytest.approx(100.0, abs=1e-6) and row == pytest.approx(50.0, abs=1e-6)  # 0.001 deg east, 0.0005 deg south
+    width_m, height_m = geo.extent_m()
+    assert width_m == pytest.approx(300 * 1e-5 * 111_320 * np.cos(np.radians(49.0)), rel=2e-3)
+    wkt = "+proj=tmerc +lat_0=49 +lon_0=8.5 +k=0.9996 +x_0=500000 +y_0=0 +ellps=GRS80 +units=m +no_defs"
+    custom = GeoTiffMap(write_geotiff(tmp_path / "wkt.tif", rgb, wkt, (500000.0 - 30.0, 20.0), 0.2), frame)
+    assert read_georeference(custom.path).crs.to_epsg() is None
+    col, row = custom.en_to_raster_px(0.0, 0.0)
+    assert col == pytest.approx(30.0 / 0.2, abs=0.05) and row == pytest.approx(20.0 / 0.2, abs=0.05)  # k=0.9996 near the origin
+    tile = custom.cut_tile((0.0, 0.0), 20, 0.2)
+    np.testing.assert_array_less(np.abs(tile.image.astype(int) - rgb[90:110, 140:160]).mean(), 25)
 
 
 def test_tiles_may_reach_outside_the_map_when_asked(vienna_geotiff, tmp_path):
