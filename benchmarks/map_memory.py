@@ -66,13 +66,12 @@ def write_map(path: Path, size_px: int) -> Path:
 
 def measure(path: Path, mode: str, tiles: int) -> dict[str, float]:
     """Run in a child process: cut the tiles and report this process's peak RSS (MiB) and the time per tile (ms)."""
+    import rasterio
     from pyproj import Transformer
 
     from sequences.geotiff import read_geotiff_pixels
     from sequences.local_frame import LocalFrame
     from sequences.satellite_map import GeoTiffMap
-
-    import rasterio
 
     with rasterio.open(path) as src:
         size = src.width
