@@ -500,7 +500,8 @@ def _print_refine_result(result) -> None:
     typer.echo(
         f"wrote fused.tum, fused.kitti, local_frame.json, fused_wgs84.csv, fused.geojson, covariances.npy, frames.csv, "
         f"measurements.jsonl, similarity_maps.npz, "
-        f"trajectories.png, config.json{', metrics.json, table.txt, errors.png, consistency.png' if fused else ''} to {result.out}"
+        f"trajectories.png, similarity.png, config.json{', metrics.json, table.txt, errors.png, consistency.png, nees.png' if fused else ''} "
+        f"to {result.out}"
     )
     if result.recording is not None:
         typer.echo(f"rerun recording: {result.recording} (open it with: g2s view {result.recording})")

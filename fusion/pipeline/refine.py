@@ -13,8 +13,8 @@ Every input is opened and checked before the first frame is registered, so a bad
 6. ``_fuse``: the GTSAM factor graph (``fusion.graph``).
 7. ``_write_trajectories``: ``fused.tum``, ``fused.kitti``, ``local_frame.json``, ``covariances.npy``, ``frames.csv``,
    ``fused_wgs84.csv`` and ``fused.geojson`` (``fusion.geo_export``: latitude, longitude, heading in true ENU).
-8. ``_evaluate``: with ground truth, ``metrics.json``, ``table.txt``, ``errors.png``, ``consistency.png``.
-9. ``_write_plots``, ``_write_config`` (the whole effective config), ``_write_recording`` (rerun).
+8. ``_evaluate``: with ground truth, ``metrics.json``, ``table.txt``, ``errors.png``, ``consistency.png``, ``nees.png``.
+9. ``_write_plots`` (``trajectories.png``, ``similarity.png``: a mid-drive keyframe's similarity map), ``_write_config`` (the whole effective config), ``_write_recording`` (rerun).
 """
 
 from __future__ import annotations
@@ -48,7 +48,13 @@ from fusion.odometry import (
     relative_poses,
 )
 from fusion.pipeline import registration_cache as cache
-from fusion.viz.plots import write_consistency_plot, write_error_curves, write_trajectory_plot
+from fusion.viz.plots import (
+    write_consistency_plot,
+    write_error_curves,
+    write_nees_plot,
+    write_similarity_plot,
+    write_trajectory_plot,
+)
 from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
 from localizer.config import HEADINGS, HEADINGS_FROM_TILE_PIXELS, from_dict, load_config
 from localizer.correlation import CorrelationGrid
@@ -648,6 +654,7 @@ class RefinePipeline:
         atomic_write_text(self.out / "table.txt", format_table(self.metrics) + "\n")
         write_error_curves(self.out / "errors.png", self.estimates, self.gt)
         write_consistency_plot(self.out / "consistency.png", self.fused.poses, self.fused.covariances, self.gt)
+        write_nees_plot(self.out / "nees.png", self.times, self.fused.poses, self.fused.covariances, self.gt)
 
     # 9. Plots, config, recording
     def _write_plots(self) -> None:
@@ -656,6 +663,10 @@ class RefinePipeline:
             self.inputs.satellite,
             {"ground_truth": self.gt, "gps_prior": self.priors, "per_frame": self.estimates["per_frame"], "fused": self.fused.poses},
         )
+        j = len(self.maps.frames) // 2  # a keyframe mid-drive; g2s view shows every frame's
+        frame, centre, g = int(self.maps.frames[j]), self.maps.tile_centre_en[j], self.maps.grid
+        truth = None if self.gt is None else tuple(self.gt[frame, :2] - centre)
+        write_similarity_plot(self.out / "similarity.png", self.maps.maps[j], g.metres_per_cell, (g.crop_row, g.crop_col), truth)
 
     def _write_config(self) -> None:
         atomic_write_text(self.out / CONFIG_NAME, json.dumps(self.effective_config(), indent=2) + "\n")

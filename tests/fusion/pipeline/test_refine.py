@@ -62,6 +62,11 @@ def test_refine_writes_the_trajectory_table_csv_plots_and_maps(refined):
         "config.json",
         "trajectories.png",
         "errors.png",
+        "consistency.png",
+        "nees.png",
+        "similarity.png",
+        "fused_wgs84.csv",
+        "fused.geojson",
     ):
         assert (out / name).is_file(), name
     assert np.load(out / "covariances.npy").shape == (FRAMES, 3, 3)
