@@ -24,6 +24,9 @@ from rasterio.windows import Window
 from sequences.errors import DataError
 from sequences.files import atomic_write
 
+#: GDAL's block cache while g2s reads a map (its default, 5 % of RAM, would hold a city's map after one pass).
+BLOCK_CACHE_MB = 64
+
 
 @dataclass(frozen=True)
 class Georeference:
@@ -113,12 +116,13 @@ def read_window(
     c0, r0, w, h = window_colrow
     out_hw = (-(-h // decimation), -(-w // decimation))
     try:
-        pixels = dataset.read(
-            list(bands),
-            window=Window(c0, r0, w, h),
-            out_shape=(len(bands),) + out_hw,
-            resampling=Resampling.average if decimation > 1 else Resampling.nearest,
-        )
+        with rasterio.Env(GDAL_CACHEMAX=BLOCK_CACHE_MB * 2**20):
+            pixels = dataset.read(
+                list(bands),
+                window=Window(c0, r0, w, h),
+                out_shape=(len(bands),) + out_hw,
+                resampling=Resampling.average if decimation > 1 else Resampling.nearest,
+            )
     except RasterioError as e:
         raise DataError(path, f"GeoTIFF pixels do not decode ({e}); the file may be truncated") from None
     return np.ascontiguousarray(np.moveaxis(pixels, 0, -1))
