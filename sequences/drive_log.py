@@ -80,6 +80,10 @@ class DriveLog(ABC):
     def sensors(self) -> tuple[str, ...]:
         """Names of the sensors this log holds, e.g. ``("image_02", "oxts", "velodyne_points")``."""
 
+    def heights_m(self) -> np.ndarray | None:
+        """(N,) the body's height in metres above the first frame's, from the log's own GNSS altitude; None without."""
+        return None
+
     @property
     def has_ground_truth(self) -> bool:
         return self.ground_truth_poses() is not None

@@ -195,6 +195,15 @@ class KittiRawLog(DriveLog):
         c = self.calibration
         return f"{self.camera}, {c.image_size_wh[0]}x{c.image_size_wh[1]} px, fx {c.K[0, 0]:.2f} px"
 
+    def heights_m(self) -> np.ndarray | None:
+        """Altitude above frame 0's from ``oxts_noisy/`` where the prior is read from it, else from ``oxts/``."""
+        alt = OXTS_INDEX["alt"]
+        if self.prior_source.startswith("file"):
+            values = _read_oxts_folder(self.drive_dir / NOISY_OXTS / "data", self._stems)[:, alt]
+        else:
+            values = self.oxts_values[:, alt]
+        return values - values[0]
+
     def image_path(self, index: int) -> Path:
         return self._image_paths[self._check_index(index)]
 

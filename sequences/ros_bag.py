@@ -431,6 +431,9 @@ class RosBagLog(DriveLog):
             self._local_frame = local_frame or LocalFrame(float(lat[0]), float(lon[0]))
         east, north = self._local_frame.to_local(lat, lon)
         yaw = self._yaw_of_body([m for _, m in imus], imu_topic)[imu_pick]
+        altitude = np.array([fixes[k][1].altitude for k in fix_pick], np.float64)
+        if not optional or getattr(self, "_altitude_m", None) is None:
+            self._altitude_m = altitude  # the prior's fixes where the bag has them, else the ground truth's
         if not optional:
             cov = np.array([np.asarray(fixes[k][1].position_covariance, np.float64).reshape(3, 3)[:2, :2] for k in fix_pick])
             known = np.array([fixes[k][1].position_covariance_type != 0 for k in fix_pick])
@@ -473,6 +476,11 @@ class RosBagLog(DriveLog):
 
     def prior_poses(self) -> np.ndarray | None:
         return self._prior
+
+    def heights_m(self) -> np.ndarray | None:
+        """Altitude above frame 0's, from the prior's NavSatFix (the ground truth's where the prior is simulated)."""
+        alt = getattr(self, "_altitude_m", None)
+        return None if alt is None or not np.all(np.isfinite(alt)) else alt - alt[0]
 
     def prior_position_covariances(self) -> np.ndarray | None:
         """(N, 2, 2) east/north covariance (m^2) of each frame's GNSS fix, NaN where the fix states none; None if simulated."""

@@ -99,9 +99,11 @@ def write_tum_trajectory(path: Path, poses: np.ndarray, timestamps_s: np.ndarray
     return atomic_write_text(Path(path), "\n".join(lines) + "\n")
 
 
-def planar_to_poses(xyyaw: np.ndarray) -> np.ndarray:
-    """(N, 3) [x, y, yaw] -> (N, 4, 4) poses in the plane z = 0."""
-    return np.stack([planar_to_matrix(p) for p in np.asarray(xyyaw, dtype=np.float64).reshape(-1, 3)])
+def planar_to_poses(xyyaw: np.ndarray, heights_m: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) [x, y, yaw] -> (N, 4, 4) poses, at z = ``heights_m`` (N,) where given, else in the plane z = 0."""
+    xyyaw = np.asarray(xyyaw, dtype=np.float64).reshape(-1, 3)
+    z = np.zeros(len(xyyaw)) if heights_m is None else np.nan_to_num(np.asarray(heights_m, np.float64).reshape(-1))
+    return np.stack([planar_to_matrix(p, float(h)) for p, h in zip(xyyaw, z)])
 
 
 def poses_to_planar(poses: np.ndarray) -> np.ndarray:

@@ -397,10 +397,10 @@ def write_similarity_maps(path: Path, maps: SimilarityMaps) -> Path:
     return atomic_write(path, write)
 
 
-def write_trajectories(out: Path, poses: np.ndarray, times_s: np.ndarray, local_frame=None) -> None:
-    """``fused.tum`` (local east/north, z = 0), ``fused.kitti`` (KITTI camera convention) and, for a log with
-    geography, ``local_frame.json`` (the frame's origin and projection)."""
-    write_tum_trajectory(out / "fused.tum", planar_to_poses(poses), times_s)
+def write_trajectories(out: Path, poses: np.ndarray, times_s: np.ndarray, local_frame=None, heights_m: np.ndarray | None = None) -> None:
+    """``fused.tum`` (local east/north; z the log's GNSS height above its first frame where it has one, else 0),
+    ``fused.kitti`` (KITTI camera convention, planar) and, for a log with geography, ``local_frame.json``."""
+    write_tum_trajectory(out / "fused.tum", planar_to_poses(poses, heights_m), times_s)
     write_kitti_trajectory(out / "fused.kitti", planar_to_kitti_camera_poses(poses))
     if local_frame is not None:
         write_local_frame(out / "local_frame.json", local_frame)
@@ -615,7 +615,9 @@ class RefinePipeline:
 
     # 7. Trajectories
     def _write_trajectories(self) -> None:
-        write_trajectories(self.out, self.fused.poses, self.times, self.inputs.log.local_frame)
+        heights = self.inputs.log.heights_m()
+        heights = None if heights is None else heights[: self.inputs.frames]
+        write_trajectories(self.out, self.fused.poses, self.times, self.inputs.log.local_frame, heights)
         write_covariances(self.out / "covariances.npy", self.fused.covariances)
         inlier = np.full(self.inputs.frames, np.nan)
         for m in self.measurements:

@@ -191,3 +191,16 @@ def test_a_log_without_ground_truth_reads_from_its_prior(kitti_raw_0001, tmp_pat
     assert "oxts" not in log.sensors
     with pytest.raises(DataError, match="simulated from ground truth"):
         KittiRawLog(drive, KittiRawOptions(prior="gps"))
+
+
+def test_heights_are_the_oxts_altitude_above_frame_0(kitti_raw_0001):
+    from sequences.trajectory_io import planar_to_poses
+
+    log = KittiRawLog(kitti_raw_0001)
+    alt = [float((kitti_raw_0001 / "oxts" / "data" / f"{i:010d}.txt").read_text().split()[2]) for i in (0, 50, 107)]
+    h = log.heights_m()
+    assert h.shape == (108,) and h[0] == 0.0
+    np.testing.assert_allclose(h[[50, 107]], [alt[1] - alt[0], alt[2] - alt[0]])
+    assert np.ptp(h) > 0.03  # 6 cm over the drive: the TUM output carries what the log has
+    poses = planar_to_poses(log.ground_truth_poses(), h)
+    np.testing.assert_allclose(poses[:, 2, 3], h)
