@@ -4,7 +4,7 @@
 
 For each size S it writes an S x S px RGB GeoTIFF at 0.2 m/px (EPSG:32632, tiled 256 x 256, deflate, with
 averaged overviews; a low-entropy pattern, so the file is small), then, in a fresh process each, measures the
-peak resident memory (``ru_maxrss``) and the time of
+peak resident memory (``VmHWM``) and the time of
 
 - ``windowed``: ``GeoTiffMap`` cutting ``--tiles`` 256-px tiles at 0.2 m/px along a line across the map (the
   registration's reads) and one 1600-px tile over the whole map at its coarsest (a trajectory plot's read);
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import tempfile
@@ -29,6 +28,15 @@ import numpy as np
 MPP = 0.2
 EPSG = 32632
 ORIGIN_XY = (500_000.0, 5_430_000.0)  # top-left corner, in UTM 32N (near Karlsruhe)
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory (VmHWM: per address space, so not inherited across fork and exec as
+    ``ru_maxrss`` is)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return float(line.split()[1]) / 1024
+    raise RuntimeError("no VmHWM in /proc/self/status (Linux only)")
 
 
 def write_map(path: Path, size_px: int) -> Path:
@@ -93,8 +101,7 @@ def measure(path: Path, mode: str, tiles: int) -> dict[str, float]:
     extent = size * MPP
     m.cut_tile((0.0, 0.0), 1600, extent / 1600 * 0.98)
     overview_s = time.perf_counter() - overview_start
-    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"peak_rss_mib": peak_mib, "ms_per_tile": 1000 * per_tile / tiles, "overview_s": overview_s}
+    return {"peak_rss_mib": peak_rss_mib(), "ms_per_tile": 1000 * per_tile / tiles, "overview_s": overview_s}
 
 
 def child(path: Path, mode: str, tiles: int) -> dict[str, float]:
@@ -109,15 +116,20 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 10000, 40000])
     parser.add_argument("--tiles", type=int, default=200)
     parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)
+    parser.add_argument("--write", nargs=2, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(measure(Path(args.child[0]), args.child[1], int(args.child[2]))))
+        return
+    if args.write:
+        write_map(Path(args.write[0]), int(args.write[1]))
         return
     baseline = child_baseline()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes:
-            path = write_map(Path(tmp) / f"map_{size}.tif", size)
+            path = Path(tmp) / f"map_{size}.tif"
+            subprocess.run([sys.executable, __file__, "--write", str(path), str(size)], check=True)  # its memory is not ours
             file_mib = path.stat().st_size / 2**20
             windowed = child(path, "windowed", args.tiles)
             whole = child(path, "whole", args.tiles) if size <= 10_000 else None
@@ -138,8 +150,8 @@ def main() -> None:
 
 def child_baseline() -> float:
     code = (
-        "import resource; import sequences.satellite_map, sequences.geotiff, pyproj, rasterio; "
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
+        "import sys; sys.path.insert(0, 'benchmarks'); import map_memory, sequences.satellite_map, sequences.geotiff, pyproj, rasterio; "
+        "print(map_memory.peak_rss_mib())"
     )
     return float(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.strip())
 
