@@ -32,7 +32,7 @@ ROW_COLOURS = {
     "per_frame": (0, 120, 255),
     "fused": (230, 40, 40),
     "odometry": (180, 180, 180),
-    "gps_odometry": (255, 165, 0),
+    "gps_odometry": (200, 60, 200),  # not the prior's orange: the two rows share a legend
 }
 
 PLOT_DPI = 100  # pixels per inch of every PNG (figure sizes below are in inches)

@@ -19,7 +19,8 @@ Entities (under ``<log name>/``):
   named and coloured like its row (``fusion.viz.plots.ROW_COLOURS``);
 - ``quality/<peak_ratio|entropy|mode_mass|inlier>`` (scalars) and ``quality/log`` (text): each measurement's quality.
 Every image and overlay sharing a view has an explicit draw order (``DRAW_ORDER``: higher on top). A blueprint lays
-these out and opens the viewer paused on the ``frame`` timeline, at its first frame. ``g2s view FILE`` opens a recording.
+these out and opens the viewer paused on the ``frame`` timeline (rerun 0.46 places the time cursor itself, at
+the last frame: the blueprint has no field for it). ``g2s view FILE`` opens a recording.
 """
 
 from __future__ import annotations
@@ -169,8 +170,8 @@ def _paused_time_panel_class():
 
 
 def time_panel(timeline: str = "frame", play_state: str = "paused", state: str = "collapsed"):
-    """The blueprint's time panel: on ``timeline``, ``play_state``. Paused, the viewer puts the time cursor at the
-    timeline's first time (the blueprint has no field for the cursor itself)."""
+    """The blueprint's time panel: on ``timeline``, ``play_state``. Where the time cursor starts is the viewer's
+    choice (rerun 0.46 puts it at the last time of a loaded recording; the blueprint has no field for it)."""
     import rerun.blueprint as rrb
 
     if "play_state" in inspect.signature(rrb.TimePanel.__init__).parameters:  # a rerun whose TimePanel takes it
@@ -421,7 +422,7 @@ class RerunRecorder:
         if extent is not None:
             lo, hi = extent
             span = float((hi - lo).max())
-            legend = np.array([[lo[0] + span / 8.0, -hi[1] + span / 20.0 * (k + 1)] for k in range(len(names))])
+            legend = np.array([[lo[0] + span / 8.0, -hi[1] + span / 12.0 * (k + 1)] for k in range(len(names))])
             s.log(
                 f"{root}/map2d/legend",
                 rr.Points2D(
@@ -545,7 +546,7 @@ class RerunRecorder:
                 colours.append(ROW_COLOURS.get(name, _DEFAULT_COLOUR))
         s.log(
             f"{root}/satellite/positions",
-            rr.Points2D(points, colors=colours, radii=3.0, labels=names, show_labels=False, draw_order=DRAW_ORDER["satellite/positions"]),
+            rr.Points2D(points, colors=colours, radii=6.0, labels=names, show_labels=False, draw_order=DRAW_ORDER["satellite/positions"]),
         )
 
 

@@ -242,7 +242,7 @@ def test_the_viewer_opens_paused_on_the_frame_timeline(recording):
     rrd, _, _ = recording
     panel = read_blueprint(rrd)["time_panel"]
     assert panel["timeline"] == "frame"
-    assert panel["play_state"] == 1  # rerun.blueprint.components.PlayState.Paused: the cursor starts at frame 0
+    assert panel["play_state"] == 1  # rerun.blueprint.components.PlayState.Paused (the viewer places the cursor)
 
 
 def test_the_tiny_recording_still_renders_headless(recording, tmp_path):
