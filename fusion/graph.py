@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, X
+from gtsam.symbol_shorthand import B, G, M, X
 
 from fusion.error_model import CorrelatedErrors, estimate_correlated_errors, road_frame_sigmas
 from fusion.odometry import OdometryNoise, compose_relative
@@ -35,8 +35,17 @@ class GraphConfig:
     # A measurement factor's covariance: core (a right registration's scatter, where the measurement has it; the
     # robust kernel stands for the wrong ones) or calibrated (the tail-widened Gaussian whose NEES averages 3).
     factor_covariance: str = "core"
-    gps_sigma_m: float = 3.0  # GPS/compass prior factors (refine --gps, the gps_odometry row): sigma per axis
+    gps_sigma_m: float = 3.0  # GPS/compass prior factors as independent ones (the gps_odometry row): sigma per axis
     gps_yaw_sigma_deg: float = 3.0
+    # A GPS track in the graph (GpsTrack): its position error a bias that wanders (first-order Gauss-Markov,
+    # a receiver's datasheet figures for consumer GNSS) plus white noise; its heading is not used.
+    gps_bias_sigma_m: float = 2.5
+    gps_bias_tau_s: float = 60.0
+    gps_white_sigma_m: float = 0.6
+    # The error every registration of a drive shares (the map's georeference, the registrations' own bias): one
+    # offset state per map (east, north sigma) in the final solve of "inflate". 0.15 m: the spread of the drives'
+    # mean registration error on validation towns (docs/results.md); a real orthophoto's stated accuracy adds to it.
+    map_offset_sigma_m: float = 0.15
     # Registration errors shared from frame to frame (fusion/error_model.py), estimated from each drive: modelled by
     # inflating each factor's covariance ("inflate"), by Gauss-Markov bias states ("bias-states"), or ignored
     # ("none"). Inflation measured as well or better on every drive tried (docs/results.md, "Correlated registration errors").
@@ -50,12 +59,44 @@ class GraphConfig:
             raise ValueError(f"GraphConfig.robust_kernel: {self.robust_kernel!r}; expected one of {', '.join(ROBUST_KERNELS)}")
         if self.factor_covariance not in ("core", "calibrated"):
             raise ValueError(f"GraphConfig.factor_covariance: {self.factor_covariance!r}; expected core or calibrated")
-        if not self.robust_k > 0 or not self.gps_sigma_m > 0 or not self.gps_yaw_sigma_deg > 0:
-            raise ValueError("GraphConfig: robust_k, gps_sigma_m and gps_yaw_sigma_deg must be positive")
+        positive = (
+            "robust_k",
+            "gps_sigma_m",
+            "gps_yaw_sigma_deg",
+            "gps_bias_sigma_m",
+            "gps_bias_tau_s",
+            "gps_white_sigma_m",
+            "map_offset_sigma_m",
+        )
+        if not all(getattr(self, name) > 0 for name in positive):
+            raise ValueError(f"GraphConfig: {', '.join(positive)} must be positive")
 
     def gps_covariance(self) -> np.ndarray:
         """(3, 3) world covariance of a GPS/compass prior factor (x, y in metres, yaw in radians)."""
         return np.diag([self.gps_sigma_m**2, self.gps_sigma_m**2, np.deg2rad(self.gps_yaw_sigma_deg) ** 2])
+
+
+@dataclass(frozen=True)
+class GpsTrack:
+    """A log's GPS fixes as one track: positions whose error wanders (Gauss-Markov bias states, ``GraphConfig``)."""
+
+    frames: np.ndarray  # (M,) int, increasing: the pose each fix belongs to
+    positions_m: np.ndarray  # (M, 2) east, north in the local frame
+    times_s: np.ndarray  # (M,) seconds
+
+    def __post_init__(self) -> None:
+        m = len(self.frames)
+        if self.positions_m.shape != (m, 2) or self.times_s.shape != (m,) or np.any(np.diff(self.frames) <= 0):
+            raise ValueError("GpsTrack: frames (M,) increasing, positions_m (M, 2) and times_s (M,) expected")
+
+    def subset(self, keep: np.ndarray) -> GpsTrack:
+        return GpsTrack(self.frames[keep], self.positions_m[keep], self.times_s[keep])
+
+    @classmethod
+    def from_priors(cls, priors: np.ndarray, times_s: np.ndarray) -> GpsTrack:
+        """Every frame's prior (N, 3) as a fix."""
+        ok = np.all(np.isfinite(priors[:, :2]), axis=1)
+        return cls(np.flatnonzero(ok), np.asarray(priors[ok, :2], np.float64), np.asarray(times_s, np.float64)[ok])
 
 
 @dataclass(frozen=True)
@@ -64,6 +105,7 @@ class FusionResult:
     covariances: np.ndarray  # (N, 3, 3) world frame (x, y, yaw)
     correlation: CorrelatedErrors | None = None  # the registrations' error persistence estimated for this drive
     inliers: tuple[int, ...] | None = None  # the measured frames the final solve kept (None: all, robustly weighted)
+    gps_inliers: np.ndarray | None = None  # (M,) bool: the GPS fixes the solve kept (None: no GPS track)
 
 
 def _to_body(cov_world: np.ndarray, yaw: float) -> np.ndarray:
@@ -118,18 +160,74 @@ def align_se2(source_xy: np.ndarray, target_xy: np.ndarray, iterations: int = 3)
     return theta, t
 
 
+GPS_INLIER_CHI2_2DOF = 9.21  # 99 % quantile of chi-square with 2 degrees of freedom
+GPS_HEADING_SIGMA_RAD = 1e3  # the GPS factor leaves the heading free (the compass's bias is not modelled)
+
+
+def _gauss_markov_chain(graph: gtsam.NonlinearFactorGraph, keys: list[int], a: np.ndarray, variance_m2: float) -> list[int]:
+    """Factors whose sum is exactly the density of a stationary isotropic 2-D AR(1) over translation states ``keys``
+    (coefficients ``a`` (M - 1,), variance ``variance_m2``): a between factor per pair with variance (1 - a^2) P / a,
+    and a prior on each state with information 1 / ((1 + a_k-1) P) - a_k / ((1 + a_k) P) (see ``_add_bias_states``).
+    Returns the indices of the factors added (all known inliers)."""
+    added = []
+
+    def cov2(var_m2: float) -> gtsam.noiseModel.Base:
+        return gtsam.noiseModel.Diagonal.Variances(np.array([var_m2, var_m2, BIAS_ROTATION_VARIANCE]))
+
+    for k, key in enumerate(keys):
+        info = 1.0 if k == 0 else 1.0 / (1.0 + a[k - 1])
+        if k + 1 < len(keys):
+            info -= a[k] / (1.0 + a[k])
+            if a[k] > 1e-9:
+                added.append(graph.size())
+                graph.add(gtsam.BetweenFactorPose2(key, keys[k + 1], gtsam.Pose2(), cov2((1.0 - a[k] ** 2) * variance_m2 / a[k])))
+        added.append(graph.size())
+        graph.add(gtsam.PriorFactorPose2(key, gtsam.Pose2(), cov2(variance_m2 / max(info, 1e-9))))
+    return added
+
+
+def add_gps_track(
+    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, track: GpsTrack, poses: np.ndarray, config: GraphConfig, offset: int = 0
+) -> tuple[list[int], list[int]]:
+    """The track's fixes as X_i = G_k o z_k (a translation bias state per fix, white noise on the rest), the bias
+    states chained as a Gauss-Markov process. -> (indices of the fix factors, indices of the chain's factors)."""
+    white = gtsam.noiseModel.Diagonal.Sigmas(np.array([config.gps_white_sigma_m, config.gps_white_sigma_m, GPS_HEADING_SIGMA_RAD]))
+    fixes = []
+    for k, (i, xy) in enumerate(zip(track.frames, track.positions_m)):
+        yaw = float(poses[i, 2])
+        fixes.append(graph.size())
+        graph.add(gtsam.BetweenFactorPose2(G(offset + k), X(offset + int(i)), gtsam.Pose2(float(xy[0]), float(xy[1]), yaw), white))
+        bias = poses[i, :2] - xy
+        initial.insert(G(offset + k), gtsam.Pose2(float(bias[0]), float(bias[1]), 0.0))
+    a = np.exp(-np.diff(track.times_s) / config.gps_bias_tau_s)
+    chain = _gauss_markov_chain(graph, [G(offset + k) for k in range(len(track.frames))], a, config.gps_bias_sigma_m**2)
+    return fixes, chain
+
+
+def gps_fix_inliers(result: gtsam.Values, track: GpsTrack, config: GraphConfig, offset: int = 0) -> np.ndarray:
+    """(M,) bool: the fixes whose white residual (pose minus bias minus fix) lies inside its 99 % region."""
+    keep = np.empty(len(track.frames), dtype=bool)
+    for k, (i, xy) in enumerate(zip(track.frames, track.positions_m)):
+        x, g = result.atPose2(X(offset + int(i))), result.atPose2(G(offset + k))
+        r = np.array([x.x() - g.x() - xy[0], x.y() - g.y() - xy[1]])
+        keep[k] = float(r @ r) / config.gps_white_sigma_m**2 <= GPS_INLIER_CHI2_2DOF
+    return keep
+
+
 def fuse(
     relative: np.ndarray,
     measured: dict[int, tuple[np.ndarray, np.ndarray]],
     config: GraphConfig,
     extra: list[tuple[int, np.ndarray, np.ndarray]] | None = None,
+    gps: GpsTrack | None = None,
 ) -> FusionResult:
     """Odometry (N - 1, 3) relative poses and {frame: (pose (3,), world covariance (3, 3))} -> fused poses.
 
-    ``extra``: more pose factors (frame, pose, world covariance), e.g. GPS/compass priors, robust like the
-    measurements. The initial guess is the odometry chain rigidly aligned to the measurements.
+    ``extra``: more pose factors (frame, pose, world covariance), robust like the measurements. ``gps``: the log's
+    GPS track, its wandering error modelled (:func:`add_gps_track`), its fixes robust like the measurements. The
+    initial guess is the odometry chain rigidly aligned to the measurements (or to the GPS without any).
     """
-    return fuse_sequences([(relative, measured, extra or [])], config)[0]
+    return fuse_sequences([(relative, measured, extra or [], gps)], config)[0]
 
 
 def fuse_sequences(sequences: list[tuple], config: GraphConfig) -> list[FusionResult]:
@@ -154,12 +252,14 @@ def _fuse_independent(sequences: list[tuple], config: GraphConfig) -> list[Fusio
     initial = gtsam.Values()
     odometry_factor_indices: list[int] = []
     offsets, offset = [], 0
+    tracks: list[tuple[GpsTrack, int]] = []
     for k, sequence in enumerate(sequences):
         relative, measured = sequence[0], sequence[1]
         extra = sequence[2] if len(sequence) > 2 else []
+        gps = sequence[3] if len(sequence) > 3 else None
         n = len(relative) + 1
-        if not measured:
-            raise ValueError(f"fuse: no measurements to anchor the trajectory (sequence {k})")
+        if not measured and (gps is None or len(gps.frames) < 2):
+            raise ValueError(f"fuse: no measurements or GPS track to anchor the trajectory (sequence {k})")
         offsets.append(offset)
         for i, step in enumerate(relative):
             odometry_factor_indices.append(graph.size())
@@ -169,14 +269,22 @@ def _fuse_independent(sequences: list[tuple], config: GraphConfig) -> list[Fusio
             graph.add(measurement_factor(offset + i, pose, cov_world, config))
         for i, pose, cov_world in extra:
             graph.add(measurement_factor(offset + i, pose, cov_world, config))
-        # Initial guess: the odometry chain, aligned to the measurements.
+        # Initial guess: the odometry chain, aligned to the measurements (or the GPS track).
         chain = compose_relative(np.zeros(3), relative)
-        frames = np.array(sorted(measured))
-        target = np.stack([measured[i][0][:2] for i in frames])
+        if len(measured) >= 2 or gps is None:
+            frames = np.array(sorted(measured))
+            target = np.stack([measured[i][0][:2] for i in frames])
+        else:
+            frames, target = gps.frames, gps.positions_m
         theta, t = align_se2(chain[frames, :2], target)
         c, s = np.cos(theta), np.sin(theta)
-        for i, (x, y, yaw) in enumerate(chain):
-            initial.insert(X(offset + i), gtsam.Pose2(c * x - s * y + t[0], s * x + c * y + t[1], yaw + theta))
+        guess = np.stack([c * chain[:, 0] - s * chain[:, 1] + t[0], s * chain[:, 0] + c * chain[:, 1] + t[1], chain[:, 2] + theta], 1)
+        for i, (x, y, yaw) in enumerate(guess):
+            initial.insert(X(offset + i), gtsam.Pose2(x, y, yaw))
+        if gps is not None:
+            _, chain_factors = add_gps_track(graph, initial, gps, guess, config, offset)
+            odometry_factor_indices.extend(chain_factors)
+            tracks.append((gps, offset))
         offset += n
     if config.robust_kernel == "gnc":
         result = _optimize_gnc(graph, initial, odometry_factor_indices)
@@ -186,9 +294,11 @@ def _fuse_independent(sequences: list[tuple], config: GraphConfig) -> list[Fusio
     out = []
     for sequence, start in zip(sequences, offsets):
         n = len(sequence[0]) + 1
+        gps = sequence[3] if len(sequence) > 3 else None
         poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(start + i)) for i in range(n))])
         covs = np.stack([_to_world(marginals.marginalCovariance(X(start + i)), poses[i, 2]) for i in range(n)])
-        out.append(FusionResult(poses, covs))
+        gps_keep = None if gps is None else gps_fix_inliers(result, gps, config, start)
+        out.append(FusionResult(poses, covs, gps_inliers=gps_keep))
     return out
 
 
@@ -211,6 +321,27 @@ def gps_odometry_poses(relative: np.ndarray, gps_poses: np.ndarray, config: Grap
     """The usual alternative without a satellite: a GPS/compass prior factor on every pose, with odometry -> (N, 3)."""
     cov = config.gps_covariance()
     return fuse(relative, {i: (p, cov) for i, p in enumerate(gps_poses)}, dataclasses.replace(config, correlated_errors="none")).poses
+
+
+#: A frame's along-road position counts as resolved by the registrations where its fused standard deviation along
+#: the road is at most this share of what the GPS and odometry alone give (its variance at least 4x smaller).
+RESOLVED_SD_RATIO = 0.5
+
+
+def along_road_sd_m(covariances: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """(N,) standard deviation along each pose's heading of (N, 3, 3) world covariances."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    var = c * c * covariances[:, 0, 0] + 2 * c * s * covariances[:, 0, 1] + s * s * covariances[:, 1, 1]
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+def along_road_resolved(fused: FusionResult, relative: np.ndarray, gps: GpsTrack, config: GraphConfig) -> np.ndarray:
+    """(N,) bool: whether the registrations pinned each frame along the road, beyond what the GPS track and the
+    odometry alone do (:data:`RESOLVED_SD_RATIO`). Where they did not, the fused position along the road is the
+    GPS's: a short straight drive whose registrations disagree cannot say where along the road it is."""
+    alone = fuse(relative, {}, dataclasses.replace(config, correlated_errors="none"), gps=gps)
+    yaw = fused.poses[:, 2]
+    return along_road_sd_m(fused.covariances, yaw) <= RESOLVED_SD_RATIO * along_road_sd_m(alone.covariances, yaw)
 
 
 INLIER_CHI2_3DOF = 11.345  # 99 % quantile of chi-square with 3 degrees of freedom
@@ -296,6 +427,7 @@ def fuse_correlated(sequence: tuple, config: GraphConfig) -> FusionResult:
     them; the final solve keeps the inliers only, through bias states or inflated covariances (``config``)."""
     relative, measured = sequence[0], sequence[1]
     extra = sequence[2] if len(sequence) > 2 else []
+    gps = sequence[3] if len(sequence) > 3 else None
     first = _fuse_independent([sequence], config)[0]
     frames = inlier_frames(first.poses, measured)
     if len(frames) < 3:
@@ -312,17 +444,29 @@ def fuse_correlated(sequence: tuple, config: GraphConfig) -> FusionResult:
         _add_bias_states(graph, initial, measured, frames, corr)
     else:
         scale = np.sqrt(corr.inflation())
-        for i in frames:
+        offset_var = config.map_offset_sigma_m**2
+        graph.add(
+            gtsam.PriorFactorPose2(
+                M(0), gtsam.Pose2(), gtsam.noiseModel.Diagonal.Variances(np.array([offset_var, offset_var, BIAS_ROTATION_VARIANCE]))
+            )
+        )
+        initial.insert(M(0), gtsam.Pose2())
+        for i in frames:  # X_i = M o z_i: the pose is the registration moved by the map's offset
             z, cov = measured[i]
-            graph.add(measurement_factor(i, z, _scaled_in_road_frame(cov, float(z[2]), scale), plain))
+            body = _to_body(_scaled_in_road_frame(cov, float(z[2]), scale), float(z[2]))
+            graph.add(gtsam.BetweenFactorPose2(M(0), X(i), gtsam.Pose2(*z), gtsam.noiseModel.Gaussian.Covariance(body)))
     for i, pose, cov_world in extra:
         graph.add(measurement_factor(i, pose, cov_world, plain if config.robust_kernel == "gnc" else config))
+    kept_gps = None
+    if gps is not None and first.gps_inliers is not None and np.count_nonzero(first.gps_inliers) >= 2:
+        kept_gps = gps.subset(first.gps_inliers)  # the fixes the first solve kept (a multipath jump is left out)
+        add_gps_track(graph, initial, kept_gps, first.poses, config)
     result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
     marginals = gtsam.Marginals(graph, result)
     n = len(relative) + 1
     poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(n))])
     covs = np.stack([_to_world(marginals.marginalCovariance(X(i)), poses[i, 2]) for i in range(n)])
-    return FusionResult(poses, covs, corr, tuple(frames))
+    return FusionResult(poses, covs, corr, tuple(frames), first.gps_inliers if kept_gps is not None else None)
 
 
 GNC_INLIER_PROBABILITY = 0.99  # a measurement factor counts as inlier below this chi-square quantile (3 DoF)

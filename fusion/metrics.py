@@ -59,13 +59,18 @@ def comparison_rows(estimates: dict[str, np.ndarray], gt: np.ndarray, fused_cova
 def format_table(rows: dict[str, dict[str, float]]) -> str:
     """The comparison table; ATE is the unaligned RMSE of the position error, recalls in %; NEES and the 95 %
     ellipse's coverage for the rows that carry covariances."""
-    lines = [f"{'row':14} {'ATE m':>7} {RECALL_HEADER} {'NEES':>7} {'in 95%':>7}"]
+    resolved = any("along_resolved_share" in m for m in rows.values())
+    lines = [f"{'row':14} {'ATE m':>7} {RECALL_HEADER} {'NEES':>7} {'in 95%':>7}" + (f" {'resolved':>8}" if resolved else "")]
     for name, m in rows.items():
         nees_cell = f"{m['nees_mean']:7.2f}" if "nees_mean" in m else f"{'-':>7}"
         cover_cell = f"{100 * m['ellipse95_coverage']:7.1f}" if "ellipse95_coverage" in m else f"{'-':>7}"
-        lines.append(f"{name:14} {m['ate_rmse_m']:7.2f} {recall_cells(m)} {nees_cell} {cover_cell}")
+        resolved_cell = ""
+        if resolved:
+            resolved_cell = f" {100 * m['along_resolved_share']:8.1f}" if "along_resolved_share" in m else f" {'-':>8}"
+        lines.append(f"{name:14} {m['ate_rmse_m']:7.2f} {recall_cells(m)} {nees_cell} {cover_cell}{resolved_cell}")
     lines.append(
         "(ATE: RMSE of the position error, unaligned; lat / lon / yaw: % of frames within 1 / 3 / 5 m or deg; NEES: mean of "
-        "(x, y, yaw), 3 when honest; in 95%: % of frames whose 95 % position ellipse holds the truth, 95 when honest)"
+        "(x, y, yaw), 3 when honest; in 95%: % of frames whose 95 % position ellipse holds the truth, 95 when honest"
+        + ("; resolved: % of frames the registrations pinned along the road, the others follow the GPS there)" if resolved else ")")
     )
     return "\n".join(lines)

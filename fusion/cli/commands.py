@@ -433,6 +433,14 @@ def fuse_command(
     odometry_sigma_scale: Annotated[
         float, typer.Option(min=1e-6, help="Multiply the odometry noise model's standard deviations (S-PTAM on KITTI 00: 2).")
     ] = 1.0,
+    map_offset_sigma_m: Annotated[
+        float,
+        typer.Option(
+            min=1e-6,
+            help="Sigma (m, east and north) of the error all registrations of a drive share: the map's georeference and "
+            "the registrations' own bias (add a real orthophoto's stated accuracy).",
+        ),
+    ] = _GRAPH.map_offset_sigma_m,
 ) -> None:
     """Fuse odometry with per-frame measurements in a GTSAM factor graph (several sequences in one call)."""
     from fusion.metrics import format_table
@@ -454,6 +462,7 @@ def fuse_command(
         factor_covariance=factor_covariance.value,
         correlated_errors=correlated_errors.value,
         odometry_noise=_GRAPH.odometry_noise.scaled(odometry_sigma_scale),
+        map_offset_sigma_m=map_offset_sigma_m,
     )
     results = fuse_sequence_files(seqs, outs, config, seed, solver.value)
     for name, result in zip(names, results):
@@ -491,6 +500,11 @@ def _print_refine_result(result) -> None:
         typer.echo(
             f"({int(fused['frames'])} frames; {int(fused['measurements_inlier'])} of {int(fused['measurements'])} registrations accepted)"
         )
+        if "along_resolved_share" in fused:
+            typer.echo(
+                f"along the road the registrations resolved {100 * fused['along_resolved_share']:.0f} % of the frames; "
+                "the others follow the GPS there (along_resolved in frames.csv)"
+            )
         if "measurement_nees_mean" in fused:
             typer.echo(
                 f"measurement NEES of the accepted registrations (calibrated covariance, 3 DoF): mean "
@@ -529,6 +543,7 @@ _REFINE_FIELDS: tuple[tuple[str, str, Callable[[Any], Any]], ...] = (
     ("factor_covariance", "factor_covariance", lambda v: v.value),
     ("heading", "heading", lambda v: v.value if v else None),
     ("correlated_errors", "correlated_errors", lambda v: v.value),
+    ("map_offset_sigma_m", "map_offset_sigma_m", float),
 )
 
 
@@ -581,7 +596,11 @@ def refine(
     ] = RefinePrior(_REFINE.prior),
     prior_seed: Annotated[int, typer.Option(help="Seed of a simulated prior (--prior gps or uniform).")] = _REFINE.prior_seed,
     gps: Annotated[
-        bool, typer.Option(help="Also use the log's GPS/compass priors as factors (default: registrations and odometry only).")
+        bool,
+        typer.Option(
+            help="The log's GPS positions in the graph as a track whose error wanders (Gauss-Markov bias); "
+            "--no-gps: registrations and odometry only."
+        ),
     ] = _REFINE.use_gps,
     satellite_features: Annotated[
         SatelliteFeatures,
@@ -609,6 +628,14 @@ def refine(
             "model them with bias states, or none (independent factors)."
         ),
     ] = CorrelatedErrors(_REFINE.correlated_errors),
+    map_offset_sigma_m: Annotated[
+        float,
+        typer.Option(
+            min=1e-6,
+            help="Sigma (m, east and north) of the error all registrations of a drive share: the map's georeference and "
+            "the registrations' own bias (add a real orthophoto's stated accuracy).",
+        ),
+    ] = _GRAPH.map_offset_sigma_m,
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,
@@ -635,6 +662,7 @@ def refine(
         factor_covariance=factor_covariance,
         heading=heading,
         correlated_errors=correlated_errors,
+        map_offset_sigma_m=map_offset_sigma_m,
     )
     cfg = refine_config(ctx, config, values)
     bag = bag_options(camera_topic, camera_info_topic, gnss_topic, imu_topic, lidar_topic, camera_height_m, max_stamp_gap_s)

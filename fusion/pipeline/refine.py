@@ -34,7 +34,16 @@ import numpy as np
 
 from fusion.calibration import Calibration, load_calibration, measurement_nees
 from fusion.geo_export import write_geo_outputs
-from fusion.graph import CORRELATED_ERRORS, FusionResult, GraphConfig, correlation_figures, fuse, gps_odometry_poses
+from fusion.graph import (
+    CORRELATED_ERRORS,
+    FusionResult,
+    GpsTrack,
+    GraphConfig,
+    along_road_resolved,
+    correlation_figures,
+    fuse,
+    gps_odometry_poses,
+)
 from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
 from fusion.measurement_io import FACTOR_COVARIANCES, MeasurementRecord, write_measurements
 from fusion.metrics import comparison_rows, format_table
@@ -92,7 +101,7 @@ class RefineConfig:
     prior: str = "auto"  # auto: oxts_noisy/ where the log has it, else the GPS model | file | gps | uniform
     prior_seed: int = 0  # seed of a simulated prior (gps, uniform)
     max_frames: int | None = None  # refine only the first N frames; None: all
-    use_gps: bool = False  # the log's GPS/compass priors as factors too (off: their wandering bias is overweighted)
+    use_gps: bool = True  # the log's GPS positions as a track whose error wanders (Gauss-Markov bias states)
     min_heading_sigma_deg: float | None = None  # floor of the heading measurements' sigma; None: the heading source's
     aligned_heading_floor_deg: float = 2.0  # that floor for the aligned heading ("edges")
     other_heading_floor_deg: float = 5.0  # and for the others ("regressor", "structure": the compass's bias wanders)
@@ -100,6 +109,7 @@ class RefineConfig:
     factor_covariance: str = GraphConfig.factor_covariance  # core (a right registration's) | calibrated (NEES 3)
     heading: str | None = None  # regressor | structure | edges; None: the checkpoint's
     correlated_errors: str = GraphConfig.correlated_errors  # inflate | bias-states | none (fusion.graph, fusion.error_model)
+    map_offset_sigma_m: float = GraphConfig.map_offset_sigma_m  # the error all registrations share (the map's, theirs)
 
     def __post_init__(self) -> None:
         checks = [
@@ -123,6 +133,7 @@ class RefineConfig:
             odometry_noise=self.odometry_noise,
             factor_covariance=self.factor_covariance,
             correlated_errors=self.correlated_errors,
+            map_offset_sigma_m=self.map_offset_sigma_m,
         )
 
     def heading_floor_deg(self, heading: str) -> float:
@@ -340,6 +351,7 @@ FRAME_COLUMNS = (
     "entropy",
     "mode_mass",
     "inlier",
+    "along_resolved",
     "gt_x",
     "gt_y",
     "gt_yaw",
@@ -353,8 +365,10 @@ def write_frames_csv(
     fused: FusionResult,
     measurements: dict[int, PoseMeasurement],
     gt: np.ndarray | None,
+    resolved: np.ndarray | None = None,
 ) -> Path:
-    """One row per frame: prior, per-frame estimate (keyframes), fused pose, covariances, quality, inlier flag."""
+    """One row per frame: prior, per-frame estimate (keyframes), fused pose, covariances, quality, inlier flag, and
+    whether the registrations resolved the frame along the road (``along_resolved``; empty without a GPS track)."""
     buffer = io.StringIO()
     writer = csv.writer(buffer)
     writer.writerow(FRAME_COLUMNS)
@@ -371,6 +385,7 @@ def write_frames_csv(
             *(f"{v:.6g}" for v in (c[0, 0], c[0, 1], c[1, 1], c[2, 2])),
             *((f"{v:.6g}" for v in (m.cov[0, 0], m.cov[0, 1], m.cov[1, 1], m.cov[2, 2])) if m else nan4),
             *((f"{m.peak_ratio:.4g}", f"{m.entropy:.4f}", f"{m.mode_mass:.4f}", int(m.inlier)) if m else nan4),
+            "" if resolved is None else int(resolved[i]),
             *((f"{v:.4f}" for v in gt[i]) if gt is not None else ("", "", "")),
         ]
         writer.writerow(row)
@@ -608,10 +623,9 @@ class RefinePipeline:
             log.warning("no registration passed the inlier rule; the trajectory is anchored by all of them (robust kernel)")
             self.accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.factor_cov(which)) for m in self.measurements}
         graph = self.config.graph()
-        gps = None
-        if self.config.use_gps:
-            gps = [(i, self.priors[i], graph.gps_covariance()) for i in range(self.inputs.frames)]
-        self.fused = fuse(self.relative, self.accepted, graph, extra=gps)
+        gps = GpsTrack.from_priors(self.priors, self.times) if self.config.use_gps else None
+        self.fused = fuse(self.relative, self.accepted, graph, gps=gps)
+        self.resolved = None if gps is None else along_road_resolved(self.fused, self.relative, gps, graph)
 
     # 7. Trajectories
     def _write_trajectories(self) -> None:
@@ -624,7 +638,8 @@ class RefinePipeline:
             inlier[m.frame] = float(m.inlier)
         frame = self.inputs.log.local_frame
         write_geo_outputs(self.out, self.times, self.fused.poses, self.fused.covariances, frame, {"inlier": inlier})
-        write_frames_csv(self.out / "frames.csv", self.times, self.priors, self.fused, {m.frame: m for m in self.measurements}, self.gt)
+        by_frame = {m.frame: m for m in self.measurements}
+        write_frames_csv(self.out / "frames.csv", self.times, self.priors, self.fused, by_frame, self.gt, self.resolved)
 
     # 8. Against ground truth
     def _evaluate(self) -> None:
@@ -649,6 +664,7 @@ class RefinePipeline:
                 "measurements_inlier": float(len(self.accepted)),
                 "keyframes_outside_map": float(keyframes_all - len(self.inputs.keyframes)),
                 **_measurement_nees(self.measurements, self.gt),
+                **({} if self.resolved is None else {"along_resolved_share": float(np.mean(self.resolved))}),
                 **correlation_figures(self.fused),
             }
         )
