@@ -30,7 +30,7 @@ def test_kiss_icp_on_the_real_scans(kitti_lidar_sample, kitti_raw_0001):
 
 
 def test_kiss_icp_on_a_log_without_lidar_says_so(kitti_raw_0001):
-    with pytest.raises(DataError, match="needs velodyne_points"):
+    with pytest.raises(DataError, match="needs lidar scans"):
         kiss_icp_odometry(KittiRawLog(kitti_raw_0001))
 
 

@@ -21,7 +21,7 @@ def test_info_prints_what_the_log_holds_and_writes_its_trajectory(kitti_raw_0001
 def test_info_on_a_folder_without_drives_fails_clearly(tmp_path):
     result = CliRunner().invoke(app, ["info", str(tmp_path)])
     assert result.exit_code == 2
-    assert "no KITTI raw drive found" in result.output
+    assert "no drive log found" in result.output
 
 
 def test_evaluate_uses_the_shipped_weights_and_without_them_says_what_to_pass(tmp_path, monkeypatch):

@@ -155,7 +155,7 @@ def test_bad_inputs_name_what_is_wrong(town, tmp_path):
     no_lidar = tmp_path / "no_lidar" / drive.name
     shutil.copytree(drive.parent, no_lidar.parent)
     shutil.rmtree(no_lidar / "velodyne_points")
-    with pytest.raises(DataError, match="needs velodyne_points"):
+    with pytest.raises(DataError, match="needs lidar scans"):
         refine(no_lidar, ortho, tmp_path / "a", None, RefineConfig(odometry="kiss-icp"))
     other = synthesize(tmp_path / "other", seed=78, frames=2, drives=1, town_size_m=300)
     with pytest.raises(DataError, match="does not cover the drive"):
