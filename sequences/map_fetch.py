@@ -427,11 +427,14 @@ def write_tile_mosaic_geotiff(
     attribution: str | None = None,
     progress: Progress | None = None,
 ) -> Path:
-    """Write the mosaic of ``tile_range`` as an EPSG:3857 GeoTIFF (RGB, 256 px tiled, deflate), tile by tile, atomically.
+    """Write the mosaic of ``tile_range`` as an EPSG:3857 GeoTIFF (RGB, 256 px tiled, deflate, averaged overviews),
+    tile by tile, atomically.
 
-    Memory stays at one tile whatever the map's size; ``read_tile(x, y)`` -> (256, 256, 3) uint8 RGB.
+    Memory stays at one tile whatever the map's size (GDAL's block cache aside, while it builds the overviews);
+    ``read_tile(x, y)`` -> (256, 256, 3) uint8 RGB.
     """
     import rasterio
+    from rasterio.enums import Resampling
     from rasterio.transform import Affine
     from rasterio.windows import Window
 
@@ -450,6 +453,9 @@ def write_tile_mosaic_geotiff(
                 dst.write(np.moveaxis(read_tile(x, y), 2, 0), window=Window(col, row, s, s))
                 if progress is not None:
                     progress("write map", k + 1, tile_range.count)
+            factors = [f for f in (2, 4, 8, 16, 32, 64) if min(h, w) // f >= s]
+            if factors:  # averaged overviews: a coarse tile of a city's map reads one of them, not the whole map
+                dst.build_overviews(factors, Resampling.average)
 
     return atomic_write(Path(path), write)
 

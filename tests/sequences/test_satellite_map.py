@@ -150,3 +150,31 @@ def test_tiles_may_reach_outside_the_map_when_asked(vienna_geotiff, tmp_path):
     folder = TileFolderMap([(tmp_path / "t.png", (0.0, 0.0), 0.5)], frame, "one")
     shifted = folder.cut_tile((20.0, 0.0), 100, 0.5, allow_outside=True).image
     assert shifted[:, :50].min() == 200 and shifted[:, 70:].max() == 0
+
+
+def test_a_cloud_optimized_geotiff_serves_coarse_tiles_from_its_overviews(tmp_path):
+    """A COG (GDAL's COG driver: tiled, averaged overviews inside) and a plain GeoTIFF of the same pixels: the COG has
+    overviews, its fine tiles are the plain file's exactly, and a tile 8x coarser than the map, read from an overview,
+    matches the plain file's (read at full resolution and smoothed) to a few grey levels."""
+    import rasterio
+    from rasterio.transform import Affine
+
+    rng = np.random.default_rng(5)
+    blocks = rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    rgb = cv2.GaussianBlur(np.repeat(np.repeat(blocks, 32, axis=0), 32, axis=1), (0, 0), 3)  # 3.2 m squares, soft edges
+    utm = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True)
+    x0, y0 = utm.transform(8.5, 49.0)
+    maps = {}
+    for driver in ("COG", "GTiff"):
+        profile = dict(driver=driver, width=2048, height=2048, count=3, dtype="uint8", crs="EPSG:32632", compress="deflate")
+        profile |= dict(transform=Affine(0.1, 0.0, x0 - 102.4, 0.0, -0.1, y0 + 102.4))
+        profile |= {"overview_resampling": "average"} if driver == "COG" else {}
+        with rasterio.open(tmp_path / f"{driver}.tif", "w", **profile) as dst:
+            dst.write(np.moveaxis(rgb, 2, 0))
+        maps[driver] = GeoTiffMap(tmp_path / f"{driver}.tif", LocalFrame(49.0, 8.5))
+    assert maps["COG"].overview_factors[:2] == [2, 4] and maps["GTiff"].overview_factors == []
+    fine = [m.cut_tile((3.0, -2.0), 64, 0.1).image for m in maps.values()]
+    np.testing.assert_array_equal(fine[0], fine[1])
+    coarse = [m.cut_tile((0.0, 0.0), 128, 0.8).image.astype(float) for m in maps.values()]
+    assert np.abs(coarse[0] - coarse[1])[4:-4, 4:-4].mean() < 3.0
+    assert coarse[0][4:-4, 4:-4].std() > 5.0  # and the tiles are not flat: the comparison sees the texture
