@@ -239,6 +239,7 @@ def _evo_ape_executable() -> str | None:
     return shutil.which("evo_ape", path=os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")]))
 
 
+@pytest.mark.slow
 def test_project_ate_agrees_with_evo_ape(tmp_path):
     file_interface = pytest.importorskip("evo.tools.file_interface")
     from evo.core import metrics, sync

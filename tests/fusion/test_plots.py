@@ -14,6 +14,8 @@ import pytest
 from fusion.viz import plots
 from sequences.satellite_map import SatelliteMap, SatelliteTile, TileGrid
 
+pytestmark = pytest.mark.slow  # each renders PNGs with matplotlib (about 9 s in all): the full suite runs them
+
 # The fake map's colour in each quadrant around the local origin (RGB), and as drawn (darkened) under the trajectories.
 QUADRANT_RGB = {"nw": (250, 250, 0), "ne": (0, 250, 250), "sw": (250, 0, 250), "se": (100, 100, 100)}
 

@@ -20,6 +20,8 @@ from sequences.geometry import PlanarPose
 from sequences.local_frame import LocalFrame
 from sequences.satellite_map import SatelliteMap, SatelliteTile, TileGrid
 
+pytestmark = pytest.mark.slow  # a recording written and read back (about 6 s): the full suite runs them
+
 FRAMES = 5
 ROOT = "tiny_drive"
 GEOMETRY = GeometryConfig(satellite_px=64, satellite_mpp=0.5)

@@ -315,6 +315,7 @@ def test_fetched_map_is_georeferenced_and_agrees_with_the_orthophoto_within_a_pi
     assert max(shifts) < 1.0
 
 
+@pytest.mark.slow
 def test_fetched_map_reads_as_a_project_geotiff_map(fetched, ortho):
     from sequences.satellite_map import GeoTiffMap
 
@@ -365,6 +366,7 @@ def test_a_transient_500_is_retried_then_succeeds(tile_server, tmp_path):
     assert tile_server.requests["flaky"] == result.requests and slept == [1.5] * result.tile_range.count
 
 
+@pytest.mark.slow
 def test_a_persistent_500_gives_up_after_the_retries_with_growing_waits(tile_server, tmp_path):
     slept = []
     url = tile_server.url("500")
@@ -411,6 +413,7 @@ def _cli(*args: str):
     return CliRunner().invoke(app, ["map", "fetch", *args])
 
 
+@pytest.mark.slow
 def test_cli_fetches_a_map(tile_server, tmp_path):
     b = _central_bounds(20.0)
     out = tmp_path / "map.tif"
@@ -432,6 +435,7 @@ def test_cli_fetches_a_map(tile_server, tmp_path):
     assert f"wrote {out}" in result.output and out.is_file()
 
 
+@pytest.mark.slow
 def test_cli_takes_the_bounds_from_a_drive_log(tile_server, tmp_path, kitti_raw_0001):
     import rasterio
 

@@ -45,7 +45,12 @@ def town_log(tiny_town) -> KittiRawLog:
 
 
 @pytest.mark.parametrize(
-    "name, storage, compressed", [("drive.mcap", "mcap", False), ("ros2_sqlite", "sqlite3", True), ("drive.bag", "mcap", False)]
+    "name, storage, compressed",
+    [
+        ("drive.mcap", "mcap", False),
+        pytest.param("ros2_sqlite", "sqlite3", True, marks=pytest.mark.slow),
+        pytest.param("drive.bag", "mcap", False, marks=pytest.mark.slow),
+    ],
 )
 def test_bag_reads_back_the_drive_it_was_written_from(town_log, tmp_path, name, storage, compressed):
     path = write_drive_bag(town_log, tmp_path / name, storage=storage, compressed=compressed, frames=6)
