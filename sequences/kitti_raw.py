@@ -21,7 +21,7 @@ from sequences.kitti_calib import KittiCalibration, load_kitti_calibration, scal
 from sequences.lidar_io import read_velodyne_bin
 from sequences.local_frame import LocalFrame
 from sequences.oxts import OXTS_INDEX, read_kitti_timestamps, read_oxts_file
-from sequences.priors import GpsNoiseModel, UniformPriorModel, gps_prior, uniform_prior
+from sequences.priors import GpsNoiseModel, UniformPriorModel, simulated_prior
 
 CameraName = Literal["image_02", "image_00", "auto"]
 PriorSource = Literal["auto", "file", "gps", "uniform", "none"]
@@ -148,16 +148,12 @@ class KittiRawLog(DriveLog):
         noisy_dir = self.drive_dir / NOISY_OXTS / "data"
         if source == "auto":
             source = "file" if noisy_dir.is_dir() else "gps"
-        rng = np.random.default_rng(self.options.prior_seed)
         if source in ("gps", "uniform") and self._gt is None:
             raise DataError(self.drive_dir, f"a '{source}' prior is simulated from ground truth, which this log lacks")
         if source == "file":
             return self._oxts_to_poses(_read_oxts_folder(noisy_dir, stems)), f"file ({NOISY_OXTS}/)"
-        if source == "gps":
-            return gps_prior(self._gt, self._timestamps, self.options.gps_model, rng), "simulated GPS model"
-        if source == "uniform":
-            return uniform_prior(self._gt, self.options.uniform_model, rng), "simulated uniform (paper protocol)"
-        return None, "none"
+        o = self.options
+        return simulated_prior(source, self._gt, self._timestamps, o.gps_model, o.uniform_model, o.prior_seed)
 
     # -- DriveLog -----------------------------------------------------------------------------------
     def __len__(self) -> int:

@@ -108,3 +108,16 @@ def gps_prior(ground_truth: np.ndarray, times_s: np.ndarray, model: GpsNoiseMode
     out[:, :2] += error
     out[:, 2] = wrap_angle_rad(gt[:, 2] + yaw_error)
     return out
+
+
+def simulated_prior(
+    source: str, ground_truth: np.ndarray, times_s: np.ndarray, gps_model: GpsNoiseModel, uniform_model: UniformPriorModel, seed: int
+) -> tuple[np.ndarray | None, str]:
+    """A log's prior simulated from its ground truth: ``gps`` (the GPS/compass model), ``uniform`` (the paper's
+    protocol) or ``none`` -> ((N, 3) poses or None, where they came from in words)."""
+    rng = np.random.default_rng(seed)
+    if source == "gps":
+        return gps_prior(ground_truth, times_s, gps_model, rng), "simulated GPS model"
+    if source == "uniform":
+        return uniform_prior(ground_truth, uniform_model, rng), "simulated uniform (paper protocol)"
+    return None, "none"

@@ -32,7 +32,7 @@ from sequences.geometry import PlanarPose, invert_transform, make_transform, qua
 from sequences.images import resize_rgb
 from sequences.kitti_calib import scale_intrinsics
 from sequences.local_frame import LocalFrame
-from sequences.priors import GpsNoiseModel, UniformPriorModel, gps_prior, uniform_prior
+from sequences.priors import GpsNoiseModel, UniformPriorModel, simulated_prior
 
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
 GROUND_TRUTH_NAMESPACE = "/ground_truth/"
@@ -456,12 +456,7 @@ class RosBagLog(DriveLog):
             )
         if self._local_frame is None:
             raise DataError(self.path, "no GNSS fix to place the log on the map (a NavSatFix topic)")
-        rng = np.random.default_rng(o.prior_seed)
-        if source == "gps":
-            return gps_prior(self._gt, stamps, o.gps_model, rng), "simulated GPS model"
-        if source == "uniform":
-            return uniform_prior(self._gt, o.uniform_model, rng), "simulated uniform (paper protocol)"
-        return None, "none"
+        return simulated_prior(source, self._gt, stamps, o.gps_model, o.uniform_model, o.prior_seed)
 
     # -- DriveLog -----------------------------------------------------------------------------------
     def __len__(self) -> int:

@@ -26,6 +26,7 @@ from fusion.cli.options import (
     ImuTopic,
     LidarTopic,
     LocalizerPreset,
+    MapOffsetSigma,
     PoseSource,
     Preset,
     RefinePrior,
@@ -433,14 +434,7 @@ def fuse_command(
     odometry_sigma_scale: Annotated[
         float, typer.Option(min=1e-6, help="Multiply the odometry noise model's standard deviations (S-PTAM on KITTI 00: 2).")
     ] = 1.0,
-    map_offset_sigma_m: Annotated[
-        float,
-        typer.Option(
-            min=1e-6,
-            help="Sigma (m, east and north) of the error all registrations of a drive share: the map's georeference and "
-            "the registrations' own bias (add a real orthophoto's stated accuracy).",
-        ),
-    ] = _GRAPH.map_offset_sigma_m,
+    map_offset_sigma_m: MapOffsetSigma = _GRAPH.map_offset_sigma_m,
 ) -> None:
     """Fuse odometry with per-frame measurements in a GTSAM factor graph (several sequences in one call)."""
     from fusion.metrics import format_table
@@ -628,14 +622,7 @@ def refine(
             "model them with bias states, or none (independent factors)."
         ),
     ] = CorrelatedErrors(_REFINE.correlated_errors),
-    map_offset_sigma_m: Annotated[
-        float,
-        typer.Option(
-            min=1e-6,
-            help="Sigma (m, east and north) of the error all registrations of a drive share: the map's georeference and "
-            "the registrations' own bias (add a real orthophoto's stated accuracy).",
-        ),
-    ] = _GRAPH.map_offset_sigma_m,
+    map_offset_sigma_m: MapOffsetSigma = _GRAPH.map_offset_sigma_m,
     rrd: Annotated[Path | None, typer.Option(help="Save a rerun recording to this .rrd file.")] = None,
     spawn: Annotated[bool, typer.Option(help="Spawn a rerun viewer and stream to it.")] = False,
     serve: Annotated[bool, typer.Option(help="Serve the recording to rerun's web viewer.")] = False,

@@ -92,6 +92,16 @@ def odometry_source(value: str) -> str:
     raise typer.BadParameter(f"{value!r} is neither kiss-icp, oxts nor an existing trajectory file")
 
 
+MapOffsetSigma = Annotated[
+    float,
+    typer.Option(
+        min=1e-6,
+        help="Sigma (m, east and north) of the error all registrations of a drive share: the map's georeference and "
+        "the registrations' own bias (add a real orthophoto's stated accuracy).",
+    ),
+]
+
+
 # ROS bag logs: which topics (found by message type where there is one of each) ----------------------------
 CameraTopic = Annotated[str | None, typer.Option(help="ROS bag: the camera's Image or CompressedImage topic.", rich_help_panel="ROS bags")]
 CameraInfoTopic = Annotated[str | None, typer.Option(help="ROS bag: the camera's CameraInfo topic.", rich_help_panel="ROS bags")]
