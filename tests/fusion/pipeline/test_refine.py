@@ -290,6 +290,7 @@ def test_the_heading_floor_follows_the_heading_the_registrations_take(refined):
     assert len(sigmas_deg) > 0 and np.allclose(sigmas_deg, config.aligned_heading_floor_deg)
 
 
+@pytest.mark.slow
 def test_a_truncated_cache_entry_is_computed_again(town, tmp_path):
     drive, ortho = _drive(town)
     config = RefineConfig(odometry="oxts", max_frames=4)
