@@ -4,10 +4,12 @@
         [--lidar ../shared/data/kitti_lidar_sample --calib ../shared/data/kitti_raw_0001/2011_09_26]
 
 Rows: graph construction + LM + all marginals (``fusion.graph.fuse``) with independent factors under Cauchy and
-under GNC; the two-solve graph that estimates the registrations' shared errors and widens their factors (after
-a Cauchy or a GNC first solve; the latter is the default); iSAM2 over the whole sequence with its per-update
-latency (median, 95th percentile); and KISS-ICP frames per second on the 20 real velodyne scans. Best of
-``--repeats`` runs (one run for the GNC rows).
+under GNC (GTSAM's schedule step 1.4 and the default 3); the two-solve graph that estimates the registrations'
+shared errors and widens their factors under the map's offset state (after a Cauchy or a GNC first solve; the
+latter is the default of ``g2s fuse``); the same with a simulated consumer GPS track in the graph (its bias
+states: the default of ``g2s refine``); iSAM2 over the whole sequence with its per-update latency (median, 95th
+percentile); and KISS-ICP frames per second on the 20 real velodyne scans. Best of ``--repeats`` runs; the last
+column is each row's time over the first row's, measured in the same run.
 """
 
 from __future__ import annotations
@@ -21,9 +23,10 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 from timing import best_of
 
-from fusion.graph import GraphConfig, fuse, measurement_factor, odometry_factor
+from fusion.graph import GpsTrack, GraphConfig, fuse, measurement_factor, odometry_factor
 from fusion.odometry import kiss_icp_poses, read_odometry_file, relative_poses
 from fusion.simulate import RegistrationErrorModel, simulate_registrations
+from sequences.priors import GpsNoiseModel, gps_prior
 
 
 def isam2_latencies(relative: np.ndarray, measured: dict, config: GraphConfig) -> np.ndarray:
@@ -61,16 +64,30 @@ def main() -> None:
     sim = simulate_registrations(gt, RegistrationErrorModel(), np.random.default_rng(0))
     measured = {i: (sim.poses[i], sim.covariances[i]) for i in range(len(gt))}
     config = GraphConfig(robust_kernel="cauchy", correlated_errors="none")
-    print(f"{len(gt)} poses, a measurement on every pose (KITTI 00, ORB odometry)")
-    print(f"{'what':52} {'seconds':>9}")
-    print(f"{'LM + all marginals (cauchy, independent factors)':52} {best_of(lambda: fuse(relative, measured, config), args.repeats):9.3f}")
-    gnc = GraphConfig(robust_kernel="gnc", correlated_errors="none")
-    print(f"{'GNC (TLS) + all marginals (independent factors)':52} {best_of(lambda: fuse(relative, measured, gnc), 1):9.3f}")
-    shared = GraphConfig(robust_kernel="cauchy")
-    print(f"{'cauchy, then shared errors inflated + marginals':52} {best_of(lambda: fuse(relative, measured, shared), 1):9.3f}")
-    print(
-        f"{'GNC, then shared errors inflated + marginals (default)':52} {best_of(lambda: fuse(relative, measured, GraphConfig()), 1):9.3f}"
+    times = (
+        np.loadtxt(args.kitti_00 / "KITTI_00_gt_times.txt")
+        if (args.kitti_00 / "KITTI_00_gt_times.txt").is_file()
+        else 0.1 * np.arange(len(gt))
     )
+    gps = GpsTrack.from_priors(gps_prior(gt, times, GpsNoiseModel(), np.random.default_rng(0)), times)
+    rows = [
+        ("LM + all marginals (cauchy, independent factors)", lambda: fuse(relative, measured, config)),
+        (
+            "GNC step 1.4 + all marginals (independent factors)",
+            lambda: fuse(relative, measured, GraphConfig(correlated_errors="none", gnc_step=1.4)),
+        ),
+        ("GNC step 3 + all marginals (independent factors)", lambda: fuse(relative, measured, GraphConfig(correlated_errors="none"))),
+        ("cauchy, then shared errors + map offset + marginals", lambda: fuse(relative, measured, GraphConfig(robust_kernel="cauchy"))),
+        ("GNC, then shared errors + map offset (g2s fuse default)", lambda: fuse(relative, measured, GraphConfig())),
+        ("the same + GPS track, bias states (g2s refine default)", lambda: fuse(relative, measured, GraphConfig(), gps=gps)),
+    ]
+    print(f"{len(gt)} poses, a measurement on every pose (KITTI 00, ORB odometry)")
+    print(f"{'what':56} {'seconds':>9} {'x row 1':>8}")
+    first = None
+    for name, run in rows:
+        t = best_of(run, args.repeats)
+        first = first or t
+        print(f"{name:56} {t:9.3f} {t / first:8.1f}")
     lat = isam2_latencies(relative, measured, config)
     print(f"{'iSAM2, whole sequence':52} {lat.sum():9.3f}")
     print(f"{'iSAM2 per update, median':52} {np.median(lat):9.5f}")

@@ -75,7 +75,8 @@ def odometry_lag_variances(relative: np.ndarray, noise: OdometryNoise, max_lag: 
     frame of i (x forward, y left, yaw), by first-order propagation of ``noise`` along the chain; NaN past the end."""
     relative = np.asarray(relative, dtype=np.float64)
     n = len(relative) + 1
-    steps = np.array([noise.covariance(float(np.hypot(dx, dy)), float(dyaw)) for dx, dy, dyaw in relative])
+    steps = np.zeros((len(relative), 3, 3))
+    steps[:, [0, 1, 2], [0, 1, 2]] = noise.sigmas(relative) ** 2
     out = np.full((n, max_lag, 3), np.nan)
     start = np.arange(n - 1)
     cov = steps.copy()  # relative pose i -> i + 1

@@ -51,6 +51,9 @@ class GraphConfig:
     # ("none"). Inflation measured as well or better on every drive tried (docs/results.md, "Correlated registration errors").
     correlated_errors: str = "inflate"
     correlation_max_lag: int = 40  # frames of the structure function the correlation is fitted over
+    # GNC's schedule: the factor its control parameter moves by per outer iteration (GTSAM's default 1.4). 3: as
+    # accurate on simulated KITTI 00 registrations (seeds 11, 12; docs/benchmarks.md) in 2-3x fewer iterations.
+    gnc_step: float = 3.0
 
     def __post_init__(self) -> None:
         if self.correlated_errors not in CORRELATED_ERRORS:
@@ -68,6 +71,8 @@ class GraphConfig:
             "gps_white_sigma_m",
             "map_offset_sigma_m",
         )
+        if not self.gnc_step > 1:
+            raise ValueError(f"GraphConfig.gnc_step: {self.gnc_step}; expected a factor above 1")
         if not all(getattr(self, name) > 0 for name in positive):
             raise ValueError(f"GraphConfig: {', '.join(positive)} must be positive")
 
@@ -106,6 +111,7 @@ class FusionResult:
     correlation: CorrelatedErrors | None = None  # the registrations' error persistence estimated for this drive
     inliers: tuple[int, ...] | None = None  # the measured frames the final solve kept (None: all, robustly weighted)
     gps_inliers: np.ndarray | None = None  # (M,) bool: the GPS fixes the solve kept (None: no GPS track)
+    map_offset: MapOffset | None = None  # the map's georeference error as the final solve estimated it
 
 
 def _to_body(cov_world: np.ndarray, yaw: float) -> np.ndarray:
@@ -130,11 +136,20 @@ def _robust(base: gtsam.noiseModel.Base, config: GraphConfig) -> gtsam.noiseMode
     raise ValueError(f"unknown robust kernel {config.robust_kernel!r}; expected one of {', '.join(ROBUST_KERNELS)}")
 
 
-def odometry_factor(i: int, step: np.ndarray, config: GraphConfig) -> gtsam.BetweenFactorPose2:
-    """Pose i -> i + 1 by a relative pose (3,), its noise growing with the step."""
+def odometry_factor(i: int, step: np.ndarray, config: GraphConfig, sigmas: np.ndarray | None = None) -> gtsam.BetweenFactorPose2:
+    """Pose i -> i + 1 by a relative pose (3,), its noise growing with the step (``sigmas`` (3,): computed already)."""
     dx, dy, dyaw = (float(v) for v in step)
-    cov = config.odometry_noise.covariance(float(np.hypot(dx, dy)), dyaw)
-    return gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(dx, dy, dyaw), gtsam.noiseModel.Gaussian.Covariance(cov))
+    sd = config.odometry_noise.sigmas(np.asarray(step))[0] if sigmas is None else sigmas
+    return gtsam.BetweenFactorPose2(X(i), X(i + 1), gtsam.Pose2(dx, dy, dyaw), gtsam.noiseModel.Diagonal.Sigmas(sd))
+
+
+def add_odometry(graph: gtsam.NonlinearFactorGraph, relative: np.ndarray, config: GraphConfig, offset: int = 0) -> list[int]:
+    """Odometry factors X(offset + i) -> X(offset + i + 1) for (N - 1, 3) relative poses -> their indices in the graph."""
+    start = graph.size()
+    sigmas = config.odometry_noise.sigmas(relative)
+    for i, step in enumerate(np.asarray(relative, dtype=np.float64)):
+        graph.add(odometry_factor(offset + i, step, config, sigmas[i]))
+    return list(range(start, graph.size()))
 
 
 def measurement_factor(i: int, pose: np.ndarray, cov_world: np.ndarray, config: GraphConfig) -> gtsam.PriorFactorPose2:
@@ -242,12 +257,12 @@ def fuse_sequences(sequences: list[tuple], config: GraphConfig) -> list[FusionRe
     return [fuse_correlated(sequence, config) for sequence in sequences]
 
 
-def _fuse_independent(sequences: list[tuple], config: GraphConfig) -> list[FusionResult]:
+def _fuse_independent(sequences: list[tuple], config: GraphConfig, marginals: bool = True) -> list[FusionResult]:
     """Sequences solved in one graph and one call with independent factors; the poses of sequence k get keys
-    X(offset_k + i). Sequences share no factor, so each result equals its own solution (GNC, whose schedule runs
+    X(offset_k + i); ``marginals=False`` leaves the covariances NaN (a first solve needs the poses only). Sequences share no factor, so each result equals its own solution (GNC, whose schedule runs
     over the whole graph, solves each sequence on its own for that reason)."""
     if config.robust_kernel == "gnc" and len(sequences) > 1:
-        return [_fuse_independent([sequence], config)[0] for sequence in sequences]
+        return [_fuse_independent([sequence], config, marginals)[0] for sequence in sequences]
     graph = gtsam.NonlinearFactorGraph()
     initial = gtsam.Values()
     odometry_factor_indices: list[int] = []
@@ -261,9 +276,7 @@ def _fuse_independent(sequences: list[tuple], config: GraphConfig) -> list[Fusio
         if not measured and (gps is None or len(gps.frames) < 2):
             raise ValueError(f"fuse: no measurements or GPS track to anchor the trajectory (sequence {k})")
         offsets.append(offset)
-        for i, step in enumerate(relative):
-            odometry_factor_indices.append(graph.size())
-            graph.add(odometry_factor(offset + i, step, config))
+        odometry_factor_indices.extend(add_odometry(graph, relative, config, offset))
         # Measurements: a pose factor each, robust against wrong registrations.
         for i, (pose, cov_world) in measured.items():
             graph.add(measurement_factor(offset + i, pose, cov_world, config))
@@ -287,16 +300,20 @@ def _fuse_independent(sequences: list[tuple], config: GraphConfig) -> list[Fusio
             tracks.append((gps, offset))
         offset += n
     if config.robust_kernel == "gnc":
-        result = _optimize_gnc(graph, initial, odometry_factor_indices)
+        result = _optimize_gnc(graph, initial, odometry_factor_indices, config.gnc_step)
     else:
         result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
-    marginals = gtsam.Marginals(graph, result)
+    solved = gtsam.Marginals(graph, result) if marginals else None
     out = []
     for sequence, start in zip(sequences, offsets):
         n = len(sequence[0]) + 1
         gps = sequence[3] if len(sequence) > 3 else None
         poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(start + i)) for i in range(n))])
-        covs = np.stack([_to_world(marginals.marginalCovariance(X(start + i)), poses[i, 2]) for i in range(n)])
+        covs = (
+            np.stack([_to_world(solved.marginalCovariance(X(start + i)), poses[i, 2]) for i in range(n)])
+            if solved is not None
+            else np.full((n, 3, 3), np.nan)
+        )
         gps_keep = None if gps is None else gps_fix_inliers(result, gps, config, start)
         out.append(FusionResult(poses, covs, gps_inliers=gps_keep))
     return out
@@ -315,6 +332,19 @@ def correlation_figures(result: FusionResult) -> dict[str, float]:
         out[f"error_inflation_{axis}"] = float(c.inflation()[k])
     out["measurements_kept"] = float(len(result.inliers or ()))
     return out
+
+
+def map_offset_figures(result: FusionResult) -> dict[str, float]:
+    """The map's estimated georeference error as flat ``metrics.json`` figures (none when it was not estimated)."""
+    if result.map_offset is None:
+        return {}
+    m = result.map_offset
+    return {
+        "map_offset_east_m": float(m.offset_m[0]),
+        "map_offset_north_m": float(m.offset_m[1]),
+        "map_offset_sd_east_m": float(np.sqrt(m.covariance_m2[0, 0])),
+        "map_offset_sd_north_m": float(np.sqrt(m.covariance_m2[1, 1])),
+    }
 
 
 def gps_odometry_poses(relative: np.ndarray, gps_poses: np.ndarray, config: GraphConfig) -> np.ndarray:
@@ -349,13 +379,15 @@ INLIER_CHI2_3DOF = 11.345  # 99 % quantile of chi-square with 3 degrees of freed
 
 def inlier_frames(poses: np.ndarray, measured: dict[int, tuple[np.ndarray, np.ndarray]]) -> list[int]:
     """The measured frames whose measurement lies inside the 99 % region of its own covariance about ``poses``."""
-    keep = []
-    for i, (z, cov) in measured.items():
-        d = np.asarray(z, dtype=np.float64) - poses[i]
-        d[2] = wrap_angle_rad(d[2])
-        if float(d @ np.linalg.solve(cov, d)) <= INLIER_CHI2_3DOF:
-            keep.append(i)
-    return sorted(keep)
+    if not measured:
+        return []
+    frames = np.array(list(measured), dtype=int)
+    z = np.array([measured[i][0] for i in frames], dtype=np.float64)
+    cov = np.array([measured[i][1] for i in frames], dtype=np.float64)
+    d = z - poses[frames]
+    d[:, 2] = wrap_angle_rad(d[:, 2])
+    d2 = np.einsum("ki,ki->k", d, np.linalg.solve(cov, d[:, :, None])[:, :, 0])
+    return sorted(int(i) for i in frames[d2 <= INLIER_CHI2_3DOF])
 
 
 def _road_rotation(yaw: float) -> np.ndarray:
@@ -386,7 +418,7 @@ def _bias_covariance(sd_road: np.ndarray, yaw: float, variance_share: np.ndarray
 
 
 def _add_bias_states(
-    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, measured: dict, frames: list[int], corr: CorrelatedErrors
+    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, measured: dict, frames: list[int], corr: CorrelatedErrors, offset: int = 0
 ) -> None:
     """Measurement factors on inlier ``frames`` through Gauss-Markov translation bias states.
 
@@ -397,7 +429,7 @@ def _add_bias_states(
     p(v_1) prod_k N(v_k+1 - a_k v_k; 0, (1 - a_k^2) P) is exactly a sum of native factors: a between factor
     per pair with variance (1 - a^2) P / a, and a prior on each state with information 1 / ((1 + a_k-1) P) -
     a_k / ((1 + a_k) P) (1 / P and the edge terms at the ends), all non-negative. Yaw keeps no state: its
-    persistence inflates the white yaw variance instead."""
+    persistence inflates the white yaw variance instead. Keys: X(offset + i), B(offset + k)."""
     f = np.asarray(corr.slow_share, dtype=np.float64)
     rho = np.asarray(corr.rho, dtype=np.float64)
     scale = np.maximum(1.0, np.asarray(corr.variance_scale, dtype=np.float64))  # never tighter than stated
@@ -406,8 +438,8 @@ def _add_bias_states(
         z, cov = measured[i]
         sd = road_frame_sigmas(z, cov) * np.sqrt(scale)
         body = _to_body(_scaled_in_road_frame(cov, float(z[2]), white), float(z[2]))
-        graph.add(gtsam.BetweenFactorPose2(B(k), X(i), gtsam.Pose2(*z), gtsam.noiseModel.Gaussian.Covariance(body)))
-        initial.insert(B(k), gtsam.Pose2(0.0, 0.0, 0.0))
+        graph.add(gtsam.BetweenFactorPose2(B(offset + k), X(offset + i), gtsam.Pose2(*z), gtsam.noiseModel.Gaussian.Covariance(body)))
+        initial.insert(B(offset + k), gtsam.Pose2(0.0, 0.0, 0.0))
         a_prev = rho[:2] ** (i - frames[k - 1]) if k > 0 else None
         a_next = rho[:2] ** (frames[k + 1] - i) if k + 1 < len(frames) else None
         info = np.ones(2) if a_prev is None else 1.0 / (1.0 + a_prev)
@@ -416,67 +448,135 @@ def _add_bias_states(
             linked = (a_next > 1e-6) & (f[:2] > 0)
             if np.any(linked):
                 share = np.where(linked, f[:2] * (1.0 - a_next**2) / np.maximum(a_next, 1e-6), 1e6)
-                graph.add(gtsam.BetweenFactorPose2(B(k), B(k + 1), gtsam.Pose2(0.0, 0.0, 0.0), _bias_covariance(sd, float(z[2]), share)))
+                between = _bias_covariance(sd, float(z[2]), share)
+                graph.add(gtsam.BetweenFactorPose2(B(offset + k), B(offset + k + 1), gtsam.Pose2(0.0, 0.0, 0.0), between))
         share = f[:2] / np.maximum(info, 1e-9)
-        graph.add(gtsam.PriorFactorPose2(B(k), gtsam.Pose2(0.0, 0.0, 0.0), _bias_covariance(sd, float(z[2]), np.maximum(share, 1e-12))))
+        prior = _bias_covariance(sd, float(z[2]), np.maximum(share, 1e-12))
+        graph.add(gtsam.PriorFactorPose2(B(offset + k), gtsam.Pose2(0.0, 0.0, 0.0), prior))
 
 
 def fuse_correlated(sequence: tuple, config: GraphConfig) -> FusionResult:
-    """One sequence (relative poses, measurements[, extra pose factors]) fused with its registrations' shared errors
-    modelled: a first independent solve picks the inliers and the drive's error persistence is estimated from
-    them; the final solve keeps the inliers only, through bias states or inflated covariances (``config``)."""
+    """One sequence (relative poses, measurements[, extra pose factors[, GPS track]]) fused with its registrations'
+    shared errors modelled: a first independent solve picks the inliers and the drive's error persistence is
+    estimated from them; the final solve keeps the inliers only, through bias states or inflated covariances and
+    the map's offset state (``config``)."""
+    return fuse_joint([sequence], config)[0]
+
+
+@dataclass(frozen=True)
+class _FirstSolve:
+    """A sequence's first, independent solve: what the final one keeps of it."""
+
+    result: FusionResult
+    frames: list[int]  # the inlier measured frames
+    correlation: CorrelatedErrors | None  # None: too few inliers to estimate it
+
+
+def _first_solve(sequence: tuple, config: GraphConfig) -> _FirstSolve:
+    relative, measured = sequence[0], sequence[1]
+    first = _fuse_independent([sequence], config, marginals=False)[0]
+    frames = inlier_frames(first.poses, measured)
+    if len(frames) < 3:  # the first solve is the result: its covariances are needed after all
+        return _FirstSolve(_fuse_independent([sequence], config)[0], frames, None)
+    corr = estimate_correlated_errors(relative, measured, frames, config.correlation_max_lag, config.odometry_noise)
+    return _FirstSolve(first, frames, corr)
+
+
+def _add_map_offset_state(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: GraphConfig) -> None:
+    """M(0): the translation every registration against the map shares (its georeference error, negated)."""
+    var = config.map_offset_sigma_m**2
+    graph.add(
+        gtsam.PriorFactorPose2(M(0), gtsam.Pose2(), gtsam.noiseModel.Diagonal.Variances(np.array([var, var, BIAS_ROTATION_VARIANCE])))
+    )
+    initial.insert(M(0), gtsam.Pose2())
+
+
+def _add_final_sequence(
+    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, sequence: tuple, first: _FirstSolve, config: GraphConfig, offset: int
+) -> GpsTrack | None:
+    """A sequence's factors in the final solve, its poses at keys X(offset + i): odometry, the inlier
+    registrations (through bias states, or inflated and through the map offset M(0)), extra pose factors, and
+    the GPS fixes the first solve kept. -> the GPS track added (None: none)."""
     relative, measured = sequence[0], sequence[1]
     extra = sequence[2] if len(sequence) > 2 else []
     gps = sequence[3] if len(sequence) > 3 else None
-    first = _fuse_independent([sequence], config)[0]
-    frames = inlier_frames(first.poses, measured)
-    if len(frames) < 3:
-        return first
-    corr = estimate_correlated_errors(relative, measured, frames, config.correlation_max_lag, config.odometry_noise)
-    graph = gtsam.NonlinearFactorGraph()
-    initial = gtsam.Values()
-    for i, step in enumerate(relative):
-        graph.add(odometry_factor(i, step, config))
-    for i, pose in enumerate(first.poses):
-        initial.insert(X(i), gtsam.Pose2(*pose))
-    plain = dataclasses.replace(config, robust_kernel="none")
+    add_odometry(graph, relative, config, offset)
+    for i, pose in enumerate(first.result.poses):
+        initial.insert(X(offset + i), gtsam.Pose2(*pose))
+    corr = first.correlation
     if config.correlated_errors == "bias-states":
-        _add_bias_states(graph, initial, measured, frames, corr)
+        _add_bias_states(graph, initial, measured, first.frames, corr, offset)
     else:
-        scale = np.sqrt(corr.inflation())
-        offset_var = config.map_offset_sigma_m**2
-        graph.add(
-            gtsam.PriorFactorPose2(
-                M(0), gtsam.Pose2(), gtsam.noiseModel.Diagonal.Variances(np.array([offset_var, offset_var, BIAS_ROTATION_VARIANCE]))
-            )
-        )
-        initial.insert(M(0), gtsam.Pose2())
-        for i in frames:  # X_i = M o z_i: the pose is the registration moved by the map's offset
+        scale = np.ones(3) if corr is None else np.sqrt(corr.inflation())
+        for i in first.frames:  # X_i = M o z_i: the pose is the registration moved by the map's offset
             z, cov = measured[i]
             body = _to_body(_scaled_in_road_frame(cov, float(z[2]), scale), float(z[2]))
-            graph.add(gtsam.BetweenFactorPose2(M(0), X(i), gtsam.Pose2(*z), gtsam.noiseModel.Gaussian.Covariance(body)))
+            graph.add(gtsam.BetweenFactorPose2(M(0), X(offset + i), gtsam.Pose2(*z), gtsam.noiseModel.Gaussian.Covariance(body)))
+    plain = dataclasses.replace(config, robust_kernel="none")
     for i, pose, cov_world in extra:
-        graph.add(measurement_factor(i, pose, cov_world, plain if config.robust_kernel == "gnc" else config))
-    kept_gps = None
-    if gps is not None and first.gps_inliers is not None and np.count_nonzero(first.gps_inliers) >= 2:
-        kept_gps = gps.subset(first.gps_inliers)  # the fixes the first solve kept (a multipath jump is left out)
-        add_gps_track(graph, initial, kept_gps, first.poses, config)
+        graph.add(measurement_factor(offset + i, pose, cov_world, plain if config.robust_kernel == "gnc" else config))
+    inliers = first.result.gps_inliers
+    if gps is None or inliers is None or np.count_nonzero(inliers) < 2:
+        return None
+    kept = gps.subset(inliers)  # the fixes the first solve kept (a multipath jump is left out)
+    add_gps_track(graph, initial, kept, first.result.poses, config, offset)
+    return kept
+
+
+@dataclass(frozen=True)
+class MapOffset:
+    """The estimated georeference error of the map the registrations were made against (east, north metres:
+    what the map states minus the truth), shared by every drive fused against it."""
+
+    offset_m: np.ndarray  # (2,)
+    covariance_m2: np.ndarray  # (2, 2)
+
+
+def fuse_joint(sequences: list[tuple], config: GraphConfig) -> list[FusionResult]:
+    """Several drives registered against one map, fused in one graph: each drive is first solved on its own (its
+    inliers and error persistence, as :func:`fuse_correlated`), then all in one final solve that shares one map
+    offset state, so what one drive's GPS says of the map's georeference holds for the others. A drive with fewer
+    than three inlier registrations keeps its first solve (the offset cannot be told from it)."""
+    if config.correlated_errors == "none":
+        raise ValueError("fuse_joint: the drives share the map offset state of correlated_errors inflate or bias-states; got none")
+    firsts = [_first_solve(sequence, config) for sequence in sequences]
+    joined = [k for k, f in enumerate(firsts) if f.correlation is not None]
+    out: list[FusionResult] = [f.result for f in firsts]
+    if not joined:
+        return out
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    shared = config.correlated_errors == "inflate"
+    if shared:
+        _add_map_offset_state(graph, initial, config)
+    offsets, kept, offset = {}, {}, 0
+    for k in joined:
+        offsets[k] = offset
+        kept[k] = _add_final_sequence(graph, initial, sequences[k], firsts[k], config, offset)
+        offset += len(sequences[k][0]) + 1
     result = gtsam.LevenbergMarquardtOptimizer(graph, initial, gtsam.LevenbergMarquardtParams()).optimize()
     marginals = gtsam.Marginals(graph, result)
-    n = len(relative) + 1
-    poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(i)) for i in range(n))])
-    covs = np.stack([_to_world(marginals.marginalCovariance(X(i)), poses[i, 2]) for i in range(n)])
-    return FusionResult(poses, covs, corr, tuple(frames), first.gps_inliers if kept_gps is not None else None)
+    map_offset = None
+    if shared:
+        m = result.atPose2(M(0))
+        map_offset = MapOffset(-np.array([m.x(), m.y()]), np.asarray(marginals.marginalCovariance(M(0)))[:2, :2])
+    for k in joined:
+        n, start = len(sequences[k][0]) + 1, offsets[k]
+        poses = np.array([[p.x(), p.y(), p.theta()] for p in (result.atPose2(X(start + i)) for i in range(n))])
+        covs = np.stack([_to_world(marginals.marginalCovariance(X(start + i)), poses[i, 2]) for i in range(n)])
+        gps_keep = firsts[k].result.gps_inliers if kept[k] is not None else None
+        out[k] = FusionResult(poses, covs, firsts[k].correlation, tuple(firsts[k].frames), gps_keep, map_offset)
+    return out
 
 
 GNC_INLIER_PROBABILITY = 0.99  # a measurement factor counts as inlier below this chi-square quantile (3 DoF)
 
 
-def _optimize_gnc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, odometry_factors: list[int]) -> gtsam.Values:
+def _optimize_gnc(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, odometry_factors: list[int], step: float) -> gtsam.Values:
     """Graduated non-convexity with the truncated-least-squares loss; the odometry factors (their indices in the
-    graph) are known inliers. Measurement factors GNC rules out get weight zero."""
+    graph) are known inliers. Measurement factors GNC rules out get weight zero. ``step``: its schedule's factor."""
     params = gtsam.GncLMParams()
     params.setLossType(gtsam.GncLossType.TLS)
+    params.setLambdaStep(step)
     params.setKnownInliers(odometry_factors)
     optimizer = gtsam.GncLMOptimizer(graph, initial, params)
     optimizer.setInlierCostThresholdsAtProbability(GNC_INLIER_PROBABILITY)

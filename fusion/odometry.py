@@ -44,9 +44,15 @@ class OdometryNoise:
 
     def covariance(self, step_m: float, turn_rad: float) -> np.ndarray:
         """(3, 3) covariance of a relative pose (x, y, yaw in the first pose's frame)."""
+        return np.diag(self.sigmas(np.array([[step_m, 0.0, turn_rad]]))[0] ** 2)
+
+    def sigmas(self, relative: np.ndarray) -> np.ndarray:
+        """(K, 3) relative poses (x, y, yaw) -> (K, 3) standard deviations of each (x, y in metres, yaw in radians)."""
+        relative = np.asarray(relative, dtype=np.float64).reshape(-1, 3)
+        step_m = np.hypot(relative[:, 0], relative[:, 1])
         s_xy = self.xy_floor_m + self.xy_per_m * step_m
-        s_yaw = self.yaw_floor_rad + self.yaw_per_rad * abs(turn_rad) + self.yaw_per_m_rad * step_m
-        return np.diag([s_xy**2, s_xy**2, s_yaw**2])
+        s_yaw = self.yaw_floor_rad + self.yaw_per_rad * np.abs(relative[:, 2]) + self.yaw_per_m_rad * step_m
+        return np.stack([s_xy, s_xy, s_yaw], axis=1)
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from fusion.cli.options import (
     ImuTopic,
     LidarTopic,
     LocalizerPreset,
+    MapOffsetOption,
     MapOffsetSigma,
     PoseSource,
     Preset,
@@ -37,6 +38,7 @@ from fusion.cli.options import (
     StampGap,
     TrainingPrior,
     bag_options,
+    east_north_m,
     odometry_source,
 )
 from fusion.cli.progress import progress_reporter
@@ -195,6 +197,7 @@ def synth(
             "(--no-ground-appearance: the orthophoto's albedo, generator version 1's look)."
         ),
     ] = True,
+    map_offset_m: MapOffsetOption = "0,0",
 ) -> None:
     """Make a synthetic town: a GeoTIFF orthophoto and drives through it in the KITTI raw layout."""
     from sequences.synthetic.ground_appearance import GroundAppearanceConfig
@@ -211,6 +214,7 @@ def synth(
         progress=progress_reporter(),
         gps_max_error_m=gps_max_error_m,
         ground_appearance=GroundAppearanceConfig() if ground_appearance else None,
+        map_offset_m=east_north_m(map_offset_m),
     )
     typer.echo(summary.describe())
 
@@ -486,6 +490,15 @@ def _recorder(rrd: Path | None, spawn: bool, serve: bool):
     return RerunRecorder(save=rrd, spawn=spawn, serve=serve)
 
 
+def _recorders(rrd: Path | None, spawn: bool, serve: bool, names: list[str]) -> list:
+    """One recorder per log: with several logs, ``--rrd FILE`` writes FILE_<log name>.rrd for each."""
+    if len(names) == 1:
+        return [_recorder(rrd, spawn, serve)]
+    if spawn or serve:
+        raise ValueError("--spawn and --serve stream one log; with several logs save recordings with --rrd and open each with g2s view")
+    return [_recorder(None if rrd is None else rrd.with_name(f"{rrd.stem}_{name}{rrd.suffix or '.rrd'}"), False, False) for name in names]
+
+
 def _print_refine_result(result) -> None:
     if result.table is not None:
         typer.echo(result.table)
@@ -498,6 +511,11 @@ def _print_refine_result(result) -> None:
             typer.echo(
                 f"along the road the registrations resolved {100 * fused['along_resolved_share']:.0f} % of the frames; "
                 "the others follow the GPS there (along_resolved in frames.csv)"
+            )
+        if "map_offset_east_m" in fused:
+            typer.echo(
+                f"map offset (the map's georeference error, stated minus true): east {fused['map_offset_east_m']:+.2f} "
+                f"+- {fused['map_offset_sd_east_m']:.2f} m, north {fused['map_offset_north_m']:+.2f} +- {fused['map_offset_sd_north_m']:.2f} m"
             )
         if "measurement_nees_mean" in fused:
             typer.echo(
@@ -515,11 +533,14 @@ def _print_refine_result(result) -> None:
         typer.echo(f"rerun recording: {result.recording} (open it with: g2s view {result.recording})")
 
 
-def _refine_interrupted(out: Path, **_: Any) -> str:
+def _refine_interrupted(out: Path, log: list[Path] | None = None, **_: Any) -> str:
+    from fusion.pipeline.refine import log_names
     from fusion.pipeline.registration_cache import cached_frames
 
+    folders = [out] if not log or len(log) == 1 else [out / name for name in log_names(log)]
+    where = out / "registrations" if len(folders) == 1 else out / "*" / "registrations"
     return (
-        f"{cached_frames(out)} registrations are cached in {out / 'registrations'}; "
+        f"{sum(cached_frames(f) for f in folders)} registrations are cached in {where}; "
         "run the same command again to resume (nothing is registered twice)"
     )
 
@@ -555,14 +576,21 @@ def refine_config(ctx: typer.Context, file: Path | None, values: dict[str, Any])
 def refine(
     ctx: typer.Context,
     log: Annotated[
-        Path,
+        list[Path],
         typer.Argument(
             help="A drive folder in the KITTI raw layout (what g2s synth writes, or a real one), or a ROS bag "
-            "(.bag, .mcap, or a ROS 2 bag folder: sqlite3 or MCAP)."
+            "(.bag, .mcap, or a ROS 2 bag folder: sqlite3 or MCAP); several: each refined into OUT/<log name>/."
         ),
     ],
     map: Annotated[Path, typer.Option("--map", help="A GeoTIFF orthophoto, or a cross-view satmap/ folder.")],
     out: Annotated[Path, typer.Option(help="Output folder (resumed if it holds this refinement's registrations).")],
+    joint: Annotated[
+        bool,
+        typer.Option(
+            help="Several logs through the same map in one factor graph: they share the map's georeference error "
+            "(one offset state, written to OUT/joint.json). Without it each log is refined on its own."
+        ),
+    ] = False,
     config: Annotated[
         Path | None,
         typer.Option(
@@ -651,10 +679,23 @@ def refine(
         correlated_errors=correlated_errors,
         map_offset_sigma_m=map_offset_sigma_m,
     )
+    from fusion.pipeline.refine import log_names, refine_logs
+
     cfg = refine_config(ctx, config, values)
     bag = bag_options(camera_topic, camera_info_topic, gnss_topic, imu_topic, lidar_topic, camera_height_m, max_stamp_gap_s)
-    result = run_refine(log, map, out, checkpoint, cfg, progress=progress_reporter(), recorder=_recorder(rrd, spawn, serve), bag=bag)
-    _print_refine_result(result)
+    if joint and len(log) < 2:
+        raise ValueError("--joint fuses several logs in one graph; give two or more")
+    names = log_names(log)
+    recorders = _recorders(rrd, spawn, serve, names)
+    if len(log) == 1:
+        _print_refine_result(run_refine(log[0], map, out, checkpoint, cfg, progress=progress_reporter(), recorder=recorders[0], bag=bag))
+        return
+    results = refine_logs(log, map, out, checkpoint, cfg, progress_reporter(), recorders, bag, joint)
+    for name, result in zip(names, results):
+        typer.echo(f"== {name}")
+        _print_refine_result(result)
+    if joint:
+        typer.echo(f"the drives' shared map offset: {out / 'joint.json'}")
 
 
 @app.command()

@@ -92,6 +92,32 @@ def odometry_source(value: str) -> str:
     raise typer.BadParameter(f"{value!r} is neither kiss-icp, oxts nor an existing trajectory file")
 
 
+def east_north_m(value: str) -> tuple[float, float]:
+    """``E,N`` in metres (e.g. ``1.0,-0.7``) -> (east, north)."""
+    parts = value.split(",")
+    try:
+        if len(parts) == 2:
+            return float(parts[0]), float(parts[1])
+    except ValueError:
+        pass
+    raise typer.BadParameter(f"{value!r}: expected east,north in metres, e.g. 1.0,-0.7")
+
+
+def _checked_east_north(value: str) -> str:
+    east_north_m(value)  # fails as the command line is parsed
+    return value
+
+
+MapOffsetOption = Annotated[
+    str,
+    typer.Option(
+        metavar="E,N",
+        parser=_checked_east_north,
+        help="Write the orthophoto with its georeference off by this much (metres east, north; stated minus true), "
+        "as a real one is: the fusion's map offset state can be checked against it (town.json records it).",
+    ),
+]
+
 MapOffsetSigma = Annotated[
     float,
     typer.Option(

@@ -42,7 +42,9 @@ from fusion.graph import (
     along_road_resolved,
     correlation_figures,
     fuse,
+    fuse_joint,
     gps_odometry_poses,
+    map_offset_figures,
 )
 from fusion.measurement import MeasurementRules, PoseMeasurement, measurement_from_registration
 from fusion.measurement_io import FACTOR_COVARIANCES, MeasurementRecord, write_measurements
@@ -459,18 +461,33 @@ class RefinePipeline:
         progress: Progress | None = None,
         recorder=None,
         bag: RosBagOptions | None = None,
+        joint_with: tuple[str, ...] = (),
     ) -> None:
         self.log_dir, self.map_path, self.out = Path(log_dir), Path(map_path), Path(out)
         self.checkpoint, self.config, self.progress, self.recorder = checkpoint, config, progress, recorder
         self.bag = bag
+        self.joint_with = joint_with  # the other logs fused in the same graph (refine_joint), as given
 
     def run(self) -> RefineResult:
+        self.open()
+        self.prepare()
+        self._fuse()
+        return self.finish()
+
+    def open(self) -> None:
+        """Steps 1-2: every input opened and checked, and the output folder."""
         self._open_inputs()
         self._check_output_folder()
+
+    def prepare(self) -> None:
+        """Steps 3-5: the registrations, their measurements and the odometry (after :meth:`open`)."""
         self._register_frames()
         self._write_measurements()
         self._compute_odometry()
-        self._fuse()
+        self._select_factors()
+
+    def finish(self) -> RefineResult:
+        """Steps 7-9, after the graph was solved (:meth:`_fuse`, or with other drives: :func:`refine_joint`)."""
         self._write_trajectories()
         self._evaluate()
         self._write_plots()
@@ -508,6 +525,7 @@ class RefinePipeline:
                 "graph": asdict(self.config.graph()),
                 "measurement": asdict(self.rules),
                 "localizer": self.inputs.localizer.config.to_dict(),
+                **({"joint_with": list(self.joint_with)} if self.joint_with else {}),
             }
         )
 
@@ -616,15 +634,26 @@ class RefinePipeline:
         return Odometry(odo.poses[:n], None if odo.timestamps_s is None else odo.timestamps_s[:n])
 
     # 6. The factor graph
-    def _fuse(self) -> None:
+    def _select_factors(self) -> None:
         which = self.config.factor_covariance
         self.accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.factor_cov(which)) for m in self.measurements if m.inlier}
         if not self.accepted:
-            log.warning("no registration passed the inlier rule; the trajectory is anchored by all of them (robust kernel)")
+            log.warning(
+                "%s: no registration passed the inlier rule; the trajectory is anchored by all of them (robust kernel)", self.log_dir
+            )
             self.accepted = {m.frame: (np.array([m.x_m, m.y_m, m.yaw_rad]), m.factor_cov(which)) for m in self.measurements}
-        graph = self.config.graph()
-        gps = GpsTrack.from_priors(self.priors, self.times) if self.config.use_gps else None
-        self.fused = fuse(self.relative, self.accepted, graph, gps=gps)
+        self.gps = GpsTrack.from_priors(self.priors, self.times) if self.config.use_gps else None
+
+    def sequence(self) -> tuple:
+        """This drive's part of a factor graph (``fusion.graph.fuse_sequences``): odometry, registrations, GPS."""
+        return (self.relative, self.accepted, [], self.gps)
+
+    def _fuse(self) -> None:
+        self.set_fused(fuse(self.relative, self.accepted, self.config.graph(), gps=self.gps))
+
+    def set_fused(self, fused: FusionResult) -> None:
+        self.fused = fused
+        gps, graph = self.gps, self.config.graph()
         self.resolved = None if gps is None else along_road_resolved(self.fused, self.relative, gps, graph)
 
     # 7. Trajectories
@@ -666,6 +695,7 @@ class RefinePipeline:
                 **_measurement_nees(self.measurements, self.gt),
                 **({} if self.resolved is None else {"along_resolved_share": float(np.mean(self.resolved))}),
                 **correlation_figures(self.fused),
+                **map_offset_figures(self.fused),
             }
         )
         atomic_write_text(self.out / "metrics.json", json.dumps(self.metrics, indent=2) + "\n")
@@ -727,6 +757,70 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
     return value
+
+
+JOINT_NAME = "joint.json"
+
+
+def log_names(logs: list[Path]) -> list[str]:
+    """One output subfolder name per log: its own name, numbered where two logs share one."""
+    names = [Path(p).name.removesuffix(".bag").removesuffix(".mcap").removesuffix(".db3") for p in logs]
+    if len(set(names)) < len(names):
+        names = [f"{i:02d}_{n}" for i, n in enumerate(names)]
+    return names
+
+
+def refine_logs(
+    logs: list[Path],
+    map_path: Path,
+    out: Path,
+    checkpoint: Path | None = None,
+    config: RefineConfig = RefineConfig(),
+    progress: Progress | None = None,
+    recorders: list | None = None,
+    bag: RosBagOptions | None = None,
+    joint: bool = False,
+) -> list[RefineResult]:
+    """Several drive logs against one map, each log's results in ``out/<log name>/`` as a single-log run writes
+    them. Every log is opened and checked before the first frame of any is registered.
+
+    ``joint``: all in one factor graph (``fusion.graph.fuse_joint``): the drives share the map's georeference
+    error, one offset state, which ``out/joint.json`` reports. Otherwise each log is fused on its own."""
+    if joint and len(logs) < 2:
+        raise ValueError("refine --joint: give two or more logs")
+    if joint and config.correlated_errors == "none":
+        raise ValueError("refine --joint: the drives share the map offset state of --correlated-errors inflate or bias-states; got none")
+    names = log_names(logs)
+    recorders = recorders or [None] * len(logs)
+    pipelines = []
+    for k, (path, name) in enumerate(zip(logs, names)):
+        others = tuple(str(p) for j, p in enumerate(logs) if j != k) if joint else ()
+        pipelines.append(RefinePipeline(path, map_path, Path(out) / name, checkpoint, config, progress, recorders[k], bag, others))
+    for p in pipelines:
+        p.open()
+    if not joint:
+        results = []
+        for p in pipelines:
+            p.prepare()
+            p._fuse()
+            results.append(p.finish())
+        return results
+    for p in pipelines:
+        p.prepare()
+    fused = fuse_joint([p.sequence() for p in pipelines], config.graph())
+    for p, result in zip(pipelines, fused):
+        p.set_fused(result)
+    results = [p.finish() for p in pipelines]
+    offset = next((r.map_offset for r in fused if r.map_offset is not None), None)
+    doc = {
+        "logs": {name: str(path) for name, path in zip(names, logs)},
+        "map": str(map_path),
+        "map_offset_m": None if offset is None else [float(v) for v in offset.offset_m],
+        "map_offset_covariance_m2": None if offset is None else np.asarray(offset.covariance_m2).tolist(),
+        "drives_in_graph": int(sum(r.map_offset is not None for r in fused)),
+    }
+    atomic_write_text(Path(out) / JOINT_NAME, json.dumps(doc, indent=2) + "\n")
+    return results
 
 
 def refine(

@@ -106,12 +106,21 @@ def _prepare_staging(out: Path) -> Path:
     return staging
 
 
-def export_geotiff(raster: np.ndarray, raster_mpp: float, town_size_m: float, town_frame: LocalFrame, path: Path, nearest: bool) -> Path:
+def export_geotiff(
+    raster: np.ndarray,
+    raster_mpp: float,
+    town_size_m: float,
+    town_frame: LocalFrame,
+    path: Path,
+    nearest: bool,
+    map_offset_m: tuple[float, float] = (0.0, 0.0),
+) -> Path:
     """Resample a north-up town-frame raster into a UTM 32N grid and write it as a GeoTIFF.
 
     The town raster covers [-size/2, size/2]^2 of the town frame (pixel centres at (c + 0.5) * mpp from
     the west/north edges). UTM differs from the town frame by a scale (~0.9996) and the grid convergence
-    (~0.4 deg here): real orthophotos come in projected CRSs like this one.
+    (~0.4 deg here): real orthophotos come in projected CRSs like this one. ``map_offset_m`` (east, north in the
+    town frame): the georeference's error, what the file states minus the truth, as a real orthophoto's has.
     """
     to_utm = Transformer.from_crs(town_frame.crs, f"EPSG:{UTM_32N_EPSG}", always_xy=True)
     half = town_size_m / 2
@@ -127,6 +136,8 @@ def export_geotiff(raster: np.ndarray, raster_mpp: float, town_size_m: float, to
     utm_from_dst_px = np.array([[raster_mpp, 0, x0 + 0.5 * raster_mpp], [0, -raster_mpp, y1 - 0.5 * raster_mpp], [0, 0, 1]])
     src_px_from_town = np.array([[1 / raster_mpp, 0, half / raster_mpp - 0.5], [0, -1 / raster_mpp, half / raster_mpp - 0.5], [0, 0, 1]])
     A = (src_px_from_town @ town_from_utm @ utm_from_dst_px)[:2]
+    # The stated origin moves by the offset (town metres -> UTM metres); the pixels stay where they are.
+    stated_shift = np.linalg.solve(town_from_utm[:2, :2], np.asarray(map_offset_m, dtype=np.float64))
     warped = cv2.warpAffine(
         raster,
         A,
@@ -134,7 +145,7 @@ def export_geotiff(raster: np.ndarray, raster_mpp: float, town_size_m: float, to
         flags=(cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR) | cv2.WARP_INVERSE_MAP,
         borderMode=cv2.BORDER_REPLICATE,
     )
-    return write_geotiff(path, warped, UTM_32N_EPSG, (float(x0), float(y1)), raster_mpp)
+    return write_geotiff(path, warped, UTM_32N_EPSG, (float(x0 + stated_shift[0]), float(y1 + stated_shift[1])), raster_mpp)
 
 
 def _exposure_gains(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -260,6 +271,7 @@ def synthesize(
     gps_max_error_m: float | None = None,
     ground_appearance: GroundAppearanceConfig | None = GroundAppearanceConfig(),
     tile_px: int = KITTI_TILE_SIZE_PX,
+    map_offset_m: tuple[float, float] = (0.0, 0.0),
 ) -> SynthSummary:
     """Write one town with ``drives`` drives of ``frames`` frames into ``out`` (which must not hold anything).
 
@@ -270,7 +282,8 @@ def synthesize(
     ``town_size_m`` overrides the preset's town size (small towns for tests); ``gps_max_error_m`` bounds the
     noisy GPS of ``oxts_noisy/`` (:class:`GpsNoiseModel`'s ``max_error_m``; everything else is unchanged);
     ``ground_appearance`` draws each drive's look of the ground materials against the orthophoto (``None``: the
-    camera sees the orthophoto's albedo, as generator version 1 did).
+    camera sees the orthophoto's albedo, as generator version 1 did); ``map_offset_m`` (east, north): the
+    orthophoto's georeference error (stated minus true; recorded in ``town.json``), for the fusion's map offset.
     """
     gps = GpsNoiseModel(max_error_m=gps_max_error_m)
     started = time.perf_counter()
@@ -282,8 +295,9 @@ def synthesize(
         town_frame = LocalFrame(*town_origin(seed))
         town = generate_town(seed, TownConfig(size_m=spec.town_size_m, ground_metres_per_pixel=spec.ground_texture_mpp))
         rgb, labels = render_orthophoto(town, spec.orthophoto_mpp, seed)
-        ortho = export_geotiff(rgb, spec.orthophoto_mpp, spec.town_size_m, town_frame, staging / "map" / "orthophoto.tif", False)
-        export_geotiff(labels, spec.orthophoto_mpp, spec.town_size_m, town_frame, staging / "map" / "labels.tif", True)
+        offset = (float(map_offset_m[0]), float(map_offset_m[1]))
+        ortho = export_geotiff(rgb, spec.orthophoto_mpp, spec.town_size_m, town_frame, staging / "map" / "orthophoto.tif", False, offset)
+        export_geotiff(labels, spec.orthophoto_mpp, spec.town_size_m, town_frame, staging / "map" / "labels.tif", True, offset)
         del rgb, labels
 
         rig = spec.rig
@@ -310,6 +324,7 @@ def synthesize(
             "labels": None if cross_view_tiles else "map/labels.tif",
             "layout": "cross-view KITTI (raw_data/, satmap/, splits/)" if cross_view_tiles else "town (map/, raw/)",
             "orthophoto_epsg": UTM_32N_EPSG,
+            "map_offset_m": list(offset),
             "drives": [str(d.relative_to(staging)) for d in drive_dirs],
             "ground_appearance": [a.as_dict() for a in appearances],
             "label_names": {int(v): k for k, v in Label.__members__.items()},

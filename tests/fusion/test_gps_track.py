@@ -4,7 +4,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import G
 
-from fusion.graph import GpsTrack, GraphConfig, _gauss_markov_chain, along_road_resolved, fuse
+from fusion.graph import GpsTrack, GraphConfig, _gauss_markov_chain, along_road_resolved, fuse, fuse_joint
 
 
 def _straight_drive(n: int, step_m: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -77,3 +77,55 @@ def test_frames_are_resolved_along_the_road_only_where_registrations_pin_them():
     ridge = {i: (gt[i].copy(), np.diag([400.0, 0.04, 1e-4])) for i in range(40)}  # 20 m along the road, 0.2 across
     assert along_road_resolved(fuse(relative, pinned, config, gps=track), relative, track, config).all()
     assert not along_road_resolved(fuse(relative, ridge, config, gps=track), relative, track, config).any()
+
+
+def _registered_drive(gt: np.ndarray, map_offset_m: np.ndarray, rng: np.random.Generator) -> dict:
+    """Registrations against a map whose georeference is off by ``map_offset_m``: each lands where the map says
+    the truth is (truth + offset), with 0.2 m of independent scatter."""
+    cov = np.diag([0.04, 0.04, 1e-4])
+    return {i: (np.array([*(gt[i, :2] + map_offset_m + rng.normal(0, 0.2, 2)), gt[i, 2]]), cov) for i in range(0, len(gt), 2)}
+
+
+def test_a_drive_without_gps_is_placed_by_the_map_offset_another_drive_through_the_map_measured():
+    """Drive A has GPS, drive B none. Alone, B sits where the map says, off by the map's 1.2-m georeference error;
+    in one graph A's GPS tells the map's offset, and B moves onto the truth with it."""
+    rng = np.random.default_rng(3)
+    offset = np.array([1.0, -0.7])
+    gt_a, rel_a = _straight_drive(300)
+    gt_b = np.stack([np.zeros(200), np.arange(200.0), np.full(200, np.pi / 2)], axis=1)  # a road north
+    rel_b = np.tile([1.0, 0.0, 0.0], (199, 1))
+    times = 0.1 * np.arange(300)
+    track = GpsTrack(np.arange(300), gt_a[:, :2] + rng.normal(0, 0.6, (300, 2)), times)  # white: its mean is the truth
+    config = GraphConfig(map_offset_sigma_m=3.0, gps_bias_sigma_m=0.05)  # a survey-grade receiver on drive A
+    drive_a = (rel_a, _registered_drive(gt_a, offset, rng), [], track)
+    drive_b = (rel_b, _registered_drive(gt_b, offset, rng), [], None)
+    alone_b = fuse(rel_b, drive_b[1], config)
+    joint_a, joint_b = fuse_joint([drive_a, drive_b], config)
+    assert np.abs(np.mean(alone_b.poses[:, :2] - gt_b[:, :2], axis=0) - offset).max() < 0.1  # B alone: the map's error
+    assert np.abs(joint_b.poses[:, :2] - gt_b[:, :2]).max() < 0.25
+    estimate = joint_a.map_offset
+    assert estimate is not None and joint_b.map_offset is estimate  # one state for both drives
+    assert np.abs(estimate.offset_m - offset).max() < 0.1
+    assert np.sqrt(estimate.covariance_m2[0, 0]) < 0.1  # and it says how well it knows it
+
+
+def test_two_drives_know_the_shared_offset_better_than_either_alone():
+    """Consumer GPS on both: each drive's bias wanders independently, so two drives average two biases; the
+    offset's stated sd shrinks by about sqrt(2) and its error stays inside 3 sd."""
+    rng = np.random.default_rng(5)
+    offset = np.array([1.0, -0.7])
+    config = GraphConfig(map_offset_sigma_m=3.0)
+    drives, alone_sd = [], []
+    for k in range(2):
+        gt, rel = _straight_drive(400)
+        gt[:, 1] += 200.0 * k
+        times = 0.1 * np.arange(400)
+        bias = rng.normal(0, config.gps_bias_sigma_m, 2)  # 40 s: one bias for the drive (tau 60 s)
+        track = GpsTrack(np.arange(400), gt[:, :2] + bias + rng.normal(0, 0.6, (400, 2)), times)
+        drives.append((rel, _registered_drive(gt, offset, rng), [], track))
+        alone = fuse(rel, drives[-1][1], config, gps=track)
+        alone_sd.append(np.sqrt(alone.map_offset.covariance_m2[0, 0]))
+    joint = fuse_joint(drives, config)[0].map_offset
+    sd = np.sqrt(np.diag(joint.covariance_m2))
+    assert np.all(sd < 0.8 * min(alone_sd)) and np.all(sd > 0.5 * min(alone_sd))
+    assert np.all(np.abs(joint.offset_m - offset) < 3 * sd)

@@ -3,6 +3,7 @@
 import csv
 import errno
 import hashlib
+import json
 import os
 import resource
 import shutil
@@ -137,16 +138,17 @@ def test_a_second_run_registers_nothing_again_and_another_config_is_refused(refi
 @pytest.mark.slow
 def test_an_interrupted_run_resumes_without_registering_twice(town, tmp_path):
     drive, ortho = _drive(town)
+    config = RefineConfig(odometry="oxts", keyframe_every=3)  # 8 keyframes
 
-    def stop_after_5(step, done, total):
-        if step == "register" and done == 5:
+    def stop_after_3(step, done, total):
+        if step == "register" and done == 3:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        refine(drive, ortho, tmp_path / "out", None, RefineConfig(odometry="oxts"), progress=stop_after_5)
+        refine(drive, ortho, tmp_path / "out", None, config, progress=stop_after_3)
     assert not (tmp_path / "out" / "fused.tum").exists()
-    resumed = refine(drive, ortho, tmp_path / "out", None, RefineConfig(odometry="oxts"))
-    assert resumed.registered_now == FRAMES - 5
+    resumed = refine(drive, ortho, tmp_path / "out", None, config)
+    assert resumed.registered_now == FRAMES // 3 - 3
 
 
 @pytest.mark.slow
@@ -169,11 +171,16 @@ def test_bad_inputs_name_what_is_wrong(town, tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_prints_the_table_and_where_it_wrote(tmp_path):
-    result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--frames", "20"])
+def test_demo_prints_the_table_and_where_it_wrote(town, tmp_path):
+    # The demo reuses a town it finds in its folder: the suite's tiny town stands in for a generated one.
+    shutil.copytree(town.out, tmp_path / "demo" / f"town_{town.seed}_{FRAMES}")
+    args = ["demo", "--out", str(tmp_path / "demo"), "--seed", str(town.seed), "--frames", str(FRAMES)]
+    result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "fused" in result.output and "gps_odometry" in result.output and "demo took" in result.output
-    assert (tmp_path / "demo" / "demo_4242_20.rrd").is_file() and (tmp_path / "demo" / "refined_4242_20" / "fused.tum").is_file()
+    assert "demo took" in result.output and "(town 0 s" in result.output  # the town was found, not generated
+    name = f"{town.seed}_{FRAMES}"
+    assert (tmp_path / "demo" / f"demo_{name}.rrd").is_file() and (tmp_path / "demo" / f"refined_{name}" / "fused.tum").is_file()
 
 
 def test_cumulative_share_counts_frames_within_each_threshold():
@@ -303,3 +310,26 @@ def test_a_truncated_cache_entry_is_computed_again(town, tmp_path):
     again = refine(drive, ortho, tmp_path / "out", None, config)
     assert again.registered_now == 1
     np.testing.assert_allclose(again.poses, first.poses, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_two_logs_refined_jointly_share_one_map_offset_and_know_it_better_than_one(town, drive_copy, tmp_path):
+    drive, ortho = _drive(town)
+    options = ["--map", str(ortho), "--odometry", "oxts", "--every", "2", "--max-frames", "8", "--map-offset-sigma-m", "2"]
+    out = tmp_path / "joint"
+    result = CliRunner().invoke(app, ["refine", str(drive), str(drive_copy), "--joint", "--out", str(out), *options])
+    assert result.exit_code == 0, result.output
+    joint = json.loads((out / "joint.json").read_text())
+    assert joint["drives_in_graph"] == 2 and set(joint["logs"]) == {f"00_{drive.name}", f"01_{drive.name}"}
+    for name in joint["logs"]:
+        fused = json.loads((out / name / "metrics.json").read_text())["fused"]
+        assert [fused["map_offset_east_m"], fused["map_offset_north_m"]] == pytest.approx(joint["map_offset_m"], abs=1e-9)
+        assert (out / name / "fused.tum").is_file()
+    config = json.loads((out / f"00_{drive.name}" / "config.json").read_text())
+    assert config["joint_with"] == [str(drive_copy)]
+    alone = CliRunner().invoke(app, ["refine", str(drive), "--out", str(tmp_path / "alone"), *options])
+    assert alone.exit_code == 0, alone.output
+    alone_fused = json.loads((tmp_path / "alone" / "metrics.json").read_text())["fused"]
+    assert np.sqrt(joint["map_offset_covariance_m2"][0][0]) < 0.9 * alone_fused["map_offset_sd_east_m"]  # two GPS tracks
+    one = CliRunner().invoke(app, ["refine", str(drive), "--joint", "--out", str(tmp_path / "one"), *options])
+    assert one.exit_code != 0 and "two or more" in one.output and not (tmp_path / "one").exists()
