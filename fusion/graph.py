@@ -42,6 +42,7 @@ class GraphConfig:
     gps_bias_sigma_m: float = 2.5
     gps_bias_tau_s: float = 60.0
     gps_white_sigma_m: float = 0.6
+    gps_bias_knot_s: float = 1.0  # one bias state per this many seconds of the track (the fixes between share it)
     # The error every registration of a drive shares (the map's georeference, the registrations' own bias): one
     # offset state per map (east, north sigma) in the final solve of "inflate". 0.15 m: the spread of the drives'
     # mean registration error on validation towns (docs/results.md); a real orthophoto's stated accuracy adds to it.
@@ -69,6 +70,7 @@ class GraphConfig:
             "gps_bias_sigma_m",
             "gps_bias_tau_s",
             "gps_white_sigma_m",
+            "gps_bias_knot_s",
             "map_offset_sigma_m",
         )
         if not self.gnc_step > 1:
@@ -201,29 +203,49 @@ def _gauss_markov_chain(graph: gtsam.NonlinearFactorGraph, keys: list[int], a: n
     return added
 
 
+def gps_bias_knots(times_s: np.ndarray, knot_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) fix times -> (M,) the bias state (knot) each fix reads, and (K,) each knot's time (midway between its
+    first and last fix, so no fix is more than ``knot_s / 2`` from it): one knot per ``knot_s`` of the track."""
+    times_s = np.asarray(times_s, dtype=np.float64)
+    if len(times_s) == 0:
+        return np.zeros(0, dtype=int), np.zeros(0)
+    bins = np.floor((times_s - times_s[0]) / knot_s).astype(np.int64)
+    starts = np.r_[True, np.diff(bins) != 0]
+    knot_of_fix = np.cumsum(starts) - 1
+    first, last = np.flatnonzero(starts), np.r_[np.flatnonzero(starts)[1:] - 1, len(times_s) - 1]
+    return knot_of_fix, (times_s[first] + times_s[last]) / 2.0
+
+
 def add_gps_track(
     graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, track: GpsTrack, poses: np.ndarray, config: GraphConfig, offset: int = 0
 ) -> tuple[list[int], list[int]]:
-    """The track's fixes as X_i = G_k o z_k (a translation bias state per fix, white noise on the rest), the bias
-    states chained as a Gauss-Markov process. -> (indices of the fix factors, indices of the chain's factors)."""
-    white = gtsam.noiseModel.Diagonal.Sigmas(np.array([config.gps_white_sigma_m, config.gps_white_sigma_m, GPS_HEADING_SIGMA_RAD]))
+    """The track's fixes as X_i = G_k o z_i: a translation bias state G_k per ``config.gps_bias_knot_s`` of the
+    track (the bias of a fix t seconds after its knot has moved by a variance P (1 - exp(-2 t / tau)), added to the
+    fix's white noise), the bias states chained as a Gauss-Markov process. -> (indices of the fix factors, indices
+    of the chain's factors)."""
+    knot_of_fix, knot_times = gps_bias_knots(track.times_s, config.gps_bias_knot_s)
+    drift = config.gps_bias_sigma_m**2 * (1.0 - np.exp(-2.0 * np.abs(track.times_s - knot_times[knot_of_fix]) / config.gps_bias_tau_s))
     fixes = []
     for k, (i, xy) in enumerate(zip(track.frames, track.positions_m)):
-        yaw = float(poses[i, 2])
+        sd = float(np.sqrt(config.gps_white_sigma_m**2 + drift[k]))
+        white = gtsam.noiseModel.Diagonal.Sigmas(np.array([sd, sd, GPS_HEADING_SIGMA_RAD]))
         fixes.append(graph.size())
-        graph.add(gtsam.BetweenFactorPose2(G(offset + k), X(offset + int(i)), gtsam.Pose2(float(xy[0]), float(xy[1]), yaw), white))
-        bias = poses[i, :2] - xy
-        initial.insert(G(offset + k), gtsam.Pose2(float(bias[0]), float(bias[1]), 0.0))
-    a = np.exp(-np.diff(track.times_s) / config.gps_bias_tau_s)
-    chain = _gauss_markov_chain(graph, [G(offset + k) for k in range(len(track.frames))], a, config.gps_bias_sigma_m**2)
+        key = G(offset + int(knot_of_fix[k]))
+        graph.add(gtsam.BetweenFactorPose2(key, X(offset + int(i)), gtsam.Pose2(float(xy[0]), float(xy[1]), float(poses[i, 2])), white))
+        if not initial.exists(key):
+            bias = poses[i, :2] - xy
+            initial.insert(key, gtsam.Pose2(float(bias[0]), float(bias[1]), 0.0))
+    a = np.exp(-np.diff(knot_times) / config.gps_bias_tau_s)
+    chain = _gauss_markov_chain(graph, [G(offset + k) for k in range(len(knot_times))], a, config.gps_bias_sigma_m**2)
     return fixes, chain
 
 
 def gps_fix_inliers(result: gtsam.Values, track: GpsTrack, config: GraphConfig, offset: int = 0) -> np.ndarray:
     """(M,) bool: the fixes whose white residual (pose minus bias minus fix) lies inside its 99 % region."""
+    knot_of_fix, _ = gps_bias_knots(track.times_s, config.gps_bias_knot_s)
     keep = np.empty(len(track.frames), dtype=bool)
     for k, (i, xy) in enumerate(zip(track.frames, track.positions_m)):
-        x, g = result.atPose2(X(offset + int(i))), result.atPose2(G(offset + k))
+        x, g = result.atPose2(X(offset + int(i))), result.atPose2(G(offset + int(knot_of_fix[k])))
         r = np.array([x.x() - g.x() - xy[0], x.y() - g.y() - xy[1]])
         keep[k] = float(r @ r) / config.gps_white_sigma_m**2 <= GPS_INLIER_CHI2_2DOF
     return keep

@@ -439,6 +439,13 @@ def fuse_command(
         float, typer.Option(min=1e-6, help="Multiply the odometry noise model's standard deviations (S-PTAM on KITTI 00: 2).")
     ] = 1.0,
     map_offset_sigma_m: MapOffsetSigma = _GRAPH.map_offset_sigma_m,
+    joint: Annotated[
+        bool,
+        typer.Option(
+            help="The sequences were registered against one map: solve them in one graph sharing its offset state "
+            "(written to OUT/joint.json). Without it each sequence is solved on its own."
+        ),
+    ] = False,
 ) -> None:
     """Fuse odometry with per-frame measurements in a GTSAM factor graph (several sequences in one call)."""
     from fusion.metrics import format_table
@@ -462,7 +469,9 @@ def fuse_command(
         odometry_noise=_GRAPH.odometry_noise.scaled(odometry_sigma_scale),
         map_offset_sigma_m=map_offset_sigma_m,
     )
-    results = fuse_sequence_files(seqs, outs, config, seed, solver.value)
+    if joint and k < 2:
+        raise ValueError("--joint fuses several sequences in one graph; give two or more --odometry/--measurements")
+    results = fuse_sequence_files(seqs, outs, config, seed, solver.value, joint, out / "joint.json" if joint else None)
     for name, result in zip(names, results):
         if k > 1:
             typer.echo(f"== {name}")
@@ -478,6 +487,8 @@ def fuse_command(
             f"wrote fused.tum, fused.kitti, covariances.npy, config.json{', metrics.json' if result.metrics else ''} "
             f"(and local_frame.json, fused_wgs84.csv, fused.geojson where the input states its local frame) to {result.out}"
         )
+    if joint:
+        typer.echo(f"the sequences' shared map offset: {out / 'joint.json'}")
 
 
 def _recorder(rrd: Path | None, spawn: bool, serve: bool):

@@ -16,7 +16,16 @@ from pathlib import Path
 import numpy as np
 
 from fusion.geo_export import write_geo_outputs
-from fusion.graph import FusionResult, GraphConfig, correlation_figures, fuse_incremental, fuse_sequences, gps_odometry_poses
+from fusion.graph import (
+    FusionResult,
+    GraphConfig,
+    correlation_figures,
+    fuse_incremental,
+    fuse_joint,
+    fuse_sequences,
+    gps_odometry_poses,
+    map_offset_figures,
+)
 from fusion.measurement_io import FACTOR_COVARIANCES, factor_covariance, read_measurements
 from fusion.metrics import comparison_rows
 from fusion.odometry import compose_relative, read_odometry_file, relative_poses
@@ -202,9 +211,27 @@ def _write_sequence(seq: _Sequence, result: FusionResult, out: Path, config: Gra
     rows = comparison_rows(estimates, seq.gt, result.covariances)
     rows["fused"].update(_rejections(seq.records, result.poses, result.covariances))
     rows["fused"].update(correlation_figures(result))
+    rows["fused"].update(map_offset_figures(result))
     atomic_write_text(out / "metrics.json", json.dumps(rows, indent=2) + "\n")
     write_consistency_plot(out / "consistency.png", result.poses, result.covariances, seq.gt)
     return FuseOutputs(out, rows)
+
+
+JOINT_NAME = "joint.json"
+
+
+def write_joint_summary(path: Path, inputs: dict[str, str], results: list[FusionResult]) -> Path:
+    """``joint.json``: what was fused together and the map offset the drives estimated (the georeference error,
+    stated minus true, east and north metres, and its covariance); None where no drive kept enough registrations."""
+    offset = next((r.map_offset for r in results if r.map_offset is not None), None)
+    doc = {
+        "inputs": inputs,
+        "map_offset_m": None if offset is None else [float(v) for v in offset.offset_m],
+        "map_offset_covariance_m2": None if offset is None else np.asarray(offset.covariance_m2).tolist(),
+        "drives_in_graph": int(sum(r.map_offset is not None for r in results)),
+    }
+    atomic_write_text(Path(path), json.dumps(doc, indent=2) + "\n")
+    return Path(path)
 
 
 def fuse_files(
@@ -231,9 +258,13 @@ def fuse_sequence_files(
     config: GraphConfig = GraphConfig(),
     seed: int = 0,
     solver: str = "lm",
+    joint: bool = False,
+    joint_out: Path | None = None,
 ) -> list[FuseOutputs]:
     """Several sequences in one call: all are read and checked first, then solved (batch: in one graph;
-    iSAM2: one after another), then each is written into its own folder of ``outs``."""
+    iSAM2: one after another), then each is written into its own folder of ``outs``. ``joint``: the sequences
+    were registered against one map and share its offset state (``fusion.graph.fuse_joint``); the estimate is
+    written to ``joint_out`` (``joint.json``)."""
     if solver not in ("lm", "isam2"):
         raise ValueError(f"unknown solver {solver!r}; expected lm or isam2")
     if solver == "isam2" and config.robust_kernel == "gnc":
@@ -245,7 +276,13 @@ def fuse_sequence_files(
     read = [_read_sequence(f, config.factor_covariance) for f in sequences]
     for files, out in zip(sequences, outs):
         _check_output_folder(Path(out), _config_doc(files, config, seed, solver))
-    if solver == "lm":
+    if joint and solver != "lm":
+        raise ValueError("--joint solves the sequences in one batch graph; it takes --solver lm")
+    if joint:
+        results = fuse_joint([(r.relative, r.accepted) for r in read], config)
+        if joint_out is not None:
+            write_joint_summary(joint_out, {Path(o).name: str(f.measurements) for f, o in zip(sequences, outs)}, results)
+    elif solver == "lm":
         results = fuse_sequences([(r.relative, r.accepted) for r in read], config)
     else:
         results = [fuse_incremental(r.relative, r.accepted, config) for r in read]

@@ -59,6 +59,7 @@ from fusion.odometry import (
     relative_poses,
 )
 from fusion.pipeline import registration_cache as cache
+from fusion.pipeline.fuse_files import JOINT_NAME, write_joint_summary
 from fusion.viz.plots import (
     write_consistency_plot,
     write_error_curves,
@@ -759,9 +760,6 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-JOINT_NAME = "joint.json"
-
-
 def log_names(logs: list[Path]) -> list[str]:
     """One output subfolder name per log: its own name, numbered where two logs share one."""
     names = [Path(p).name.removesuffix(".bag").removesuffix(".mcap").removesuffix(".db3") for p in logs]
@@ -811,15 +809,7 @@ def refine_logs(
     for p, result in zip(pipelines, fused):
         p.set_fused(result)
     results = [p.finish() for p in pipelines]
-    offset = next((r.map_offset for r in fused if r.map_offset is not None), None)
-    doc = {
-        "logs": {name: str(path) for name, path in zip(names, logs)},
-        "map": str(map_path),
-        "map_offset_m": None if offset is None else [float(v) for v in offset.offset_m],
-        "map_offset_covariance_m2": None if offset is None else np.asarray(offset.covariance_m2).tolist(),
-        "drives_in_graph": int(sum(r.map_offset is not None for r in fused)),
-    }
-    atomic_write_text(Path(out) / JOINT_NAME, json.dumps(doc, indent=2) + "\n")
+    write_joint_summary(Path(out) / JOINT_NAME, {name: str(path) for name, path in zip(names, logs)}, fused)
     return results
 
 

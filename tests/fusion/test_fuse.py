@@ -1,5 +1,7 @@
 """Fusion on a real trajectory with real odometry: KITTI odometry 00, registrations simulated from its ground truth."""
 
+import json
+
 import gtsam
 import numpy as np
 import pytest
@@ -145,6 +147,17 @@ def test_several_sequences_in_one_call_each_match_their_own_solution(kitti_odome
         together = np.load(tmp_path / "both" / f"odo{k}" / "covariances.npy")
         np.testing.assert_allclose(together, np.load(tmp_path / f"alone{k}" / "covariances.npy"), rtol=1e-6, atol=1e-9)
         assert (tmp_path / "both" / f"odo{k}" / "metrics.json").is_file() and alone["ate_rmse_m"] < 1.0
+    # --joint: one graph, one map offset state for both (here only its prior constrains it: no GPS in the files).
+    result = CliRunner().invoke(app, [*args[:2], str(tmp_path / "joint"), *args[3:], "--joint"])
+    assert result.exit_code == 0, result.output
+    joint = json.loads((tmp_path / "joint" / "joint.json").read_text())
+    assert joint["drives_in_graph"] == 2 and set(joint["inputs"]) == {"odo0", "odo1"}
+    for k in range(2):
+        fused = json.loads((tmp_path / "joint" / f"odo{k}" / "metrics.json").read_text())["fused"]
+        assert [fused["map_offset_east_m"], fused["map_offset_north_m"]] == pytest.approx(joint["map_offset_m"], abs=1e-12)
+        assert fused["map_offset_sd_east_m"] == pytest.approx(GraphConfig().map_offset_sigma_m, rel=0.02)
+    refused = CliRunner().invoke(app, [*args[:2], str(tmp_path / "j2"), *args[3:], "--joint", "--solver", "isam2", "--robust", "cauchy"])
+    assert refused.exit_code != 0 and "--solver lm" in refused.output and not (tmp_path / "j2").exists()
     mismatch = CliRunner().invoke(
         app,
         [

@@ -320,8 +320,8 @@ def test_two_logs_refined_jointly_share_one_map_offset_and_know_it_better_than_o
     result = CliRunner().invoke(app, ["refine", str(drive), str(drive_copy), "--joint", "--out", str(out), *options])
     assert result.exit_code == 0, result.output
     joint = json.loads((out / "joint.json").read_text())
-    assert joint["drives_in_graph"] == 2 and set(joint["logs"]) == {f"00_{drive.name}", f"01_{drive.name}"}
-    for name in joint["logs"]:
+    assert joint["drives_in_graph"] == 2 and set(joint["inputs"]) == {f"00_{drive.name}", f"01_{drive.name}"}
+    for name in joint["inputs"]:
         fused = json.loads((out / name / "metrics.json").read_text())["fused"]
         assert [fused["map_offset_east_m"], fused["map_offset_north_m"]] == pytest.approx(joint["map_offset_m"], abs=1e-9)
         assert (out / name / "fused.tum").is_file()
