@@ -529,7 +529,7 @@ def _add_final_sequence(
     if config.correlated_errors == "bias-states":
         _add_bias_states(graph, initial, measured, first.frames, corr, offset)
     else:
-        scale = np.ones(3) if corr is None else np.sqrt(corr.inflation())
+        scale = np.sqrt(_inflation(corr, len(first.frames)))
         for i in first.frames:  # X_i = M o z_i: the pose is the registration moved by the map's offset
             z, cov = measured[i]
             body = _to_body(_scaled_in_road_frame(cov, float(z[2]), scale), float(z[2]))
@@ -543,6 +543,17 @@ def _add_final_sequence(
     kept = gps.subset(inliers)  # the fixes the first solve kept (a multipath jump is left out)
     add_gps_track(graph, initial, kept, first.result.poses, config, offset)
     return kept
+
+
+def _inflation(corr: CorrelatedErrors | None, kept: int) -> np.ndarray:
+    """(3,) the variance factor of each kept registration's factor: the persistence the drive's structure function
+    gave, or, where too few pairs of kept registrations were there to estimate it (``corr.pairs`` 0), the cautious
+    answer: they share their error wholly, and ``kept`` of them weigh as one."""
+    if corr is None:
+        return np.ones(3)
+    if corr.pairs == 0:
+        return np.full(3, float(max(kept, 1)))
+    return corr.inflation()
 
 
 @dataclass(frozen=True)

@@ -129,3 +129,17 @@ def test_two_drives_know_the_shared_offset_better_than_either_alone():
     sd = np.sqrt(np.diag(joint.covariance_m2))
     assert np.all(sd < 0.8 * min(alone_sd)) and np.all(sd > 0.5 * min(alone_sd))
     assert np.all(np.abs(joint.offset_m - offset) < 3 * sd)
+
+
+def test_a_few_kept_registrations_whose_persistence_cannot_be_measured_weigh_as_one():
+    """Four registrations on one short stretch, too few pairs to measure how their errors persist: the graph
+    takes them as sharing their error wholly, so the fused sd is one registration's (0.5 m), not half of it, and
+    their common 0.8-m error stays inside the 95 % ellipse."""
+    gt, relative = _straight_drive(40)
+    cov = np.diag([0.25, 0.25, 1e-4])
+    measured = {i: (gt[i] + np.array([0.8, 0.8, 0.0]), cov) for i in (3, 8, 9, 10)}
+    result = fuse(relative, measured, GraphConfig(robust_kernel="none"))
+    assert result.correlation is not None and result.correlation.pairs == 0 and len(result.inliers) == 4
+    assert np.sqrt(result.covariances[9, 0, 0]) > 0.45
+    d = result.poses[9, :2] - gt[9, :2]
+    assert d @ np.linalg.solve(result.covariances[9, :2, :2], d) < 5.991  # chi-square 2 DoF, 95 %
