@@ -646,7 +646,7 @@ class RefinePipeline:
         self.gps = GpsTrack.from_priors(self.priors, self.times) if self.config.use_gps else None
 
     def sequence(self) -> tuple:
-        """This drive's part of a factor graph (``fusion.graph.fuse_sequences``): odometry, registrations, GPS."""
+        """This drive's part of a factor graph (``fusion.graph.fuse_joint``): odometry, registrations, GPS."""
         return (self.relative, self.accepted, [], self.gps)
 
     def _fuse(self) -> None:
