@@ -18,6 +18,7 @@ included), side by side.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import math
 import tempfile
@@ -34,6 +35,7 @@ from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig, cpu_config, paper_config
 from localizer.correlation import subpixel_peak
 from localizer.edge_alignment import SWEEPS, heading_within_prior_rad, resample_tile
+from localizer.inference import to_inference_form
 from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.registration import Localizer, Registration
 from localizer.structure_heading import structure_heading_rad
@@ -103,21 +105,24 @@ def bench(
                     conv_flops(rot.extractor, ground) + conv_flops(rot.extractor, sat),
                 )
             )
+        # The extractors as a registration runs them (localizer.inference: BatchNorm folded in, channels-last),
+        # and beside them as trained (not in the total).
+        fast = copy.deepcopy(tr)
+        to_inference_form(fast, ("ground_extractor", "satellite_extractor"))
+        ground_flops, sat_flops = conv_flops(tr.ground_extractor, ground), conv_flops(tr.satellite_extractor, sat)
+        for label, model, suffix in ((" (inference form)", fast, ""), (", as trained (BatchNorm apart)", tr, NOT_IN_TOTAL)):
+            rows.append(
+                (
+                    f"ground features{label}{suffix}",
+                    best_of(lambda m=model: m.ground_extractor(ground), repeats, warm_up=True),
+                    ground_flops,
+                )
+            )
+            rows.append(
+                (f"satellite features{label}{suffix}", best_of(lambda m=model: m.satellite_features(sat), repeats, warm_up=True), sat_flops)
+            )
+        tr = fast
         feats, conf = tr.ground_extractor(ground)
-        rows.append(
-            (
-                "ground features",
-                best_of(lambda: tr.ground_extractor(ground), repeats, warm_up=True),
-                conv_flops(tr.ground_extractor, ground),
-            )
-        )
-        rows.append(
-            (
-                "satellite features",
-                best_of(lambda: tr.satellite_features(sat), repeats, warm_up=True),
-                conv_flops(tr.satellite_extractor, sat),
-            )
-        )
         sat_feats = tr.satellite_features(sat)
         rows.append(
             (
@@ -162,8 +167,7 @@ def bench(
         ea = config.edge_alignment
         crop = resample_tile(tile_u8, g.satellite_mpp, ea.tile_px, ea.grid_mpp)
 
-        def sweep_seconds(sweep: str, coarse_grid_mpp: float | None) -> float:
-            swept = dataclasses.replace(ea, sweep=sweep, coarse_grid_mpp=coarse_grid_mpp)
+        def sweep_seconds(swept) -> float:
             return best_of(
                 lambda: heading_within_prior_rad(
                     image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, 0.3, crop, config.prior.max_yaw_deg, swept
@@ -172,18 +176,16 @@ def bench(
                 warm_up=True,
             )
 
-        # Side by side: each sweep at the config's cells, and the coarse sweep on cells twice the size; the
-        # config's own goes into the total.
-        coarse = 2 * ea.grid_mpp if ea.coarse_grid_mpp is None else None
-        variants = [(sweep, ea.coarse_grid_mpp) for sweep in SWEEPS] + ([(ea.sweep, coarse)] if coarse else [])
-
-        def label(sweep: str, mpp: float | None) -> str:
-            return sweep + (f", coarse sweep at {mpp} m" if mpp else "")
-
-        sweeps = {label(sweep, mpp): sweep_seconds(sweep, mpp) for sweep, mpp in variants}
-        own = label(ea.sweep, ea.coarse_grid_mpp)
-        rows.append((f"edge alignment (heading sweep: {own})", sweeps[own], None))
-        print("edge alignment per sweep (ms): " + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in sweeps.items()))
+        # Side by side: the config's sweep (in the total), the other sweep, and the weights-11 sweep (the coarse
+        # sweep at the fine cells, fine steps of 0.25 deg).
+        own = f"{ea.sweep}, coarse cells {ea.coarse_grid_mpp or ea.grid_mpp} m, fine steps {ea.step_deg} deg"
+        rows.append((f"edge alignment ({own})", sweep_seconds(ea), None))
+        other = next(s for s in SWEEPS if s != ea.sweep)
+        rows.append((f"edge alignment, sweep {other}{NOT_IN_TOTAL}", sweep_seconds(dataclasses.replace(ea, sweep=other)), None))
+        w11 = dataclasses.replace(ea, coarse_grid_mpp=None, step_deg=0.25)
+        rows.append(
+            (f"edge alignment, weights 11's (coarse cells {w11.grid_mpp} m, fine steps 0.25 deg){NOT_IN_TOTAL}", sweep_seconds(w11), None)
+        )
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
     rows.append(
@@ -203,7 +205,7 @@ def bench(
     beyond = sum(
         t
         for part, t, _ in rows
-        if part not in ("ground features", "satellite features") and not part.startswith("rotation") and not part.endswith(NOT_IN_TOTAL)
+        if not part.startswith(("ground features", "satellite features", "rotation")) and not part.endswith(NOT_IN_TOTAL)
     )
     print(f"{'total per frame':{width}} {1e3 * total:9.1f}")
     print(f"beyond the feature extractors: {beyond / total:.1%} of the frame (target <= 15 %)")
@@ -217,15 +219,15 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
     origin = frame_ll.transformer_to(32632).transform(0.0, 0.0)  # the local origin in UTM metres
     side = int(2 * (frames + 200) / g.satellite_mpp)
     rng = np.random.default_rng(0)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = write_geotiff(
-            Path(tmp) / "map.tif",
-            rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
-            32632,
-            (origin[0] - side * g.satellite_mpp / 2, origin[1] + side * g.satellite_mpp / 2),
-            g.satellite_mpp,
-        )
-        satellite = GeoTiffMap(path, frame_ll)
+    tmp = tempfile.TemporaryDirectory()  # read lazily by the map: kept until the drive is done
+    path = write_geotiff(
+        Path(tmp.name) / "map.tif",
+        rng.integers(0, 255, (side, side, 3), dtype=np.uint8),
+        32632,
+        (origin[0] - side * g.satellite_mpp / 2, origin[1] + side * g.satellite_mpp / 2),
+        g.satellite_mpp,
+    )
+    satellite = GeoTiffMap(path, frame_ll)
     w, h = g.ground_size_wh
     fx = w / 2 / np.tan(np.radians(41))
     K = np.array([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1]])
@@ -276,6 +278,7 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
     print(f"{'per pair (each tile through the extractors)':52} {1e3 * per_pair:12.1f} {1.0:12.0%}")
     print(f"{'satellite features once per map area':52} {1e3 * per_area:12.1f} {per_area / per_pair:12.0%}")
     print(f"per-area cost {per_area / per_pair:.0%} of the per-pair cost (target <= 60 %)")
+    tmp.cleanup()
     return per_pair, per_area
 
 

@@ -140,7 +140,7 @@ def subpixel_peak(similarity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
     flat = similarity.reshape(-1, h, w)
     idx = flat.flatten(1).argmax(dim=1)
     r, c = idx // w, idx % w
-    n = torch.arange(flat.shape[0])
+    n = torch.arange(flat.shape[0], device=flat.device)
 
     def offset(minus: torch.Tensor, centre: torch.Tensor, plus: torch.Tensor) -> torch.Tensor:
         denom = minus - 2 * centre + plus

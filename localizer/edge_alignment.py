@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 import torch
 
-from localizer.projection import OverheadGrid, project_to_overhead
+from localizer.projection import OverheadGrid, warp_to_overhead
 from localizer.structure_heading import batch_image_rgb, gray_image, parabola_offset
 
 SWEEPS = ("start", "prior")  # EdgeAlignmentConfig.sweep
@@ -52,15 +52,16 @@ class EdgeAlignmentConfig:
     search_m: float = 28.0  # translations searched, +- this per axis around the prior
     span_deg: float = 5.0  # sweep "start": headings searched, +- this around the edge-orientation heading
     coarse_step_deg: float = 1.0  # heading step of the coarse sweep
-    step_deg: float = 0.25  # heading step of the fine sweep
+    step_deg: float = 0.25  # heading step of the fine sweep (its best refined below one step by a parabola)
     gradient_sigma_px: float = 0.5  # of the Gaussian derivative, in cells
     mask_margin_px: int = 3  # view cells this close to the edge of the camera's view are left out
     min_score: float = 0.14  # below this best (fine-sweep) score the start heading is kept; 0: always trust the sweep
     gradient_power: float = 0.0  # each gradient rescaled to |g| ** power: 0 directions only, 1 the plain gradient
     sweep: str = "prior"  # "prior": the prior's whole yaw range about its heading; "start": +-span_deg about the histogram's
-    coarse_grid_mpp: float | None = None  # metres per cell of the coarse sweep (faster when coarser); None: grid_mpp
+    coarse_grid_mpp: float | None = 0.4  # metres per cell of the coarse sweep (faster when coarser); None: grid_mpp
     fine_range_m: float | None = 25.0  # the fine sweep (and its score) read the cells within this range; None: range_m
-    fine_span_deg: float | None = 2.0  # the fine sweep covers +- this about the coarse best; None: coarse_step_deg
+    fine_span_deg: float | None = 1.0  # the fine sweep covers +- this about the coarse best; None: coarse_step_deg
+    fine_search_m: float | None = None  # the fine sweep searches the shifts within +- this of the coarse best's; None: search_m
 
     def __post_init__(self) -> None:
         if self.sweep not in SWEEPS:
@@ -78,6 +79,8 @@ class EdgeAlignmentConfig:
             raise ValueError(
                 f"EdgeAlignmentConfig.fine_range_m: {self.fine_range_m}; expected None or a number in (0, range_m = {self.range_m}]"
             )
+        if self.fine_search_m is not None and not self.fine_search_m > 0:
+            raise ValueError(f"EdgeAlignmentConfig.fine_search_m: {self.fine_search_m}; expected None or a positive number")
         if self.fine_span_deg is not None and not self.fine_span_deg > 0:
             raise ValueError(f"EdgeAlignmentConfig.fine_span_deg: {self.fine_span_deg}; expected None or a positive number")
         if self.search_m < 0 or self.span_deg < 0:
@@ -107,7 +110,7 @@ class EdgeAlignmentConfig:
 
 def gradient_field(gray: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
     """Gray image (H, W) float32 -> its x (columns) and y (rows) derivatives (H, W), Gaussian of ``sigma_px``."""
-    half = int(math.ceil(3 * sigma_px))
+    half = gradient_half_width(sigma_px)
     x = np.arange(-half, half + 1, dtype=np.float32)
     smooth = np.exp(-0.5 * (x / sigma_px) ** 2)
     smooth /= smooth.sum()
@@ -122,9 +125,15 @@ def edge_field(gray: np.ndarray, config: EdgeAlignmentConfig) -> tuple[np.ndarra
     vector rescaled to magnitude ``|g| ** config.gradient_power``."""
     gx, gy = gradient_field(gray, config.gradient_sigma_px)
     if config.gradient_power != 1.0:
-        scale = np.power(np.maximum(np.sqrt(gx * gx + gy * gy), 1e-6), config.gradient_power - 1.0)
+        magnitude = np.maximum(np.sqrt(gx * gx + gy * gy), np.float32(1e-6))  # not cv2.magnitude: its result depends on memory alignment
+        scale = 1.0 / magnitude if config.gradient_power == 0.0 else np.power(magnitude, config.gradient_power - 1.0)
         gx, gy = (gx * scale).astype(np.float32), (gy * scale).astype(np.float32)
     return gx, gy
+
+
+def gradient_half_width(sigma_px: float) -> int:
+    """Cells each side a :func:`gradient_field` value reads."""
+    return int(math.ceil(3 * sigma_px))
 
 
 EMPTY_WINDOW = 1e-4  # windows of the crop holding under this share of the richest window's gradient energy
@@ -147,7 +156,7 @@ class SatelliteGradients:
                 f"{config.tile_px}x{config.tile_px} px at {config.grid_mpp} m/px (view {config.view_cells} px + 2 x {config.search_cells} px search)"
             )
         gx, gy = edge_field(gray_image(tile_rgb), config)
-        off_map = tile_rgb.max(axis=2) == 0
+        off_map = cv2.inRange(tile_rgb, (0, 0, 0), (0, 0, 0)) > 0  # black in every band
         if off_map.any():  # the border of a tile reaching off its map is no edge of the world
             near = cv2.dilate(off_map.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
             gx, gy = np.where(near, 0, gx).astype(np.float32), np.where(near, 0, gy).astype(np.float32)
@@ -165,62 +174,101 @@ def alignment_scores(
     """Overhead views (N, S, S) float32 with their validity (N, S, S) bool -> the best normalised gradient
     correlation of each over the search window (N,), from the view's cells within ``used_range_m`` (default
     ``config.range_m``, at most that) of the body."""
+    return alignment_peaks(views, masks, satellite, config, used_range_m)[0]
+
+
+def alignment_peaks(
+    views: np.ndarray,
+    masks: np.ndarray,
+    satellite: SatelliteGradients,
+    config: EdgeAlignmentConfig,
+    used_range_m: float | None = None,
+    around_shift_m: tuple[float, float] | None = None,
+    radius_m: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`alignment_scores` with where each best lies: -> scores (N,) and shifts (N, 2), the view's offset
+    (right, down) in metres on the crop from its centred place at the best score.
+
+    ``around_shift_m``: only the shifts within ``radius_m`` per axis of this one are searched (the fine sweep
+    about the coarse sweep's translation), instead of the whole +-``search_m``."""
     _, near = _view_grid(config.view_cells, config.grid_mpp, config.range_m if used_range_m is None else used_range_m)
     kernel = np.ones((2 * config.mask_margin_px + 1,) * 2, np.uint8)
+    n = config.search_cells
+    if around_shift_m is None:
+        first, last = (0, 0), (2 * n, 2 * n)  # the shifts searched, in cells from the crop's corner: rows, cols
+    else:
+        r = int(math.ceil(radius_m / config.grid_mpp - 1e-9))
+        centre = [n + int(round(around_shift_m[k] / config.grid_mpp)) for k in (1, 0)]
+        first = tuple(int(np.clip(c - r, 0, 2 * n)) for c in centre)
+        last = tuple(int(np.clip(c + r, 0, 2 * n)) for c in centre)
 
-    def best_score(view: np.ndarray, mask: np.ndarray) -> float:
-        used = ((cv2.erode(mask.astype(np.uint8), kernel) > 0) & near).astype(np.float32)
+    pad = config.mask_margin_px + gradient_half_width(config.gradient_sigma_px)
+
+    def best(view: np.ndarray, mask: np.ndarray) -> tuple[float, float, float]:
+        if not mask.any():
+            return 0.0, 0.0, 0.0
+        # Everything below reads the view's valid cells and ``pad`` around them only: the same values on the
+        # box holding them (the erosion and the gradient read no farther), at a fraction of the cells.
+        outer_rows, outer_cols = box_of(mask, pad)
+        eroded = cv2.erode(mask[outer_rows, outer_cols].astype(np.uint8), kernel) > 0
+        used = (eroded & near[outer_rows, outer_cols]).astype(np.float32)
         if not used.any():
-            return 0.0
-        vx, vy = edge_field(view, config)
+            return 0.0, 0.0, 0.0
+        vx, vy = edge_field(view[outer_rows, outer_cols], config)
         vx, vy = vx * used, vy * used
-        view_energy = float((vx * vx + vy * vy).sum())
+        view_energy = float(np.sum(vx * vx, dtype=np.float64) + np.sum(vy * vy, dtype=np.float64))
         if view_energy <= 0:
-            return 0.0
+            return 0.0, 0.0, 0.0
+        inner_rows, inner_cols = box_of(used)
+        rows = slice(outer_rows.start + inner_rows.start, outer_rows.start + inner_rows.stop)
+        cols = slice(outer_cols.start + inner_cols.start, outer_cols.start + inner_cols.stop)
+        vx, vy, used = vx[inner_rows, inner_cols], vy[inner_rows, inner_cols], used[inner_rows, inner_cols]
         # Only the camera's wedge of the view is non-zero: correlate its bounding box against the same box of
-        # the crop grown by the search on each side. The same sums over the same translations on a smaller
+        # the crop grown by the shifts searched. The same sums over the same translations on a smaller
         # template, which keeps OpenCV's matchTemplate fast.
-        rows, cols = box_of(used)
-        s = 2 * config.search_cells
-        sat_rows, sat_cols = slice(rows.start, rows.stop + s), slice(cols.start, cols.stop + s)
-        product = cv2.matchTemplate(satellite.gx[sat_rows, sat_cols], vx[rows, cols], cv2.TM_CCORR) + cv2.matchTemplate(
-            satellite.gy[sat_rows, sat_cols], vy[rows, cols], cv2.TM_CCORR
+        sat_rows = slice(rows.start + first[0], rows.stop + last[0])
+        sat_cols = slice(cols.start + first[1], cols.stop + last[1])
+        product = cv2.matchTemplate(satellite.gx[sat_rows, sat_cols], vx, cv2.TM_CCORR) + cv2.matchTemplate(
+            satellite.gy[sat_rows, sat_cols], vy, cv2.TM_CCORR
         )
-        window_energy = cv2.matchTemplate(satellite.energy[sat_rows, sat_cols], used[rows, cols], cv2.TM_CCORR)
+        window_energy = cv2.matchTemplate(satellite.energy[sat_rows, sat_cols], used, cv2.TM_CCORR)
         # A window of the crop with (next to) no edges, flat ground, holds only the round-off of OpenCV's DFT
         # in both sums, whose ratio can be anything: it scores 0.
         edged = window_energy > EMPTY_WINDOW * float(window_energy.max())
-        return float(np.where(edged, product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12)), 0.0).max())
+        score = np.where(edged, product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12)), 0.0)
+        i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+        mpp = config.grid_mpp
+        return float(score[i, j]), (j + first[1] - n) * mpp, (i + first[0] - n) * mpp
 
     # The headings are independent and OpenCV releases the GIL: one thread per core the process may use
     # (torch's setting); each score is computed the same way whatever the thread.
     workers = max(1, min(torch.get_num_threads(), len(views)))
     if workers == 1:
-        return np.array([best_score(v, m) for v, m in zip(views, masks)])
-    with ThreadPoolExecutor(workers) as pool:
-        return np.array(list(pool.map(best_score, views, masks)))
+        found = [best(v, m) for v, m in zip(views, masks)]
+    else:
+        with ThreadPoolExecutor(workers) as pool:
+            found = list(pool.map(best, views, masks))
+    return np.array([f[0] for f in found]), np.array([f[1:] for f in found]).reshape(len(found), 2)
 
 
-def box_of(mask: np.ndarray) -> tuple[slice, slice]:
-    """The (rows, cols) slices of the smallest box holding every non-zero cell of ``mask`` (H, W); not empty."""
+def box_of(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice]:
+    """The (rows, cols) slices of the smallest box holding every non-zero cell of ``mask`` (H, W), not empty,
+    grown by ``pad`` cells each side within the array."""
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    return slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1)
+    h, w = mask.shape
+    return (
+        slice(max(0, int(rows[0]) - pad), min(h, int(rows[-1]) + 1 + pad)),
+        slice(max(0, int(cols[0]) - pad), min(w, int(cols[-1]) + 1 + pad)),
+    )
 
 
 def _project(
-    gray: torch.Tensor, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaws_rad: np.ndarray, config: EdgeAlignmentConfig
+    gray: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaws_rad: np.ndarray, config: EdgeAlignmentConfig
 ) -> tuple[np.ndarray, np.ndarray]:
+    """The gray image (H, W) float32 seen from overhead at each heading -> views (N, S, S) float32, validity (N, S, S) bool."""
     grid, _ = _view_grid(config.view_cells, config.grid_mpp, config.range_m)
-    n = len(yaws_rad)
-    view, mask = project_to_overhead(
-        gray.expand(n, 1, -1, -1),
-        grid,
-        torch.from_numpy(np.asarray(K, np.float32))[None].expand(n, 3, 3),
-        torch.from_numpy(np.asarray(T_cam_body, np.float32))[None].expand(n, 4, 4),
-        torch.full((n,), float(body_height_m)),
-        torch.from_numpy(np.asarray(yaws_rad, np.float32)),
-    )
-    return view[:, 0].numpy(), mask[:, 0].numpy() > 0
+    pairs = [warp_to_overhead(gray, grid, K, T_cam_body, body_height_m, float(yaw)) for yaw in yaws_rad]
+    return np.stack([v for v, _ in pairs]), np.stack([m for _, m in pairs])
 
 
 def resample_tile(tile_rgb: np.ndarray, tile_mpp: float, out_px: int, out_mpp: float) -> np.ndarray:
@@ -307,7 +355,7 @@ def align_heading(
     """
     config = config or EdgeAlignmentConfig()
     satellite = SatelliteGradients(tile_rgb, config)
-    gray = torch.from_numpy(gray_image(image_rgb))[None, None]
+    gray = gray_image(image_rgb)
     coarse_config = config.coarse_level()
     coarse_satellite = (
         satellite
@@ -316,22 +364,28 @@ def align_heading(
     )
 
     def sweep(
-        offsets_deg: np.ndarray, level: EdgeAlignmentConfig, level_satellite: SatelliteGradients, used_range_m: float | None = None
-    ) -> np.ndarray:
+        offsets_deg: np.ndarray,
+        level: EdgeAlignmentConfig,
+        level_satellite: SatelliteGradients,
+        used_range_m: float | None = None,
+        around_shift_m: tuple[float, float] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), level)
-        return alignment_scores(views, masks, level_satellite, level, used_range_m)
+        return alignment_peaks(views, masks, level_satellite, level, used_range_m, around_shift_m, level.fine_search_m or 0.0)
 
     n_coarse = int(math.floor(config.span_deg / config.coarse_step_deg + 1e-9))
     coarse = np.arange(-n_coarse, n_coarse + 1) * config.coarse_step_deg
-    coarse_scores = sweep(coarse, coarse_config, coarse_satellite)
+    coarse_scores, coarse_shifts = sweep(coarse, coarse_config, coarse_satellite)
     if not coarse_scores.any():  # nothing of the ground in view
         return HeadingAlignment(float(start_yaw_rad), float(start_yaw_rad), 0.0, False)
-    centre = coarse[int(np.argmax(coarse_scores))]
+    best = int(np.argmax(coarse_scores))
+    centre = coarse[best]
     fine_span = config.coarse_step_deg if config.fine_span_deg is None else config.fine_span_deg
     n_fine = int(math.ceil(fine_span / config.step_deg - 1e-9))
     fine = centre + np.arange(-n_fine, n_fine + 1) * config.step_deg
     fine = fine[np.abs(fine) <= config.span_deg + 1e-9]
-    fine_scores = sweep(fine, config, satellite, config.fine_range_m)
+    around = None if config.fine_search_m is None else tuple(coarse_shifts[best])
+    fine_scores, _ = sweep(fine, config, satellite, config.fine_range_m, around)
     k = int(np.argmax(fine_scores))
     aligned = float(start_yaw_rad + math.radians(fine[k] + parabola_offset(fine_scores, k) * config.step_deg))
     score = float(fine_scores[k])

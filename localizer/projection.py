@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -85,3 +87,50 @@ def project_to_overhead(
     sampled = F.grid_sample(features, norm, mode="bilinear", padding_mode="border", align_corners=False)
     mask = valid[:, None].to(features.dtype)
     return sampled * mask, mask
+
+
+def overhead_homography(grid: OverheadGrid, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaw_rad: float) -> np.ndarray:
+    """The (3, 3) homography of :func:`ground_plane_pixels` for one heading: grid cell (col, row, 1) -> image
+    (u d, v d, d), pixel centres at integers, d the depth in the camera (m).
+
+    The same map as the per-cell computation, as one matrix: cell -> (east, north, 1) (the grid's layout) ->
+    body frame (rotated by -yaw, the road ``body_height_m`` below) -> camera -> pixels. OpenCV's
+    ``warpPerspective`` with ``WARP_INVERSE_MAP`` samples an image through it.
+    """
+    h, w = grid.size_hw
+    m = grid.metres_per_cell
+    cell_to_en = np.array(
+        [[m, 0.0, (0.5 - w / 2) * m + grid.centre_en_m[0]], [0.0, -m, (h / 2 - 0.5) * m + grid.centre_en_m[1]], [0.0, 0.0, 1.0]]
+    )
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    en_to_body = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, -float(body_height_m)]])
+    T = np.asarray(T_cam_body, np.float64)
+    en_to_cam = T[:3, :3] @ en_to_body
+    en_to_cam[:, 2] += T[:3, 3]  # the translation enters with the homogeneous 1 of (east, north, 1)
+    return np.asarray(K, np.float64) @ en_to_cam @ cell_to_en
+
+
+def warp_to_overhead(
+    image: np.ndarray,
+    grid: OverheadGrid,
+    K: np.ndarray,
+    T_cam_body: np.ndarray,
+    body_height_m: float,
+    yaw_rad: float,
+    min_depth_m: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project_to_overhead` of one (H, W) float32 image at one heading, by OpenCV: -> the overhead view
+    (h, w) float32 (zero where invalid) and its validity (h, w) bool.
+
+    The same bilinear samples but for OpenCV's 1/32-pixel quantisation of the sampling position; many times
+    faster than the per-cell computation for one image at many headings (the edge alignment's sweep).
+    """
+    H = overhead_homography(grid, K, T_cam_body, body_height_m, yaw_rad)
+    rows, cols = grid.size_hw
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    view = cv2.warpPerspective(np.ascontiguousarray(image, np.float32), H, (cols, rows), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    inside = np.ones(image.shape, np.uint8)  # nearest: pixel (i, j) covers [i - 0.5, i + 0.5], the valid range's ends
+    inside = cv2.warpPerspective(inside, H, (cols, rows), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0) > 0
+    depth = H[2, 0] * np.arange(cols)[None, :] + (H[2, 1] * np.arange(rows) + H[2, 2])[:, None]  # linear in (col, row)
+    valid = inside & (depth > min_depth_m)
+    return np.where(valid, view, 0.0).astype(np.float32), valid

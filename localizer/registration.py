@@ -7,6 +7,7 @@ map implies.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig
 from localizer.correlation import CorrelationGrid, subpixel_peak
 from localizer.data import body_height_m, ground_at_model_size
 from localizer.edge_alignment import heading_within_prior_rad, resample_tile
+from localizer.inference import to_inference_form
 from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame
@@ -82,8 +84,11 @@ class Localizer:
 
     def __init__(self, config: LocalizerConfig, rotation: RotationEstimator, translation: TranslationEstimator) -> None:
         self.config = config
-        self.rotation = rotation.eval()
-        self.translation = translation.eval()
+        # Copies for inference only, BatchNorm folded into the convolutions (localizer.inference); the
+        # caller's modules are left as they are.
+        self.rotation, self.translation = copy.deepcopy(rotation).eval(), copy.deepcopy(translation).eval()
+        to_inference_form(self.rotation, ("extractor",))
+        to_inference_form(self.translation, ("ground_extractor", "satellite_extractor"))
 
     @classmethod
     def from_checkpoint(cls, path: Path, heading: str | None = None) -> Localizer:

@@ -106,7 +106,8 @@ def parabola_offset(scores: np.ndarray, k: int) -> float:
 
 def gray_image(image_rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 -> (H, W) float32 in [0, 1], the channels' mean."""
-    return image_rgb.astype(np.float32).mean(axis=2) / 255.0
+    mean = cv2.transform(np.ascontiguousarray(image_rgb, np.float32), np.full((1, 3), 1.0 / 765.0, np.float32))
+    return mean.reshape(image_rgb.shape[:2])
 
 
 def batch_image_rgb(images: torch.Tensor, b: int) -> np.ndarray:

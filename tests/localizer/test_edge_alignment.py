@@ -24,8 +24,9 @@ from localizer.edge_alignment import (
 from localizer.structure_heading import structure_heading_rad
 
 #: The alignment's mechanism as these tests take it: plain gradients, the sweep about the start heading, one
-#: range (the defaults of checkpoint format 1; the shipped defaults set gradient_power 0, sweep "prior", fine 25 m).
-MECHANISM = dict(gradient_power=1.0, sweep="start", fine_range_m=None, fine_span_deg=None)
+#: range and one cell size (the defaults of checkpoint format 1; the shipped defaults set gradient_power 0, sweep
+#: "prior", the fine sweep over 25 m and +-1 deg, the coarse sweep on 0.4-m cells).
+MECHANISM = dict(gradient_power=1.0, sweep="start", fine_range_m=None, fine_span_deg=None, coarse_grid_mpp=None)
 
 
 def _mechanism(**changes) -> EdgeAlignmentConfig:
@@ -279,14 +280,14 @@ def test_the_fine_sweep_reads_its_own_range_and_span(town_frames, monkeypatch):
     from localizer.data import body_height_m
 
     calls = []
-    scores = ea.alignment_scores
+    peaks = ea.alignment_peaks
 
-    def recording(views, masks, satellite, config, used_range_m=None):
-        got = scores(views, masks, satellite, config, used_range_m)
-        calls.append((len(views), used_range_m, got))
+    def recording(views, masks, satellite, config, used_range_m=None, around_shift_m=None, radius_m=0.0):
+        got = peaks(views, masks, satellite, config, used_range_m, around_shift_m, radius_m)
+        calls.append((len(views), used_range_m, got[0]))
         return got
 
-    monkeypatch.setattr(ea, "alignment_scores", recording)
+    monkeypatch.setattr(ea, "alignment_peaks", recording)
     frames, satellite = town_frames
     frame = frames[1]
     truth = frame.ground_truth

@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -62,3 +63,31 @@ def test_features_land_where_the_image_sees_them_and_zero_elsewhere():
     rows = torch.nonzero(out[0, 0] > 0.5)[:, 0]
     assert rows.min() >= 32
     torch.testing.assert_close(out[0, 1][seen], torch.ones(int(seen.sum())))
+
+
+def test_the_one_matrix_homography_and_opencv_warp_give_the_per_cell_projection():
+    """``overhead_homography`` maps a cell to the pixel (and depth) ``ground_plane_pixels`` computes for it, and
+    ``warp_to_overhead`` (OpenCV) samples the same overhead view and validity as ``project_to_overhead``,
+    headings all round, cells behind the camera left out."""
+    from localizer.projection import overhead_homography, warp_to_overhead
+
+    K, T, h = _rig()
+    grid = OverheadGrid((80, 80), 0.4, centre_en_m=(1.0, -2.0))
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.random((32, 128)).astype(np.float32), (0, 0), 1.5)
+    for yaw in (0.3, 2.0, -1.2, np.pi):
+        uv, depth = ground_plane_pixels(grid, K, T, h, torch.tensor([yaw]))
+        H = overhead_homography(grid, K[0].numpy(), T[0].numpy(), float(h[0]), yaw)
+        for row, col in ((5, 7), (40, 40), (70, 12)):
+            u, v, d = H @ np.array([col, row, 1.0])
+            assert d == pytest.approx(float(depth[0, row, col]), abs=1e-4)
+            if d > 0.5:
+                assert (u / d, v / d) == pytest.approx(tuple(uv[0, row, col].tolist()), abs=1e-3)
+        want, want_mask = project_to_overhead(torch.from_numpy(image)[None, None], grid, K, T, h, torch.tensor([yaw]))
+        got, got_mask = warp_to_overhead(image, grid, K[0].numpy(), T[0].numpy(), float(h[0]), yaw)
+        want_mask = want_mask[0, 0].numpy() > 0
+        assert want_mask.sum() > 100
+        assert (got_mask != want_mask).mean() < 0.002  # cells exactly on the image's edge may go either way
+        both = got_mask & want_mask
+        assert np.abs(got[both] - want[0, 0].numpy()[both]).max() < 2e-3  # OpenCV's 1/32-pixel sampling grid
+        assert np.all(got[~got_mask] == 0)
