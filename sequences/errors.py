@@ -16,3 +16,6 @@ class DataError(ValueError):
         self.where = str(where)
         self.problem = problem
         super().__init__(f"{self.where}: {problem}")
+
+    def __reduce__(self):  # pickled as its two fields (a Ray worker's error reaches the driver whole)
+        return type(self), (self.where, self.problem)

@@ -30,6 +30,7 @@ from fusion.cli.options import (
     MapOffsetSigma,
     PoseSource,
     Preset,
+    RayAddress,
     RefinePrior,
     RobustKernel,
     SatelliteFeatures,
@@ -37,6 +38,7 @@ from fusion.cli.options import (
     Stage,
     StampGap,
     TrainingPrior,
+    Workers,
     bag_options,
     east_north_m,
     odometry_source,
@@ -582,6 +584,16 @@ def refine_config(ctx: typer.Context, file: Path | None, values: dict[str, Any])
     return dataclasses.replace(base, **changes)
 
 
+def _scaling(workers: int | None, ray_address: str | None) -> dict[str, Any]:
+    """``refine``'s workers and Ray address; without Ray installed, one process and a line saying how to scale."""
+    from fusion.pipeline.ray_registration import NO_RAY, distributed, ray_available
+
+    if distributed(workers, ray_address) and not ray_available():
+        typer.secho(NO_RAY, fg=typer.colors.YELLOW, err=True)
+        return {"workers": 1, "ray_address": None}
+    return {"workers": 1 if workers is None and ray_address is None else workers, "ray_address": ray_address}
+
+
 @app.command()
 @_clear_errors(_refine_interrupted)
 def refine(
@@ -672,6 +684,8 @@ def refine(
     lidar_topic: LidarTopic = None,
     camera_height_m: CameraHeight = None,
     max_stamp_gap_s: StampGap = 0.05,
+    workers: Workers = 1,
+    ray_address: RayAddress = None,
 ) -> None:
     """Refine a drive log against a satellite map: registrations, calibrated measurements, odometry, factor graph."""
     from fusion.pipeline.refine import refine as run_refine
@@ -698,10 +712,12 @@ def refine(
         raise ValueError("--joint fuses several logs in one graph; give two or more")
     names = log_names(log)
     recorders = _recorders(rrd, spawn, serve, names)
+    scale = _scaling(workers if _given(ctx, "workers") else None, ray_address)
     if len(log) == 1:
-        _print_refine_result(run_refine(log[0], map, out, checkpoint, cfg, progress=progress_reporter(), recorder=recorders[0], bag=bag))
+        result = run_refine(log[0], map, out, checkpoint, cfg, progress=progress_reporter(), recorder=recorders[0], bag=bag, **scale)
+        _print_refine_result(result)
         return
-    results = refine_logs(log, map, out, checkpoint, cfg, progress_reporter(), recorders, bag, joint)
+    results = refine_logs(log, map, out, checkpoint, cfg, progress_reporter(), recorders, bag, joint, **scale)
     for name, result in zip(names, results):
         typer.echo(f"== {name}")
         _print_refine_result(result)

@@ -172,3 +172,24 @@ def bag_options(
         camera_height_m=camera_height_m,
         max_stamp_gap_s=max_stamp_gap_s,
     )
+
+
+# Many logs on Ray (fusion.pipeline.ray_registration) ----------------------------------------------------------
+Workers = Annotated[
+    int,
+    typer.Option(
+        min=1,
+        help="Ray workers (one CPU each) for the registrations of all logs: > 1 starts a local Ray cluster of this many CPUs "
+        '(pip install -e ".[ray]"); default 1: one process, or with --ray-address one worker per CPU of the cluster.',
+        rich_help_panel="Scaling",
+    ),
+]
+RayAddress = Annotated[
+    str | None,
+    typer.Option(
+        metavar="ADDR",
+        help="Join the running Ray cluster at ADDR (its head node's host:port, or auto) instead of starting a local one; "
+        "logs, map and --out on a file system every node shares.",
+        rich_help_panel="Scaling",
+    ),
+]

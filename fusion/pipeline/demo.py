@@ -17,7 +17,8 @@ from fusion.viz.rerun import NullRecorder, RerunRecorder
 from sequences.synthetic.synth import synthesize
 
 DEMO_SEED = 4242  # no shipped model was trained or calibrated on this town
-DEMO_FRAMES = 300
+DEMO_FRAMES = 150
+DEMO_TOWN_SIZE_M = 400.0  # smaller than the cpu preset's 600 m: generated in about half the time
 
 
 @dataclass(frozen=True)
@@ -28,12 +29,12 @@ class DemoResult:
     town_seconds: float
 
 
-def demo_town(out: Path, frames: int, seed: int, progress=None) -> tuple[Path, float]:
+def demo_town(out: Path, frames: int, seed: int, progress=None, town_size_m: float = DEMO_TOWN_SIZE_M) -> tuple[Path, float]:
     """The demo town (generated once) -> (its drive folder, seconds spent generating it)."""
-    town = Path(out) / f"town_{seed}_{frames}"
+    town = Path(out) / f"town_{seed}_{frames}_{town_size_m:.0f}m"
     started = time.perf_counter()
     if not (town / "town.json").is_file():
-        synthesize(town, seed=seed, frames=frames, drives=1, preset="cpu", progress=progress)
+        synthesize(town, seed=seed, frames=frames, drives=1, preset="cpu", town_size_m=town_size_m, progress=progress)
     drive = next((town / "raw").glob("*/*_drive_*_sync"))
     return drive, time.perf_counter() - started
 

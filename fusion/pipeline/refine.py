@@ -7,7 +7,8 @@ Every input is opened and checked before the first frame is registered, so a bad
    (a GeoTIFF or a cross-view tile folder), the checkpoint and its calibration, the odometry source.
 2. ``_check_output_folder``: ``DIR`` is new, or holds this refinement's registrations (and results).
 3. ``_register_frames``: each keyframe's tile -> ``Localizer.register`` -> its calibrated measurement, each
-   registration cached in ``DIR/registrations/`` as it is made (``fusion.pipeline.registration_cache``).
+   registration cached in ``DIR/registrations/`` as it is made (``fusion.pipeline.registration_cache``); with
+   ``workers`` > 1 or a Ray address, Ray workers fill that cache first (``fusion.pipeline.ray_registration``).
 4. ``_write_measurements``: ``measurements.jsonl`` and ``similarity_maps.npz``.
 5. ``_compute_odometry``: KISS-ICP on the lidar, OXTS dead reckoning, or a trajectory file (cached).
 6. ``_fuse``: the GTSAM factor graph (``fusion.graph``).
@@ -60,6 +61,7 @@ from fusion.odometry import (
 )
 from fusion.pipeline import registration_cache as cache
 from fusion.pipeline.fuse_files import JOINT_NAME, write_joint_summary
+from fusion.pipeline.ray_registration import register_ahead
 from fusion.viz.plots import (
     write_consistency_plot,
     write_error_curves,
@@ -67,6 +69,7 @@ from fusion.viz.plots import (
     write_similarity_plot,
     write_trajectory_plot,
 )
+from localizer.area_features import AreaFeatures
 from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
 from localizer.config import HEADINGS, HEADINGS_FROM_TILE_PIXELS, from_dict, load_config
 from localizer.correlation import CorrelationGrid
@@ -216,11 +219,17 @@ def _odometry_from_file(path: Path, frames: int) -> Odometry:
 
 
 def open_inputs(
-    log_dir: Path, map_path: Path, checkpoint: Path | None, config: RefineConfig, bag: RosBagOptions | None = None
+    log_dir: Path,
+    map_path: Path,
+    checkpoint: Path | None,
+    config: RefineConfig,
+    bag: RosBagOptions | None = None,
+    localizer: Localizer | None = None,
 ) -> RefineInputs:
-    """Open and check every input (``bag``: which topics of a ROS bag log); nothing is registered or written yet."""
+    """Open and check every input (``bag``: which topics of a ROS bag log); nothing is registered or written yet.
+    ``localizer``: the model of ``checkpoint`` at ``config.heading``, already loaded (a Ray worker loads it once)."""
     checkpoint = default_checkpoint(checkpoint)
-    localizer = Localizer.from_checkpoint(checkpoint, heading=config.heading)
+    localizer = localizer or Localizer.from_checkpoint(checkpoint, heading=config.heading)
     calibration = load_calibration(checkpoint)
     g = localizer.config.geometry
     log_ = open_log(Path(log_dir), tuple(g.ground_size_wh), config.prior, config.prior_seed, bag)
@@ -285,6 +294,35 @@ def _features_mode(inputs: RefineInputs, config: RefineConfig) -> str:
 # Registrations ----------------------------------------------------------------------------------------
 
 
+def register_frame(inputs: RefineInputs, i: int, area: AreaFeatures | None = None) -> Registration:
+    """Frame ``i``'s registration, with its inspection images (what the cache stores). ``area``: satellite features
+    computed once per map block (``localizer.area_features``, the per-area mode) instead of per tile.
+
+    The one per-frame code path: :func:`registrations` and the Ray workers (``fusion.pipeline.ray_registration``) both call it."""
+    g = inputs.localizer.config.geometry
+    frame = inputs.log[i]
+    p = frame.prior
+    if area is None:
+        tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+        return inputs.localizer.register(frame, tile, keep_views=True, detail_tile=inputs.localizer.detail_tile(inputs.satellite, tile))
+    features = area.tile((p.x_m, p.y_m), rotation=inputs.localizer.config.heading == "regressor")
+    tile = None  # the no-learning headings read the tile's pixels: cut at the features' lattice point
+    if inputs.localizer.config.heading in HEADINGS_FROM_TILE_PIXELS:
+        tile = inputs.satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
+    return inputs.localizer.register(
+        frame,
+        tile,
+        keep_views=True,
+        features=features,
+        detail_tile=None if tile is None else inputs.localizer.detail_tile(inputs.satellite, tile),
+    )
+
+
+def satellite_area_features(inputs: RefineInputs, config: RefineConfig) -> AreaFeatures | None:
+    """The per-area satellite features where the run uses them (``RefineConfig.satellite_features``), else None."""
+    return inputs.localizer.area_features(inputs.satellite) if _features_mode(inputs, config) == "per-area" else None
+
+
 def registrations(
     inputs: RefineInputs, out: Path, keyframes: list[int], progress: Progress | None = None, per_area: bool = False
 ) -> Iterator[tuple[Registration, bool]]:
@@ -293,7 +331,6 @@ def registrations(
 
     ``per_area``: satellite features computed once per map block (``localizer.area_features``) instead of per tile.
     """
-    g = inputs.localizer.config.geometry
     area = inputs.localizer.area_features(inputs.satellite) if per_area else None
     for done, i in enumerate(keyframes, start=1):
         path = cache.cache_path(out, i)
@@ -302,25 +339,7 @@ def registrations(
             log.warning("%s: unreadable cached registration; registering frame %d again", path, i)
         computed = reg is None
         if computed:
-            frame = inputs.log[i]
-            p = frame.prior
-            if area is None:
-                tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
-                reg = inputs.localizer.register(
-                    frame, tile, keep_views=True, detail_tile=inputs.localizer.detail_tile(inputs.satellite, tile)
-                )
-            else:
-                features = area.tile((p.x_m, p.y_m), rotation=inputs.localizer.config.heading == "regressor")
-                tile = None  # the no-learning headings read the tile's pixels: cut at the features' lattice point
-                if inputs.localizer.config.heading in HEADINGS_FROM_TILE_PIXELS:
-                    tile = inputs.satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
-                reg = inputs.localizer.register(
-                    frame,
-                    tile,
-                    keep_views=True,
-                    features=features,
-                    detail_tile=None if tile is None else inputs.localizer.detail_tile(inputs.satellite, tile),
-                )
+            reg = register_frame(inputs, i, area)
             cache.save_registration(path, reg)
             reg = replace(reg, views=None)
         yield reg, computed
@@ -468,6 +487,7 @@ class RefinePipeline:
         self.checkpoint, self.config, self.progress, self.recorder = checkpoint, config, progress, recorder
         self.bag = bag
         self.joint_with = joint_with  # the other logs fused in the same graph (refine_joint), as given
+        self.registered_ahead = 0  # registrations made for this log before prepare() (by Ray workers), counted as now
 
     def run(self) -> RefineResult:
         self.open()
@@ -475,9 +495,10 @@ class RefinePipeline:
         self._fuse()
         return self.finish()
 
-    def open(self) -> None:
-        """Steps 1-2: every input opened and checked, and the output folder."""
-        self._open_inputs()
+    def open(self, localizer: Localizer | None = None) -> None:
+        """Steps 1-2: every input opened and checked, and the output folder. ``localizer``: the model, already loaded
+        (several logs share one)."""
+        self._open_inputs(localizer)
         self._check_output_folder()
 
     def prepare(self) -> None:
@@ -499,8 +520,8 @@ class RefinePipeline:
         )
 
     # 1-2. Inputs and the output folder
-    def _open_inputs(self) -> None:
-        self.inputs = open_inputs(self.log_dir, self.map_path, self.checkpoint, self.config, self.bag)
+    def _open_inputs(self, localizer: Localizer | None = None) -> None:
+        self.inputs = open_inputs(self.log_dir, self.map_path, self.checkpoint, self.config, self.bag, localizer)
         n, log_ = self.inputs.frames, self.inputs.log
         self.times = log_.timestamps_s[:n]
         self.priors = log_.prior_poses()[:n]
@@ -561,7 +582,7 @@ class RefinePipeline:
         grid = inputs.localizer.translation.grid
         maps = np.empty((len(keyframes),) + grid.size_hw, np.float32)
         centres = np.empty((len(keyframes), 2))
-        self.measurements, self.registered_now = [], 0
+        self.measurements, self.registered_now = [], self.registered_ahead
         per_area = _features_mode(inputs, self.config) == "per-area"
         for j, (reg, now) in enumerate(registrations(inputs, self.out, keyframes, self.progress, per_area)):
             if reg.similarity.shape != maps.shape[1:]:
@@ -778,12 +799,17 @@ def refine_logs(
     recorders: list | None = None,
     bag: RosBagOptions | None = None,
     joint: bool = False,
+    workers: int | None = 1,
+    ray_address: str | None = None,
 ) -> list[RefineResult]:
     """Several drive logs against one map, each log's results in ``out/<log name>/`` as a single-log run writes
     them. Every log is opened and checked before the first frame of any is registered.
 
     ``joint``: all in one factor graph (``fusion.graph.fuse_joint``): the drives share the map's georeference
-    error, one offset state, which ``out/joint.json`` reports. Otherwise each log is fused on its own."""
+    error, one offset state, which ``out/joint.json`` reports. Otherwise each log is fused on its own.
+
+    ``workers`` > 1 or ``ray_address``: the registrations of all logs run on Ray first (``fusion.pipeline.ray_registration``;
+    ``workers`` None: one per CPU of the cluster at ``ray_address``); the rest runs here, on the registrations they cached."""
     if joint and len(logs) < 2:
         raise ValueError("refine --joint: give two or more logs")
     if joint and config.correlated_errors == "none":
@@ -794,23 +820,34 @@ def refine_logs(
     for k, (path, name) in enumerate(zip(logs, names)):
         others = tuple(str(p) for j, p in enumerate(logs) if j != k) if joint else ()
         pipelines.append(RefinePipeline(path, map_path, Path(out) / name, checkpoint, config, progress, recorders[k], bag, others))
-    for p in pipelines:
-        p.open()
+    results = _run_pipelines(pipelines, joint, workers, ray_address, progress)
+    if joint:
+        write_joint_summary(Path(out) / JOINT_NAME, {name: str(path) for name, path in zip(names, logs)}, [p.fused for p in pipelines])
+    return results
+
+
+def _run_pipelines(
+    pipelines: list[RefinePipeline], joint: bool, workers: int | None, ray_address: str | None, progress: Progress | None
+) -> list[RefineResult]:
+    """Open every pipeline, register on Ray where asked, then prepare, fuse (each alone or ``joint``) and finish each."""
+    localizer = None
+    for p in pipelines:  # the same checkpoint and heading: the model loaded once, for every log
+        p.open(localizer)
+        localizer = p.inputs.localizer
+    register_ahead(pipelines, workers, ray_address, progress)  # nothing without workers > 1 or an address
     if not joint:
         results = []
-        for p in pipelines:
+        for p in pipelines:  # one log after another: each log's results are written before the next is prepared
             p.prepare()
             p._fuse()
             results.append(p.finish())
         return results
     for p in pipelines:
         p.prepare()
-    fused = fuse_joint([p.sequence() for p in pipelines], config.graph())
+    fused = fuse_joint([p.sequence() for p in pipelines], pipelines[0].config.graph())
     for p, result in zip(pipelines, fused):
         p.set_fused(result)
-    results = [p.finish() for p in pipelines]
-    write_joint_summary(Path(out) / JOINT_NAME, {name: str(path) for name, path in zip(names, logs)}, fused)
-    return results
+    return [p.finish() for p in pipelines]
 
 
 def refine(
@@ -822,7 +859,10 @@ def refine(
     progress: Progress | None = None,
     recorder=None,
     bag: RosBagOptions | None = None,
+    workers: int | None = 1,
+    ray_address: str | None = None,
 ) -> RefineResult:
     """Refine one drive log (a KITTI raw drive or a ROS bag, ``bag`` choosing its topics) against a satellite map
-    (:class:`RefinePipeline`); returns what it wrote."""
-    return RefinePipeline(log_dir, map_path, out, checkpoint, config, progress, recorder, bag).run()
+    (:class:`RefinePipeline`); returns what it wrote. ``workers``, ``ray_address``: its registrations on Ray (:func:`refine_logs`)."""
+    pipeline = RefinePipeline(log_dir, map_path, out, checkpoint, config, progress, recorder, bag)
+    return _run_pipelines([pipeline], False, workers, ray_address, progress)[0]

@@ -17,6 +17,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fusion.cli import app
+from fusion.pipeline.demo import DEMO_TOWN_SIZE_M
 from fusion.pipeline.refine import FRAME_COLUMNS, RefineConfig, refine
 from fusion.viz import RerunRecorder, entity_paths
 from fusion.viz.plots import cumulative_share
@@ -173,7 +174,7 @@ def test_bad_inputs_name_what_is_wrong(town, tmp_path):
 @pytest.mark.slow
 def test_demo_prints_the_table_and_where_it_wrote(town, tmp_path):
     # The demo reuses a town it finds in its folder: the suite's tiny town stands in for a generated one.
-    shutil.copytree(town.out, tmp_path / "demo" / f"town_{town.seed}_{FRAMES}")
+    shutil.copytree(town.out, tmp_path / "demo" / f"town_{town.seed}_{FRAMES}_{DEMO_TOWN_SIZE_M:.0f}m")
     args = ["demo", "--out", str(tmp_path / "demo"), "--seed", str(town.seed), "--frames", str(FRAMES)]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
