@@ -1,6 +1,6 @@
 """Per-frame registration, broken into its parts, beside the network's arithmetic and this machine's throughput.
 
-    python benchmarks/registration.py [--presets cpu shipped paper] [--repeats 3]
+    python benchmarks/registration.py [--presets cpu shipped paper] [--repeats 3] [--town TOWN [--town-every K]]
 
 For each preset (``cpu``: the small encoder at 512x128 / 256 px; ``shipped``: the weights under weights/cpu;
 ``paper``: VGG16 at 1024x256 / 512 px) it times, on random inputs of the right size (best of ``--repeats``):
@@ -12,7 +12,10 @@ throughput through torch, so each extractor's time can be read against the machi
 Then, for each preset but ``paper``, a drive log (``--drive-frames`` frames a metre apart over a random
 GeoTIFF map): ``Localizer.register`` per pair (each frame's tile through the extractors) against the same
 with the satellite features computed once per map area (``Localizer.area_features``, block computations
-included), side by side.
+included), side by side. The random map and images are no town: the edge alignment is rarely trusted on them.
+
+With ``--town`` (a folder from ``g2s synth``), the shipped weights register every K-th frame of its drive as
+``g2s refine`` does, whole (tiles cut from the map at the GPS prior): the figure a user sees per frame.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ from localizer.correlation import subpixel_peak
 from localizer.edge_alignment import SWEEPS, heading_within_prior_rad, resample_tile
 from localizer.inference import to_inference_form
 from localizer.model import RotationEstimator, TranslationEstimator
+import localizer.registration as registration_module
+from localizer.data import open_datasets
 from localizer.registration import Localizer, Registration
 from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame
@@ -176,13 +181,19 @@ def bench(
                 warm_up=True,
             )
 
-        # Side by side: the config's sweep (in the total), the other sweep, and the weights-11 sweep (the coarse
-        # sweep at the fine cells, fine steps of 0.25 deg).
-        own = f"{ea.sweep}, coarse cells {ea.coarse_grid_mpp or ea.grid_mpp} m, fine steps {ea.step_deg} deg"
+        # Side by side: the config's sweep (in the total), the other sweep, the weights-12 sweep (coarse steps of
+        # 1 deg, the fine sweep searching every translation) and the weights-11 sweep (its coarse sweep on the fine cells too).
+        fine_search = "every translation" if ea.fine_search_m is None else f"+-{ea.fine_search_m:g} m about {ea.fine_peaks}"
+        coarse = f"coarse cells {ea.coarse_grid_mpp or ea.grid_mpp} m by {ea.coarse_step_deg:g} deg, {ea.coarse_halvings} halvings"
+        own = f"{ea.sweep}, {coarse}, fine steps {ea.step_deg} deg searching {fine_search}"
         rows.append((f"edge alignment ({own})", sweep_seconds(ea), None))
         other = next(s for s in SWEEPS if s != ea.sweep)
         rows.append((f"edge alignment, sweep {other}{NOT_IN_TOTAL}", sweep_seconds(dataclasses.replace(ea, sweep=other)), None))
-        w11 = dataclasses.replace(ea, coarse_grid_mpp=None, step_deg=0.25)
+        w12 = dataclasses.replace(ea, fine_search_m=None, coarse_step_deg=1.0, coarse_halvings=0)
+        if w12 != ea:
+            label = "coarse steps 1 deg, the fine sweep searching every translation"
+            rows.append((f"edge alignment, weights 12's ({label}){NOT_IN_TOTAL}", sweep_seconds(w12), None))
+        w11 = dataclasses.replace(w12, coarse_grid_mpp=None, step_deg=0.25)
         rows.append(
             (f"edge alignment, weights 11's (coarse cells {w11.grid_mpp} m, fine steps 0.25 deg){NOT_IN_TOTAL}", sweep_seconds(w11), None)
         )
@@ -282,6 +293,51 @@ def drive_log_cost(name: str, localizer: Localizer, frames: int) -> tuple[float,
     return per_pair, per_area
 
 
+def town_cost(localizer: Localizer, town: Path, every: int) -> None:
+    """Whole registrations of a synthetic town's drive (``g2s synth``): every ``every``-th frame, its tile and the
+    alignment's crop cut at its GPS prior as ``g2s refine`` cuts them; then the same frames again with the parts
+    timed, summed over the drive."""
+    g = localizer.config.geometry
+    item = open_datasets([town], g, prior="file")[0]
+    frames = [item.log[i] for i in range(0, len(item.log), every)]
+    parts: dict[str, float] = {}
+
+    def timed(name: str, fn):
+        def run(*args, **kwargs):
+            start = time.perf_counter()
+            out = fn(*args, **kwargs)
+            parts[name] = parts.get(name, 0.0) + time.perf_counter() - start
+            return out
+
+        return run
+
+    def register_all(cut) -> float:
+        start = time.perf_counter()
+        for frame in frames:
+            p = frame.prior
+            tile = cut((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
+            localizer.register(frame, tile, detail_tile=localizer.detail_tile(item.satellite, tile))
+        return time.perf_counter() - start
+
+    register_all(item.satellite.cut_tile)  # warm-up
+    whole = register_all(item.satellite.cut_tile)
+    real = (registration_module.heading_within_prior_rad, localizer._similarity_at, localizer.translation.satellite_features)
+    registration_module.heading_within_prior_rad = timed("edge alignment", real[0])
+    localizer._similarity_at = timed("projection, correlation", real[1])
+    localizer.translation.satellite_features = timed("satellite features", real[2])
+    try:
+        with_parts = register_all(timed("the tile and the alignment's crop cut from the map", item.satellite.cut_tile))
+    finally:
+        registration_module.heading_within_prior_rad, localizer._similarity_at, localizer.translation.satellite_features = real
+    n = len(frames)
+    print(f"\n== {town.name}: whole registrations of {n} frames (every {every}th, at the GPS prior)")
+    print(f"{'part':60} {'ms a frame':>10}")
+    print(f"{'registration (Localizer.register and the tiles cut for it)':60} {1e3 * whole / n:10.1f}")
+    for name, t in parts.items():
+        print(f"  {name:58} {1e3 * t / n:10.1f}")
+    print(f"  {'ground features and the rest (second pass, less its parts)':58} {1e3 * (with_parts - sum(parts.values())) / n:10.1f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["cpu", "shipped", "paper"])
@@ -289,6 +345,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--drive-frames", type=int, default=100, help="frames of the drive-log comparison (0: skip it)")
     parser.add_argument("--default-malloc", action="store_true", help="leave glibc's allocator as it is (g2s tunes it)")
+    parser.add_argument("--town", type=Path, default=None, help="a town from g2s synth: whole registrations of its drive (shipped)")
+    parser.add_argument("--town-every", type=int, default=5, help="every k-th frame of --town")
     args = parser.parse_args()
     if not args.default_malloc:
         keep_freed_memory()  # as the g2s command does (localizer.allocator)
@@ -314,6 +372,8 @@ def main() -> None:
             bench(name, config, SHIPPED_WEIGHTS, args.repeats, peak)
             if args.drive_frames:
                 drive_log_cost(name, Localizer.from_checkpoint(SHIPPED_WEIGHTS), args.drive_frames)
+            if args.town is not None:
+                town_cost(Localizer.from_checkpoint(SHIPPED_WEIGHTS), args.town, args.town_every)
 
 
 if __name__ == "__main__":

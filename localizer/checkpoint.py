@@ -17,7 +17,7 @@ CHECKPOINT_VERSION = 2
 #: The config defaults of format-1 checkpoints that format 2 changed: a format-1 config that lacks a key meant these.
 FORMAT_1_DEFAULTS: dict[str, Any] = {
     "heading": "regressor",
-    "edge_alignment": {"gradient_power": 1.0, "sweep": "start", "coarse_grid_mpp": None, "fine_range_m": None, "fine_span_deg": None},
+    "edge_alignment": {"gradient_power": 1.0, "sweep": "start", "coarse_grid_mpp": None, "fine_range_m": None, "fine_span_deg": None, "fine_search_m": None},
 }
 CHECKPOINT_NAME = "checkpoint.pt"
 #: The weights that ship with the project (a translation-stage run folder with its calibration).
@@ -39,11 +39,21 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> Path:
     return atomic_write_bytes(Path(path), buffer.getvalue())
 
 
+#: Keys added to the config after format 2 began, with what a config written before them meant by their absence
+#: (``fine_search_m`` came with g2s-refine 0.6.0, the others with 0.7.0).
+ADDED_KEYS_DEFAULTS: dict[str, dict[str, Any]] = {"edge_alignment": {"fine_search_m": None, "coarse_halvings": 0, "fine_peaks": 1}}
+
+
 def migrate_config(config: dict[str, Any], version: int) -> dict[str, Any]:
-    """A checkpoint's config dict as the current format reads it: keys a format-1 config lacks get format 1's defaults."""
-    if version == CHECKPOINT_VERSION:
-        return config
+    """A checkpoint's config dict as the current format reads it: keys a format-1 config lacks get format 1's defaults,
+    keys added since (``ADDED_KEYS_DEFAULTS``) what their absence meant."""
     migrated = {k: (dict(v) if isinstance(v, dict) else v) for k, v in config.items()}
+    for section, added in ADDED_KEYS_DEFAULTS.items():
+        if isinstance(migrated.get(section), dict):
+            for name, value in added.items():
+                migrated[section].setdefault(name, value)
+    if version == CHECKPOINT_VERSION:
+        return migrated
     for key, default in FORMAT_1_DEFAULTS.items():
         if isinstance(default, dict):
             section = migrated.setdefault(key, {})

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 import torch
 
-from localizer.projection import OverheadGrid, warp_to_overhead
+from localizer.projection import OverheadGrid, overhead_homography, visible_boxes, warp_to_overhead
 from localizer.structure_heading import batch_image_rgb, gray_image, parabola_offset
 
 SWEEPS = ("start", "prior")  # EdgeAlignmentConfig.sweep
@@ -51,7 +51,7 @@ class EdgeAlignmentConfig:
     range_m: float = 35.0  # ground-view cells used by the coarse sweep: within this distance of the body
     search_m: float = 28.0  # translations searched, +- this per axis around the prior
     span_deg: float = 5.0  # sweep "start": headings searched, +- this around the edge-orientation heading
-    coarse_step_deg: float = 1.0  # heading step of the coarse sweep
+    coarse_step_deg: float = 2.0  # heading step of the coarse sweep
     step_deg: float = 0.25  # heading step of the fine sweep (its best refined below one step by a parabola)
     gradient_sigma_px: float = 0.5  # of the Gaussian derivative, in cells
     mask_margin_px: int = 3  # view cells this close to the edge of the camera's view are left out
@@ -61,7 +61,9 @@ class EdgeAlignmentConfig:
     coarse_grid_mpp: float | None = 0.4  # metres per cell of the coarse sweep (faster when coarser); None: grid_mpp
     fine_range_m: float | None = 25.0  # the fine sweep (and its score) read the cells within this range; None: range_m
     fine_span_deg: float | None = 1.0  # the fine sweep covers +- this about the coarse best; None: coarse_step_deg
-    fine_search_m: float | None = None  # the fine sweep searches the shifts within +- this of the coarse best's; None: search_m
+    fine_search_m: float | None = 2.0  # the fine sweep searches the shifts within +- this of the coarse sweep's best ones; None: search_m
+    coarse_halvings: int = 1  # after the coarse sweep, this many times the headings half a step either side of its best
+    fine_peaks: int = 3  # with fine_search_m: how many of the coarse sweep's best translations (near its best heading) are searched about
 
     def __post_init__(self) -> None:
         if self.sweep not in SWEEPS:
@@ -81,6 +83,10 @@ class EdgeAlignmentConfig:
             )
         if self.fine_search_m is not None and not self.fine_search_m > 0:
             raise ValueError(f"EdgeAlignmentConfig.fine_search_m: {self.fine_search_m}; expected None or a positive number")
+        if not (isinstance(self.coarse_halvings, int) and self.coarse_halvings >= 0):
+            raise ValueError(f"EdgeAlignmentConfig.coarse_halvings: {self.coarse_halvings}; expected a whole number >= 0")
+        if not (isinstance(self.fine_peaks, int) and self.fine_peaks >= 1):
+            raise ValueError(f"EdgeAlignmentConfig.fine_peaks: {self.fine_peaks}; expected a whole number >= 1")
         if self.fine_span_deg is not None and not self.fine_span_deg > 0:
             raise ValueError(f"EdgeAlignmentConfig.fine_span_deg: {self.fine_span_deg}; expected None or a positive number")
         if self.search_m < 0 or self.span_deg < 0:
@@ -174,7 +180,7 @@ def alignment_scores(
     """Overhead views (N, S, S) float32 with their validity (N, S, S) bool -> the best normalised gradient
     correlation of each over the search window (N,), from the view's cells within ``used_range_m`` (default
     ``config.range_m``, at most that) of the body."""
-    return alignment_peaks(views, masks, satellite, config, used_range_m)[0]
+    return alignment_peaks(views, masks, satellite, config, used_range_m)[0][:, 0]
 
 
 def alignment_peaks(
@@ -183,62 +189,74 @@ def alignment_peaks(
     satellite: SatelliteGradients,
     config: EdgeAlignmentConfig,
     used_range_m: float | None = None,
-    around_shift_m: tuple[float, float] | None = None,
+    around_shifts_m: np.ndarray | None = None,
     radius_m: float = 0.0,
+    peaks: int = 1,
+    separation_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`alignment_scores` with where each best lies: -> scores (N,) and shifts (N, 2), the view's offset
-    (right, down) in metres on the crop from its centred place at the best score.
+    """:func:`alignment_scores` with where the bests lie: -> scores (N, peaks) and shifts (N, peaks, 2), each
+    view's ``peaks`` highest local maxima of the score over the shifts searched, best first, the shift the view's
+    offset (right, down) in metres on the crop from its centred place; where a view has fewer, the rest score 0
+    at shift 0. Local maxima lie more than ``separation_m`` (default ``radius_m``; at least one cell) apart per axis.
 
-    ``around_shift_m``: only the shifts within ``radius_m`` per axis of this one are searched (the fine sweep
-    about the coarse sweep's translation), instead of the whole +-``search_m``."""
+    ``around_shifts_m`` (W, 2): only the shifts within ``radius_m`` per axis of these are searched (the fine sweep
+    about the coarse sweep's translations), instead of the whole +-``search_m``."""
     _, near = _view_grid(config.view_cells, config.grid_mpp, config.range_m if used_range_m is None else used_range_m)
     kernel = np.ones((2 * config.mask_margin_px + 1,) * 2, np.uint8)
     n = config.search_cells
-    if around_shift_m is None:
-        first, last = (0, 0), (2 * n, 2 * n)  # the shifts searched, in cells from the crop's corner: rows, cols
+    r = int(math.ceil(radius_m / config.grid_mpp - 1e-9))
+    if around_shifts_m is None:
+        windows = [((0, 0), (2 * n, 2 * n))]  # the shifts searched, in cells from the crop's corner: rows, cols (inclusive)
     else:
-        r = int(math.ceil(radius_m / config.grid_mpp - 1e-9))
-        centre = [n + int(round(around_shift_m[k] / config.grid_mpp)) for k in (1, 0)]
-        first = tuple(int(np.clip(c - r, 0, 2 * n)) for c in centre)
-        last = tuple(int(np.clip(c + r, 0, 2 * n)) for c in centre)
-
+        windows = []
+        for shift in np.asarray(around_shifts_m, np.float64).reshape(-1, 2):
+            centre = [n + int(round(shift[k] / config.grid_mpp)) for k in (1, 0)]
+            first = tuple(int(np.clip(c - r, 0, 2 * n)) for c in centre)
+            windows.append((first, tuple(int(np.clip(c + r, 0, 2 * n)) for c in centre)))
     pad = config.mask_margin_px + gradient_half_width(config.gradient_sigma_px)
+    separation = max(1, int(math.ceil((radius_m if separation_m is None else separation_m) / config.grid_mpp - 1e-9)))
+    nothing = (np.zeros(peaks), np.zeros((peaks, 2)))
 
-    def best(view: np.ndarray, mask: np.ndarray) -> tuple[float, float, float]:
+    def best(view: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if not mask.any():
-            return 0.0, 0.0, 0.0
+            return nothing
         # Everything below reads the view's valid cells and ``pad`` around them only: the same values on the
         # box holding them (the erosion and the gradient read no farther), at a fraction of the cells.
         outer_rows, outer_cols = box_of(mask, pad)
         eroded = cv2.erode(mask[outer_rows, outer_cols].astype(np.uint8), kernel) > 0
         used = (eroded & near[outer_rows, outer_cols]).astype(np.float32)
         if not used.any():
-            return 0.0, 0.0, 0.0
+            return nothing
         vx, vy = edge_field(view[outer_rows, outer_cols], config)
         vx, vy = vx * used, vy * used
         view_energy = float(np.sum(vx * vx, dtype=np.float64) + np.sum(vy * vy, dtype=np.float64))
         if view_energy <= 0:
-            return 0.0, 0.0, 0.0
+            return nothing
         inner_rows, inner_cols = box_of(used)
         rows = slice(outer_rows.start + inner_rows.start, outer_rows.start + inner_rows.stop)
         cols = slice(outer_cols.start + inner_cols.start, outer_cols.start + inner_cols.stop)
         vx, vy, used = vx[inner_rows, inner_cols], vy[inner_rows, inner_cols], used[inner_rows, inner_cols]
-        # Only the camera's wedge of the view is non-zero: correlate its bounding box against the same box of
-        # the crop grown by the shifts searched. The same sums over the same translations on a smaller
-        # template, which keeps OpenCV's matchTemplate fast.
-        sat_rows = slice(rows.start + first[0], rows.stop + last[0])
-        sat_cols = slice(cols.start + first[1], cols.stop + last[1])
-        product = cv2.matchTemplate(satellite.gx[sat_rows, sat_cols], vx, cv2.TM_CCORR) + cv2.matchTemplate(
-            satellite.gy[sat_rows, sat_cols], vy, cv2.TM_CCORR
-        )
-        window_energy = cv2.matchTemplate(satellite.energy[sat_rows, sat_cols], used, cv2.TM_CCORR)
-        # A window of the crop with (next to) no edges, flat ground, holds only the round-off of OpenCV's DFT
-        # in both sums, whose ratio can be anything: it scores 0.
-        edged = window_energy > EMPTY_WINDOW * float(window_energy.max())
-        score = np.where(edged, product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12)), 0.0)
-        i, j = np.unravel_index(int(np.argmax(score)), score.shape)
-        mpp = config.grid_mpp
-        return float(score[i, j]), (j + first[1] - n) * mpp, (i + first[0] - n) * mpp
+        found: list[tuple[float, int, int]] = []  # (score, row, col) of the shift, cells from the crop's corner
+        for first, last in windows:
+            # Only the camera's wedge of the view is non-zero: correlate its bounding box against the same box of
+            # the crop grown by the shifts searched. The same sums over the same translations on a smaller
+            # template, which keeps OpenCV's matchTemplate fast.
+            sat_rows = slice(rows.start + first[0], rows.stop + last[0])
+            sat_cols = slice(cols.start + first[1], cols.stop + last[1])
+            product = cv2.matchTemplate(satellite.gx[sat_rows, sat_cols], vx, cv2.TM_CCORR) + cv2.matchTemplate(
+                satellite.gy[sat_rows, sat_cols], vy, cv2.TM_CCORR
+            )
+            window_energy = cv2.matchTemplate(satellite.energy[sat_rows, sat_cols], used, cv2.TM_CCORR)
+            # A window of the crop with (next to) no edges, flat ground, holds only the round-off of OpenCV's DFT
+            # in both sums, whose ratio can be anything: it scores 0.
+            edged = window_energy > EMPTY_WINDOW * float(window_energy.max())
+            score = np.where(edged, product / np.sqrt(np.maximum(window_energy * view_energy, 1e-12)), 0.0).astype(np.float32)
+            found += [(v, i + first[0], j + first[1]) for v, i, j in local_maxima(score, peaks, separation)]
+        kept = separated_peaks(found, peaks, separation)
+        scores, shifts = np.zeros(peaks), np.zeros((peaks, 2))
+        for k, (v, i, j) in enumerate(kept):
+            scores[k], shifts[k] = v, ((j - n) * config.grid_mpp, (i - n) * config.grid_mpp)
+        return scores, shifts
 
     # The headings are independent and OpenCV releases the GIL: one thread per core the process may use
     # (torch's setting); each score is computed the same way whatever the thread.
@@ -246,9 +264,38 @@ def alignment_peaks(
     if workers == 1:
         found = [best(v, m) for v, m in zip(views, masks)]
     else:
-        with ThreadPoolExecutor(workers) as pool:
-            found = list(pool.map(best, views, masks))
-    return np.array([f[0] for f in found]), np.array([f[1:] for f in found]).reshape(len(found), 2)
+        found = list(_heading_threads(workers).map(best, views, masks))
+    return np.stack([f[0] for f in found]).reshape(len(found), peaks), np.stack([f[1] for f in found]).reshape(len(found), peaks, 2)
+
+
+@functools.lru_cache(maxsize=2)
+def _heading_threads(workers: int) -> ThreadPoolExecutor:
+    """The threads the headings of a sweep are scored on, kept for the process (starting them per sweep cost ~5 ms a frame)."""
+    return ThreadPoolExecutor(workers, thread_name_prefix="g2s-align")
+
+
+def local_maxima(score: np.ndarray, count: int, separation: int) -> list[tuple[float, int, int]]:
+    """The ``count`` highest positive local maxima (score, row, col) of ``score`` (H, W) float32, highest first:
+    cells no lower than any within ``separation`` cells per axis (the single best where ``count`` is 1)."""
+    if count == 1:
+        i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+        return [(float(score[i, j]), int(i), int(j))] if score[i, j] > 0 else []
+    dilated = cv2.dilate(score, np.ones((2 * separation + 1,) * 2, np.uint8))
+    rows, cols = np.nonzero((score >= dilated) & (score > 0))
+    order = np.argsort(-score[rows, cols], kind="stable")[: 4 * count]  # plateaus may repeat a maximum: the rest is culled below
+    return separated_peaks([(float(score[rows[k], cols[k]]), int(rows[k]), int(cols[k])) for k in order], count, separation)
+
+
+def separated_peaks(found: list[tuple[float, int, int]], count: int, separation: int) -> list[tuple[float, int, int]]:
+    """Of peaks (score, row, col), the ``count`` highest each more than ``separation`` cells per axis from every
+    higher one kept (ties in the order given)."""
+    kept: list[tuple[float, int, int]] = []
+    for peak in sorted(found, key=lambda p: -p[0]):
+        if all(max(abs(peak[1] - q[1]), abs(peak[2] - q[2])) > separation for q in kept):
+            kept.append(peak)
+            if len(kept) == count:
+                break
+    return kept
 
 
 def box_of(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice]:
@@ -263,11 +310,25 @@ def box_of(mask: np.ndarray, pad: int = 0) -> tuple[slice, slice]:
 
 
 def _project(
-    gray: np.ndarray, K: np.ndarray, T_cam_body: np.ndarray, body_height_m: float, yaws_rad: np.ndarray, config: EdgeAlignmentConfig
+    gray: np.ndarray,
+    K: np.ndarray,
+    T_cam_body: np.ndarray,
+    body_height_m: float,
+    yaws_rad: np.ndarray,
+    config: EdgeAlignmentConfig,
+    used_range_m: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The gray image (H, W) float32 seen from overhead at each heading -> views (N, S, S) float32, validity (N, S, S) bool."""
+    """The gray image (H, W) float32 seen from overhead at each heading -> views (N, S, S) float32, validity (N, S, S) bool.
+
+    Only the box of the cells :func:`alignment_peaks` reads is warped (those within ``used_range_m``, default
+    ``config.range_m``, and the margin its erosion and gradient read around them); the rest is invalid, which
+    changes no score."""
     grid, _ = _view_grid(config.view_cells, config.grid_mpp, config.range_m)
-    pairs = [warp_to_overhead(gray, grid, K, T_cam_body, body_height_m, float(yaw)) for yaw in yaws_rad]
+    within_m = config.range_m if used_range_m is None else min(used_range_m, config.range_m)
+    pad = config.mask_margin_px + gradient_half_width(config.gradient_sigma_px)
+    homographies = np.stack([overhead_homography(grid, K, T_cam_body, body_height_m, float(yaw)) for yaw in yaws_rad])
+    boxes = visible_boxes(grid, homographies, gray.shape[:2], within_m, pad=pad)
+    pairs = [warp_to_overhead(gray, grid, K, T_cam_body, body_height_m, float(yaw), box=box) for yaw, box in zip(yaws_rad, boxes)]
     return np.stack([v for v, _ in pairs]), np.stack([m for _, m in pairs])
 
 
@@ -326,6 +387,21 @@ def within_prior_yaw(yaw_rad: float, prior_yaw_rad: float, max_yaw_deg: float) -
     return prior_yaw_rad + float(np.clip(math.remainder(yaw_rad - prior_yaw_rad, 2 * math.pi), -limit, limit))
 
 
+def coarse_translations(scores: np.ndarray, shifts_m: np.ndarray, count: int, separation_m: float) -> np.ndarray:
+    """Peaks of several views, scores (N, P) and shifts (N, P, 2) metres (:func:`alignment_peaks`) -> the shifts
+    (<= count, 2) of the ``count`` best, each more than ``separation_m`` per axis from every better one kept."""
+    kept: list[np.ndarray] = []
+    for k in np.argsort(-scores.ravel(), kind="stable"):
+        if scores.ravel()[k] <= 0:
+            break
+        shift = shifts_m.reshape(-1, 2)[k]
+        if all(np.max(np.abs(shift - q)) > separation_m + 1e-9 for q in kept):
+            kept.append(shift)
+            if len(kept) == count:
+                break
+    return np.array(kept).reshape(-1, 2)
+
+
 @dataclass(frozen=True)
 class HeadingAlignment:
     """The sweep's outcome for one frame."""
@@ -368,24 +444,41 @@ def align_heading(
         level: EdgeAlignmentConfig,
         level_satellite: SatelliteGradients,
         used_range_m: float | None = None,
-        around_shift_m: tuple[float, float] | None = None,
+        around_shifts_m: np.ndarray | None = None,
+        peaks: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
-        views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), level)
-        return alignment_peaks(views, masks, level_satellite, level, used_range_m, around_shift_m, level.fine_search_m or 0.0)
+        views, masks = _project(gray, K, T_cam_body, body_height_m, start_yaw_rad + np.radians(offsets_deg), level, used_range_m)
+        radius = level.fine_search_m or 0.0
+        return alignment_peaks(views, masks, level_satellite, level, used_range_m, around_shifts_m, radius, peaks, radius)
 
+    restricted = config.fine_search_m is not None
     n_coarse = int(math.floor(config.span_deg / config.coarse_step_deg + 1e-9))
     coarse = np.arange(-n_coarse, n_coarse + 1) * config.coarse_step_deg
-    coarse_scores, coarse_shifts = sweep(coarse, coarse_config, coarse_satellite)
+    peaks = config.fine_peaks if restricted else 1
+    coarse_scores, coarse_shifts = sweep(coarse, coarse_config, coarse_satellite, peaks=peaks)
     if not coarse_scores.any():  # nothing of the ground in view
         return HeadingAlignment(float(start_yaw_rad), float(start_yaw_rad), 0.0, False)
-    best = int(np.argmax(coarse_scores))
+    best = int(np.argmax(coarse_scores[:, 0]))
     centre = coarse[best]
+    step = config.coarse_step_deg
+    for _ in range(config.coarse_halvings):  # the headings half a step either side of the best, at the coarse level
+        step /= 2
+        more = np.array([d for d in (centre - step, centre + step) if abs(d) <= config.span_deg + 1e-9])
+        if len(more) == 0:
+            break
+        more_scores, more_shifts = sweep(more, coarse_config, coarse_satellite, peaks=peaks)
+        coarse, coarse_scores = np.concatenate([coarse, more]), np.concatenate([coarse_scores, more_scores])
+        coarse_shifts = np.concatenate([coarse_shifts, more_shifts])
+        centre = coarse[int(np.argmax(coarse_scores[:, 0]))]
     fine_span = config.coarse_step_deg if config.fine_span_deg is None else config.fine_span_deg
     n_fine = int(math.ceil(fine_span / config.step_deg - 1e-9))
     fine = centre + np.arange(-n_fine, n_fine + 1) * config.step_deg
     fine = fine[np.abs(fine) <= config.span_deg + 1e-9]
-    around = None if config.fine_search_m is None else tuple(coarse_shifts[best])
-    fine_scores, _ = sweep(fine, config, satellite, config.fine_range_m, around)
+    around = None
+    if restricted:  # the best translations of the coarse headings the fine sweep spans, pooled
+        near_best = np.abs(coarse - centre) <= fine_span + 1e-9
+        around = coarse_translations(coarse_scores[near_best], coarse_shifts[near_best], config.fine_peaks, config.fine_search_m)
+    fine_scores = sweep(fine, config, satellite, config.fine_range_m, around)[0][:, 0]
     k = int(np.argmax(fine_scores))
     aligned = float(start_yaw_rad + math.radians(fine[k] + parabola_offset(fine_scores, k) * config.step_deg))
     score = float(fine_scores[k])

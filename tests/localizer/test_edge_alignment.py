@@ -13,6 +13,7 @@ from localizer.edge_alignment import (
     EdgeAlignmentConfig,
     SatelliteGradients,
     align_heading,
+    alignment_peaks,
     alignment_scores,
     edge_alignment_batch,
     edge_alignment_heading_rad,
@@ -24,9 +25,14 @@ from localizer.edge_alignment import (
 from localizer.structure_heading import structure_heading_rad
 
 #: The alignment's mechanism as these tests take it: plain gradients, the sweep about the start heading, one
-#: range and one cell size (the defaults of checkpoint format 1; the shipped defaults set gradient_power 0, sweep
-#: "prior", the fine sweep over 25 m and +-1 deg, the coarse sweep on 0.4-m cells).
-MECHANISM = dict(gradient_power=1.0, sweep="start", fine_range_m=None, fine_span_deg=None, coarse_grid_mpp=None)
+#: range and one cell size, coarse steps of 1 deg, every translation searched at every step (the defaults of
+#: checkpoint format 1; the shipped defaults set gradient_power 0, sweep "prior", the coarse sweep on 0.4-m cells
+#: by 2 deg and then 1 deg either side of its best, the fine sweep over 25 m and +-1 deg about the coarse sweep's
+#: best three translations).
+MECHANISM = dict(
+    gradient_power=1.0, sweep="start", fine_range_m=None, fine_span_deg=None, coarse_grid_mpp=None, fine_search_m=None,
+    coarse_step_deg=1.0, coarse_halvings=0,
+)
 
 
 def _mechanism(**changes) -> EdgeAlignmentConfig:
@@ -159,11 +165,58 @@ def test_a_wedge_of_view_scores_as_the_whole_view_correlated_everywhere():
     assert np.all(alignment_scores(views, masks, bare, config) <= 1 + 1e-4)
 
 
+def test_peaks_are_the_highest_local_maxima_apart_best_first():
+    """Bumps of 1.0, 0.9 (4 cells from the first), 0.8 and 0.7 on a flat map: three peaks more than 5 cells apart
+    are the 1.0, 0.8 and 0.7 bumps, in that order; the 0.9 bump comes back once the separation is 3."""
+    from localizer.edge_alignment import coarse_translations, local_maxima
+
+    rows, cols = np.mgrid[0:50, 0:60]
+    score = np.zeros((50, 60), np.float32)
+    for (r, c), height in (((10, 10), 1.0), ((10, 14), 0.9), ((30, 40), 0.8), ((5, 45), 0.7)):
+        score = np.maximum(score, height * np.exp(-((rows - r) ** 2 + (cols - c) ** 2) / 2.0)).astype(np.float32)
+    assert np.array(local_maxima(score, 3, 5)) == pytest.approx(np.array([(1.0, 10, 10), (0.8, 30, 40), (0.7, 5, 45)]), abs=1e-6)
+    assert [p[1:] for p in local_maxima(score, 3, 3)] == [(10, 10), (10, 14), (30, 40)]
+    assert np.array(local_maxima(score, 1, 5)) == pytest.approx(np.array([(1.0, 10, 10)]), abs=1e-6)
+    assert local_maxima(np.zeros((5, 5), np.float32), 2, 1) == []
+    # Pooled over views (scores (N, P), shifts (N, P, 2) m): the best ones more than the separation apart.
+    scores = np.array([[0.5, 0.3], [0.6, 0.2]])
+    shifts = np.array([[[1.0, 1.0], [9.0, 0.0]], [[1.5, 0.5], [-6.0, 3.0]]])
+    assert coarse_translations(scores, shifts, 2, 2.0) == pytest.approx(np.array([[1.5, 0.5], [9.0, 0.0]]))
+    assert coarse_translations(scores, shifts, 3, 0.4).shape == (3, 2)
+
+
+def test_searching_about_given_translations_finds_the_full_search_best_there():
+    """The scene's view shifted by (0.7, -0.4) m: the full search puts its best there with score 1; searching only
+    +-0.3 m about (0.6, -0.3) m finds the same shift and score, about a place 2 m away a lower one; with three
+    peaks the best comes first and the others score less, each more than the radius from it."""
+    config = _mechanism(range_m=6.0, search_m=3.0, grid_mpp=0.1)
+    scene = _scene()
+    p, n, s = config.tile_px, config.view_cells, config.search_cells
+    tile = np.repeat((scene[:p, :p] * 255).astype(np.uint8)[..., None], 3, 2)
+    satellite = SatelliteGradients(tile, config)
+    views = scene[s - 4 : s - 4 + n, s + 7 : s + 7 + n][None]
+    masks = np.ones((1, n, n), bool)
+    scores, shifts = alignment_peaks(views, masks, satellite, config)
+    assert scores.shape == (1, 1) and shifts.shape == (1, 1, 2)
+    assert scores[0, 0] == pytest.approx(1.0, abs=1e-3) and shifts[0, 0] == pytest.approx([0.7, -0.4])
+    near, near_at = alignment_peaks(views, masks, satellite, config, around_shifts_m=np.array([[0.6, -0.3]]), radius_m=0.3)
+    assert near[0, 0] == pytest.approx(scores[0, 0], abs=1e-6) and near_at[0, 0] == pytest.approx([0.7, -0.4])
+    away, _ = alignment_peaks(views, masks, satellite, config, around_shifts_m=np.array([[-1.3, 0.6]]), radius_m=0.3)
+    assert away[0, 0] < scores[0, 0] - 0.2
+    both, _ = alignment_peaks(views, masks, satellite, config, around_shifts_m=np.array([[-1.3, 0.6], [0.6, -0.3]]), radius_m=0.3)
+    assert both[0, 0] == pytest.approx(scores[0, 0], abs=1e-6)
+    three, at = alignment_peaks(views, masks, satellite, config, radius_m=0.5, peaks=3)
+    assert three[0, 0] == pytest.approx(scores[0, 0], abs=1e-6) and np.all(np.diff(three[0]) <= 0) and three[0, 2] > 0
+    assert np.all(np.abs(at[0, 1:] - at[0, 0]).max(axis=1) > 0.5)
+
+
 def test_bad_settings_and_crops_are_refused_naming_them():
     with pytest.raises(ValueError, match="EdgeAlignmentConfig.grid_mpp: 0"):
         EdgeAlignmentConfig(grid_mpp=0)
     with pytest.raises(ValueError, match="satellite crop is 100x100 px; expected 630x630 px at 0.2 m/px"):
         SatelliteGradients(np.zeros((100, 100, 3), np.uint8), _mechanism())
+    with pytest.raises(ValueError, match="EdgeAlignmentConfig.fine_peaks: 0; expected a whole number >= 1"):
+        EdgeAlignmentConfig(fine_peaks=0)
     with pytest.raises(ValueError, match="EdgeAlignmentConfig.sweep: 'wide'; expected one of start, prior"):
         EdgeAlignmentConfig(sweep="wide")
     with pytest.raises(ValueError, match="expected one of regressor, structure, edges"):
@@ -270,6 +323,31 @@ def test_a_coarse_sweep_on_coarser_cells_finds_the_headings_the_full_resolution_
         EdgeAlignmentConfig(coarse_grid_mpp=0.1)
 
 
+@pytest.mark.slow
+def test_the_fine_sweep_about_the_coarse_translations_finds_the_full_searchs_headings(town_frames):
+    """The shipped fine sweep searches +-2 m about the coarse sweep's three best translations instead of every
+    translation: on priors 6 deg and 7-9 m off, as many frames land within 1 deg and most headings are the same."""
+    from localizer.data import body_height_m
+
+    frames, satellite = town_frames
+    shipped = EdgeAlignmentConfig()
+    assert (shipped.fine_search_m, shipped.fine_peaks) == (2.0, 3)
+    full = dataclasses.replace(shipped, fine_search_m=None)
+    errors = {"full": [], "shipped": []}
+    for k, frame in enumerate(frames):
+        truth = frame.ground_truth
+        prior_yaw = truth.yaw_rad + math.radians(6.0 if k % 2 else -6.0)
+        crop = satellite.cut_tile((truth.x_m + 7.0, truth.y_m - 5.0), full.tile_px, full.grid_mpp).image
+        for name, config in (("full", full), ("shipped", shipped)):
+            yaw = heading_within_prior_rad(
+                frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw, prior_yaw, crop, 10.0, config
+            )
+            errors[name].append(math.degrees(math.remainder(yaw - truth.yaw_rad, 2 * math.pi)))
+    full_deg, shipped_deg = np.array(errors["full"]), np.array(errors["shipped"])
+    assert np.mean(np.abs(shipped_deg) <= 1.0) >= np.mean(np.abs(full_deg) <= 1.0) - 1e-9, (full_deg.round(2), shipped_deg.round(2))
+    assert np.mean(np.abs(shipped_deg - full_deg) < 1e-6) >= 0.75, (full_deg.round(2), shipped_deg.round(2))
+
+
 def test_the_fine_sweep_reads_its_own_range_and_span(town_frames, monkeypatch):
     """``fine_range_m`` and ``fine_span_deg``: the coarse sweep reads the cells within ``range_m`` at every
     coarse step, the fine sweep those within ``fine_range_m`` at every fine step within ``fine_span_deg`` of the
@@ -282,9 +360,9 @@ def test_the_fine_sweep_reads_its_own_range_and_span(town_frames, monkeypatch):
     calls = []
     peaks = ea.alignment_peaks
 
-    def recording(views, masks, satellite, config, used_range_m=None, around_shift_m=None, radius_m=0.0):
-        got = peaks(views, masks, satellite, config, used_range_m, around_shift_m, radius_m)
-        calls.append((len(views), used_range_m, got[0]))
+    def recording(views, masks, satellite, config, used_range_m=None, *rest):
+        got = peaks(views, masks, satellite, config, used_range_m, *rest)
+        calls.append((len(views), used_range_m, got[0][:, 0]))
         return got
 
     monkeypatch.setattr(ea, "alignment_peaks", recording)
@@ -311,6 +389,37 @@ def test_the_fine_sweep_reads_its_own_range_and_span(town_frames, monkeypatch):
         EdgeAlignmentConfig(fine_range_m=40.0)
     with pytest.raises(ValueError, match="fine_span_deg: 0; expected None or a positive number"):
         EdgeAlignmentConfig(fine_span_deg=0)
+
+
+def test_coarse_halvings_add_the_headings_half_a_step_either_side_of_the_best(town_frames, monkeypatch):
+    """``coarse_halvings`` 1 with coarse steps of 2 deg over +-5 deg: the sweep scores -4..4 by 2, then the two
+    headings 1 deg either side of the best, then the fine sweep about the best of all seven; off the synthetic
+    drive, the heading lands within 1 deg of the truth."""
+    import localizer.edge_alignment as ea
+    from localizer.data import body_height_m
+
+    swept = []
+    project = ea._project
+
+    def recording(gray, K, T, h, yaws_rad, config, used_range_m=None):
+        swept.append((config.grid_mpp, np.round(np.degrees(np.asarray(yaws_rad) - start), 6).tolist()))
+        return project(gray, K, T, h, yaws_rad, config, used_range_m)
+
+    monkeypatch.setattr(ea, "_project", recording)
+    frames, satellite = town_frames
+    frame = frames[1]
+    truth = frame.ground_truth
+    config = _mechanism(gradient_power=0.0, min_score=0.1, coarse_step_deg=2.0, coarse_halvings=1, fine_span_deg=1.0)
+    crop = satellite.cut_tile((truth.x_m + 4.0, truth.y_m - 3.0), config.tile_px, config.grid_mpp).image
+    start = truth.yaw_rad + math.radians(2.6)
+    result = align_heading(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), start, crop, config)
+    (_, coarse), (_, halves), (_, fine) = swept
+    assert coarse == [-4.0, -2.0, 0.0, 2.0, 4.0]
+    assert len(halves) == 2 and halves[1] - halves[0] == pytest.approx(2.0) and (halves[0] + 1.0) in coarse
+    assert len(fine) == 9 and (fine[4] in coarse or fine[4] in halves)
+    assert abs(math.degrees(math.remainder(result.aligned_yaw_rad - truth.yaw_rad, 2 * math.pi))) < 1.0
+    with pytest.raises(ValueError, match="EdgeAlignmentConfig.coarse_halvings: -1; expected a whole number >= 0"):
+        EdgeAlignmentConfig(coarse_halvings=-1)
 
 
 def test_the_start_heading_is_computed_only_where_the_prior_sweep_needs_it(town_frames):

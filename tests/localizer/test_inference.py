@@ -53,3 +53,35 @@ def test_one_shared_extractor_stays_shared():
     two = Two()
     to_inference_form(two, ("a", "b"))
     assert isinstance(two.a, InferenceExtractor) and two.a is two.b
+
+
+def test_an_activation_runs_in_place_only_where_nothing_else_reads_its_input():
+    """EfficientNet-Lite's ReLU6s overwrite their convolution's output; an activation whose input another node
+    also reads (a residual) keeps it, so the sum below stays what the module computes."""
+    import torch.nn.functional as F
+    from torch.fx import symbolic_trace
+
+    from localizer.inference import activations_in_place
+
+    class Residual(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.conv = torch.nn.Conv2d(3, 3, 3, padding=1)
+
+        def forward(self, x):
+            y = self.conv(x)
+            return F.relu6(self.conv(y)) + F.relu6(y) + y  # the second relu6's input is read twice
+
+    torch.manual_seed(0)
+    module = Residual().eval()
+    image = torch.randn(1, 3, 8, 8) * 4
+    with torch.no_grad():
+        want = module(image)
+        fast = activations_in_place(symbolic_trace(module))
+        got = fast(image)
+    in_place = [n.kwargs.get("inplace", False) for n in fast.graph.nodes if n.target is F.relu6]
+    assert in_place == [True, False]
+    assert torch.equal(got, want)
+    lite = inference_form(build_feature_extractor(FeatureExtractorConfig(backbone="efficientnet-lite0", pretrained=False), confidence=True))
+    relus = [n for n in lite.net.graph.nodes if n.target is F.relu6]
+    assert len(relus) >= 16 and all(n.kwargs.get("inplace") for n in relus)

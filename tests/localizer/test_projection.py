@@ -91,3 +91,39 @@ def test_the_one_matrix_homography_and_opencv_warp_give_the_per_cell_projection(
         both = got_mask & want_mask
         assert np.abs(got[both] - want[0, 0].numpy()[both]).max() < 2e-3  # OpenCV's 1/32-pixel sampling grid
         assert np.all(got[~got_mask] == 0)
+
+
+def test_the_visible_box_holds_every_valid_cell_in_range_and_little_else():
+    """``visible_boxes``: for headings all round and two ranges, every cell the full warp finds valid within the
+    range lies in the box (grown by ``pad``), and the box is at most a third larger than the tightest; a range
+    nearer than the nearest ground the camera sees gives an empty box. Warped on that box alone, the view equals
+    the full warp's inside it (to OpenCV's 1/32-pixel sampling) and is invalid outside."""
+    from localizer.projection import overhead_homography, visible_boxes, warp_to_overhead
+
+    K, T, h = _rig()
+    K, T, h = K[0].numpy(), T[0].numpy(), float(h[0])
+    grid = OverheadGrid((240, 240), 0.25)  # the rig sees the road from 10 m ahead
+    offsets = grid.cell_offsets_en().numpy()
+    distance = np.hypot(offsets[..., 0], offsets[..., 1])
+    image = cv2.GaussianBlur(np.random.default_rng(1).random((32, 128)).astype(np.float32), (0, 0), 1.5)
+    yaws = np.radians([0.0, 37.0, 90.0, 150.0, -100.0, 181.0])
+    H = np.stack([overhead_homography(grid, K, T, h, float(y)) for y in yaws])
+    for within_m, pad in ((28.0, 0), (18.0, 3)):
+        for yaw, box in zip(yaws, visible_boxes(grid, H, image.shape, within_m, pad=pad)):
+            full, valid = warp_to_overhead(image, grid, K, T, h, float(yaw))
+            wanted = valid & (distance < within_m)
+            rows, cols = np.nonzero(wanted)
+            assert len(rows) > 50
+            assert box[0].start <= max(0, rows.min() - pad) and box[0].stop >= min(240, rows.max() + 1 + pad)
+            assert box[1].start <= max(0, cols.min() - pad) and box[1].stop >= min(240, cols.max() + 1 + pad)
+            tight = (rows.max() - rows.min() + 1 + 2 * pad) * (cols.max() - cols.min() + 1 + 2 * pad)
+            assert (box[0].stop - box[0].start) * (box[1].stop - box[1].start) <= 1.35 * tight + 1e-9
+            boxed, boxed_valid = warp_to_overhead(image, grid, K, T, h, float(yaw), box=box)
+            inside = np.zeros_like(valid)
+            inside[box] = True
+            assert not boxed_valid[~inside].any() and np.all(boxed[~inside] == 0)
+            assert (boxed_valid[inside] != valid[inside]).mean() < 0.002
+            both = boxed_valid & valid
+            assert np.abs(boxed[both] - full[both]).max() < 1e-3
+    nearest_m = distance[warp_to_overhead(image, grid, K, T, h, 0.0)[1]].min()
+    assert visible_boxes(grid, H[:1], image.shape, 0.5 * nearest_m) == [(slice(0, 0), slice(0, 0))]

@@ -7,6 +7,7 @@ import pytest
 
 from localizer.checkpoint import save_checkpoint
 from localizer.config import LocalizerConfig, cpu_config
+from localizer.edge_alignment import EdgeAlignmentConfig
 from localizer.feature_extractor import FeatureExtractorConfig
 from localizer.model import RotationEstimator, TranslationEstimator
 from localizer.registration import Localizer
@@ -164,7 +165,7 @@ def test_a_format_1_checkpoint_migrates_with_the_defaults_it_was_written_under(t
     ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
     config = ckpt["config"]
     del config["heading"]
-    for key in ("sweep", "gradient_power", "fine_range_m", "fine_span_deg", "coarse_grid_mpp"):
+    for key in FORMAT_1_DEFAULTS["edge_alignment"]:
         del config["edge_alignment"][key]
     ckpt["version"] = 1
     torch.save(ckpt, run / "checkpoint.pt")
@@ -179,3 +180,27 @@ def test_a_format_1_checkpoint_migrates_with_the_defaults_it_was_written_under(t
     torch.save(ckpt, run / "checkpoint.pt")
     with pytest.raises(ValueError, match="checkpoint version 7, this code reads versions 1 and 2"):
         load_checkpoint(run)
+
+
+def test_a_config_written_before_a_key_was_added_keeps_what_its_absence_meant(tmp_path):
+    """A format-2 checkpoint of g2s-refine 0.5.0 has no ``fine_search_m``, ``coarse_halvings`` or ``fine_peaks``: it
+    loads with every translation searched, no halving and one peak (the alignment it was written with), not the new
+    defaults; a config that names them keeps its values."""
+    import torch
+
+    from localizer.checkpoint import ADDED_KEYS_DEFAULTS
+
+    run = tmp_path / "v060"
+    run.mkdir()
+    _save(run, _config())
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    for key in ADDED_KEYS_DEFAULTS["edge_alignment"]:
+        del ckpt["config"]["edge_alignment"][key]
+    torch.save(ckpt, run / "checkpoint.pt")
+    ea = Localizer.from_checkpoint(run).config.edge_alignment
+    shipped = EdgeAlignmentConfig()
+    assert (ea.fine_search_m, ea.coarse_halvings, ea.fine_peaks) == (None, 0, 1) != (shipped.fine_search_m, shipped.coarse_halvings, shipped.fine_peaks)
+    ckpt["config"]["edge_alignment"].update(fine_search_m=3.0, coarse_halvings=2, fine_peaks=4)
+    torch.save(ckpt, run / "checkpoint.pt")
+    ea = Localizer.from_checkpoint(run).config.edge_alignment
+    assert (ea.fine_search_m, ea.coarse_halvings, ea.fine_peaks) == (3.0, 2, 4)
