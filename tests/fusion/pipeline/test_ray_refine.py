@@ -210,3 +210,43 @@ def test_without_ray_the_command_runs_in_one_process_and_says_how_to_scale(one_p
         result.output
     )
     assert "Traceback" not in result.output and "registered 1 frames now, 2 from the cache" in result.output
+
+
+@pytest.mark.slow
+def test_refine_joins_an_existing_cluster_at_its_address(one_process, no_ray_left, tmp_path):
+    """``g2s refine A B --ray-address HOST:PORT`` from a shell: a cluster started beforehand with ``ray start --head``
+    (two CPUs on 127.0.0.1, Ray's token authentication with a token both sides are given) is joined, not started;
+    the run says where it runs, registers every keyframe there and gives the one-process trajectories; the cluster is
+    left running for its owner (stopped here)."""
+    import secrets
+    import socket
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    drives, ortho, expected = one_process
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"127.0.0.1:{port}"
+    bin_dir = Path(sys.executable).parent
+    env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(32), "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_AUTH_TOKEN_PATH", None)
+    head = [str(bin_dir / "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port), "--num-cpus", "2"]
+    started = subprocess.run([*head, "--include-dashboard=false"], capture_output=True, text=True, timeout=120, env=env)
+    assert started.returncode == 0, started.stdout + started.stderr
+    try:
+        out = tmp_path / "joined"
+        args = ["refine", *map(str, drives), "--map", str(ortho), "--out", str(out), "--ray-address", address, *OPTIONS]
+        run = subprocess.run([str(bin_dir / "g2s"), *args], capture_output=True, text=True, timeout=300, env=env)
+        said = run.stdout + run.stderr
+        assert run.returncode == 0, said
+        assert f"the Ray cluster at {address}" in said and "2 workers" in said, said
+        assert said.count(f"registered {len(KEYFRAMES)} frames now") == 2, said
+        for name, alone in zip(log_names(drives), expected):
+            assert cached_frames(out / name) == len(KEYFRAMES)
+            np.testing.assert_allclose(np.loadtxt(out / name / "fused.tum")[:, 1:3], alone.poses[:, :2], rtol=0, atol=1e-6)
+        status = subprocess.run([str(bin_dir / "ray"), "status", "--address", address], capture_output=True, text=True, timeout=60, env=env)
+        assert status.returncode == 0, status.stdout + status.stderr  # the command's exit left the cluster up
+    finally:
+        subprocess.run([str(bin_dir / "ray"), "stop", "--force"], capture_output=True, timeout=120, env=env)
