@@ -55,33 +55,35 @@ def test_one_shared_extractor_stays_shared():
     assert isinstance(two.a, InferenceExtractor) and two.a is two.b
 
 
-def test_an_activation_runs_in_place_only_where_nothing_else_reads_its_input():
-    """EfficientNet-Lite's ReLU6s overwrite their convolution's output; an activation whose input another node
-    also reads (a residual) keeps it, so the sum below stays what the module computes."""
+def test_a_convolution_and_its_activation_run_as_one_only_where_nothing_else_reads_the_convolution():
+    """The ReLU6 after a convolution is fused into it (oneDNN applies it as it writes the output); a ReLU6 whose input
+    another node also reads (a residual) stays a separate ReLU6 on a kept tensor, so the sum below stays what the
+    module computes, under no_grad (oneDNN) and with gradients (the plain path) alike. EfficientNet-Lite's ReLU6s all fuse."""
     import torch.nn.functional as F
     from torch.fx import symbolic_trace
 
-    from localizer.inference import activations_in_place
+    from localizer.inference import ConvActivation, fuse_activations
 
     class Residual(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.conv = torch.nn.Conv2d(3, 3, 3, padding=1)
+            self.first, self.second = torch.nn.Conv2d(3, 3, 3, padding=1), torch.nn.Conv2d(3, 3, 3, padding=1, groups=3)
 
         def forward(self, x):
-            y = self.conv(x)
-            return F.relu6(self.conv(y)) + F.relu6(y) + y  # the second relu6's input is read twice
+            y = self.first(x)
+            return F.relu6(self.second(y)) + F.relu6(y) + y  # the second relu6's input is read twice
 
     torch.manual_seed(0)
     module = Residual().eval()
     image = torch.randn(1, 3, 8, 8) * 4
+    fast = fuse_activations(symbolic_trace(module))
+    assert isinstance(fast.second, ConvActivation) and fast.second.post_op == "hardtanh"
+    assert isinstance(fast.first, ConvActivation) and fast.first.post_op == "none"  # run by oneDNN, its ReLU6 apart
+    assert [n.kwargs.get("inplace", False) for n in fast.graph.nodes if n.target is F.relu6] == [False]
     with torch.no_grad():
         want = module(image)
-        fast = activations_in_place(symbolic_trace(module))
-        got = fast(image)
-    in_place = [n.kwargs.get("inplace", False) for n in fast.graph.nodes if n.target is F.relu6]
-    assert in_place == [True, False]
-    assert torch.equal(got, want)
+        assert torch.allclose(fast(image), want, rtol=0, atol=1e-5)
+    assert torch.allclose(fast(image), want, rtol=0, atol=1e-5)
     lite = inference_form(build_feature_extractor(FeatureExtractorConfig(backbone="efficientnet-lite0", pretrained=False), confidence=True))
-    relus = [n for n in lite.net.graph.nodes if n.target is F.relu6]
-    assert len(relus) >= 16 and all(n.kwargs.get("inplace") for n in relus)
+    assert not [n for n in lite.net.graph.nodes if n.target is F.relu6]
+    assert sum(isinstance(m, ConvActivation) and m.post_op == "hardtanh" for m in lite.modules()) >= 16
