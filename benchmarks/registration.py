@@ -32,16 +32,16 @@ import numpy as np
 import torch
 from timing import best_of
 
+import localizer.registration as registration_module
 from fusion.measurement import MeasurementRules, measurement_from_registration
 from localizer.allocator import keep_freed_memory
 from localizer.checkpoint import SHIPPED_WEIGHTS
 from localizer.config import HEADINGS_FROM_TILE_PIXELS, LocalizerConfig, cpu_config, paper_config
 from localizer.correlation import subpixel_peak
+from localizer.data import open_datasets
 from localizer.edge_alignment import SWEEPS, heading_within_prior_rad, resample_tile
 from localizer.inference import to_inference_form
 from localizer.model import RotationEstimator, TranslationEstimator
-import localizer.registration as registration_module
-from localizer.data import open_datasets
 from localizer.registration import Localizer, Registration
 from localizer.structure_heading import structure_heading_rad
 from sequences.drive_log import Frame

@@ -17,7 +17,14 @@ CHECKPOINT_VERSION = 2
 #: The config defaults of format-1 checkpoints that format 2 changed: a format-1 config that lacks a key meant these.
 FORMAT_1_DEFAULTS: dict[str, Any] = {
     "heading": "regressor",
-    "edge_alignment": {"gradient_power": 1.0, "sweep": "start", "coarse_grid_mpp": None, "fine_range_m": None, "fine_span_deg": None, "fine_search_m": None},
+    "edge_alignment": {
+        "gradient_power": 1.0,
+        "sweep": "start",
+        "coarse_grid_mpp": None,
+        "fine_range_m": None,
+        "fine_span_deg": None,
+        "fine_search_m": None,
+    },
 }
 CHECKPOINT_NAME = "checkpoint.pt"
 #: The weights that ship with the project (a translation-stage run folder with its calibration).

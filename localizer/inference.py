@@ -39,7 +39,9 @@ class InferenceExtractor(nn.Module):
 IN_PLACE_ACTIVATIONS = (F.relu6, F.relu, F.hardtanh)  # functional activations taking ``inplace=``
 #: oneDNN's convolution with an activation applied as it writes its output (what torch.compile's CPU backend calls);
 #: None where this torch build lacks it.
-_CONV_POINTWISE = getattr(getattr(torch.ops, "mkldnn", None), "_convolution_pointwise", None) if torch.backends.mkldnn.is_available() else None
+_CONV_POINTWISE = (
+    getattr(getattr(torch.ops, "mkldnn", None), "_convolution_pointwise", None) if torch.backends.mkldnn.is_available() else None
+)
 FUSABLE_ACTIVATIONS = {F.relu6: ("hardtanh", [0.0, 6.0]), F.relu: ("relu", [])}  # -> oneDNN's post-op and its scalars
 
 
@@ -56,7 +58,9 @@ class ConvActivation(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         c = self.conv
         if _CONV_POINTWISE is not None and x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_grad_enabled():
-            return _CONV_POINTWISE(x, c.weight, c.bias, list(c.padding), list(c.stride), list(c.dilation), c.groups, self.post_op, self.scalars, "")
+            return _CONV_POINTWISE(
+                x, c.weight, c.bias, list(c.padding), list(c.stride), list(c.dilation), c.groups, self.post_op, self.scalars, ""
+            )
         y = c(x)
         return y if self.activation is None else self.activation(y)
 

@@ -172,7 +172,9 @@ def visible_boxes(
     h_img, w_img = image_hw
     rows, cols = grid.size_hw
     radius = within_m / grid.metres_per_cell
-    centre = np.array([(cols - 1) / 2 - grid.centre_en_m[0] / grid.metres_per_cell, (rows - 1) / 2 + grid.centre_en_m[1] / grid.metres_per_cell])
+    centre = np.array(
+        [(cols - 1) / 2 - grid.centre_en_m[0] / grid.metres_per_cell, (rows - 1) / 2 + grid.centre_en_m[1] / grid.metres_per_cell]
+    )
     H = np.asarray(H, np.float64).reshape(-1, 3, 3)
     u, v, d = H[:, 0], H[:, 1], H[:, 2]  # (N, 3) each: (u d, v d, d) as linear functions of (col, row, 1)
     depth_limit = d - np.array([0.0, 0.0, min_depth_m])
@@ -200,7 +202,9 @@ def visible_boxes(
 
 
 _DISC_SIDES = 12
-_DISC_NORMALS = np.stack([np.cos(2 * np.pi * np.arange(_DISC_SIDES) / _DISC_SIDES), np.sin(2 * np.pi * np.arange(_DISC_SIDES) / _DISC_SIDES)], axis=1)
+_DISC_NORMALS = np.stack(
+    [np.cos(2 * np.pi * np.arange(_DISC_SIDES) / _DISC_SIDES), np.sin(2 * np.pi * np.arange(_DISC_SIDES) / _DISC_SIDES)], axis=1
+)
 
 
 @functools.lru_cache(maxsize=2)

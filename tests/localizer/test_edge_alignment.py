@@ -30,8 +30,14 @@ from localizer.structure_heading import structure_heading_rad
 #: by 2 deg and then 1 deg either side of its best, the fine sweep over 25 m and +-1 deg about the coarse sweep's
 #: best three translations).
 MECHANISM = dict(
-    gradient_power=1.0, sweep="start", fine_range_m=None, fine_span_deg=None, coarse_grid_mpp=None, fine_search_m=None,
-    coarse_step_deg=1.0, coarse_halvings=0,
+    gradient_power=1.0,
+    sweep="start",
+    fine_range_m=None,
+    fine_span_deg=None,
+    coarse_grid_mpp=None,
+    fine_search_m=None,
+    coarse_step_deg=1.0,
+    coarse_halvings=0,
 )
 
 

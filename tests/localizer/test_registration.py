@@ -199,7 +199,11 @@ def test_a_config_written_before_a_key_was_added_keeps_what_its_absence_meant(tm
     torch.save(ckpt, run / "checkpoint.pt")
     ea = Localizer.from_checkpoint(run).config.edge_alignment
     shipped = EdgeAlignmentConfig()
-    assert (ea.fine_search_m, ea.coarse_halvings, ea.fine_peaks) == (None, 0, 1) != (shipped.fine_search_m, shipped.coarse_halvings, shipped.fine_peaks)
+    assert (
+        (ea.fine_search_m, ea.coarse_halvings, ea.fine_peaks)
+        == (None, 0, 1)
+        != (shipped.fine_search_m, shipped.coarse_halvings, shipped.fine_peaks)
+    )
     ckpt["config"]["edge_alignment"].update(fine_search_m=3.0, coarse_halvings=2, fine_peaks=4)
     torch.save(ckpt, run / "checkpoint.pt")
     ea = Localizer.from_checkpoint(run).config.edge_alignment
