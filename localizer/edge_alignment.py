@@ -16,9 +16,11 @@ refined by aligning the edges themselves:
    unless its score is low (the view hardly matches the map: parked cars, trees overhead) or it lies at the
    end of the sweep (still climbing: a wrong structure); then the edge-orientation heading stands.
 
-The sweep is coarse-to-fine (``coarse_step_deg`` over +-``span_deg``, then ``step_deg`` over +-``fine_span_deg``
-around the best); the coarse sweep may use coarser cells (``coarse_grid_mpp``), the fine one always ``grid_mpp``,
-and the fine one may read only the nearer ground (``fine_range_m``).
+The sweep is coarse-to-fine (``coarse_step_deg`` over +-``span_deg``, then ``coarse_halvings`` times the two
+headings half a step either side of the best, then ``step_deg`` over +-``fine_span_deg`` around the best); the
+coarse sweep may use coarser cells (``coarse_grid_mpp``), the fine one always ``grid_mpp``; the fine one may read
+only the nearer ground (``fine_range_m``) and search only +-``fine_search_m`` about the ``fine_peaks`` best
+translations the coarse sweep found near its best heading.
 With ``sweep = "prior"`` it covers the prior's whole yaw range about the prior's heading instead, and the
 edge-orientation heading is only what stands when the alignment is not trusted (:func:`heading_within_prior_rad`).
 The translation found on the way is not used: the learned translation stage estimates it at this heading.
