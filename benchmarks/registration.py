@@ -75,6 +75,44 @@ def conv_flops(module: torch.nn.Module, *inputs: torch.Tensor) -> float:
     return total
 
 
+def real_dft_flops(rows: int, cols: int) -> float:
+    """Floating-point operations of one real 2-D DFT of this size, the usual model: 2.5 N log2 N (half a complex one)."""
+    n = rows * cols
+    return 2.5 * n * math.log2(n)
+
+
+def correlation_floor(align, seconds: float, repeats: int) -> str:
+    """The edge alignment's correlations against the machine's DFT: each OpenCV ``matchTemplate`` call of one
+    ``align()`` recorded, counted as three real DFTs (image, template, inverse) at the image's optimal DFT size and
+    a complex product, and timed at that rate through ``cv2.dft`` on the commonest size. A floor by arithmetic only:
+    OpenCV tiles large images into smaller DFTs, which this model does not see."""
+    import cv2
+
+    calls: list[tuple[int, int]] = []
+    real = cv2.matchTemplate
+
+    def recording(image, template, method):
+        calls.append(image.shape[:2])
+        return real(image, template, method)
+
+    cv2.matchTemplate = recording
+    try:
+        align()
+    finally:
+        cv2.matchTemplate = real
+    sizes = [(cv2.getOptimalDFTSize(r), cv2.getOptimalDFTSize(c)) for r, c in calls]
+    flops = sum(3 * real_dft_flops(r, c) + 3 * r * c for r, c in sizes)  # 3 DFTs, the product (6 flops per complex bin)
+    commonest = max(set(sizes), key=sizes.count)
+    x = np.random.default_rng(0).random(commonest).astype(np.float32)
+    dft_gflops = real_dft_flops(*commonest) / best_of(lambda: cv2.dft(x), repeats, warm_up=True) / 1e9
+    floor = flops / (dft_gflops * 1e9)
+    return (
+        f"edge alignment's correlations: {len(calls)} matchTemplate calls, {flops / 1e9:.2f} GFLOP as DFTs; cv2.dft of "
+        f"{commonest[0]}x{commonest[1]} runs at {dft_gflops:.1f} GFLOP/s here, so their floor is {1e3 * floor:.1f} ms "
+        f"of the alignment's {1e3 * seconds:.1f} ms ({floor / seconds:.0%})"
+    )
+
+
 def machine_conv_gflops(repeats: int) -> float:
     x = torch.randn(1, 64, 256, 256)
     conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False)
@@ -168,6 +206,7 @@ def bench(
                 None,
             )
         )
+    floor_notes: list[str] = []
     if config.heading == "edges":  # the sweep of dense edge alignments (its acceptance does not change the work)
         ea = config.edge_alignment
         crop = resample_tile(tile_u8, g.satellite_mpp, ea.tile_px, ea.grid_mpp)
@@ -186,7 +225,8 @@ def bench(
         fine_search = "every translation" if ea.fine_search_m is None else f"+-{ea.fine_search_m:g} m about {ea.fine_peaks}"
         coarse = f"coarse cells {ea.coarse_grid_mpp or ea.grid_mpp} m by {ea.coarse_step_deg:g} deg, {ea.coarse_halvings} halvings"
         own = f"{ea.sweep}, {coarse}, fine steps {ea.step_deg} deg searching {fine_search}"
-        rows.append((f"edge alignment ({own})", sweep_seconds(ea), None))
+        own_seconds = sweep_seconds(ea)
+        rows.append((f"edge alignment ({own})", own_seconds, None))
         other = next(s for s in SWEEPS if s != ea.sweep)
         rows.append((f"edge alignment, sweep {other}{NOT_IN_TOTAL}", sweep_seconds(dataclasses.replace(ea, sweep=other)), None))
         w12 = dataclasses.replace(ea, fine_search_m=None, coarse_step_deg=1.0, coarse_halvings=0)
@@ -196,6 +236,13 @@ def bench(
         w11 = dataclasses.replace(w12, coarse_grid_mpp=None, step_deg=0.25)
         rows.append(
             (f"edge alignment, weights 11's (coarse cells {w11.grid_mpp} m, fine steps 0.25 deg){NOT_IN_TOTAL}", sweep_seconds(w11), None)
+        )
+        floor_notes.append(
+            correlation_floor(
+                lambda: heading_within_prior_rad(image_u8, K[0].numpy(), T[0].numpy(), 0.93, 0.3, 0.3, crop, config.prior.max_yaw_deg, ea),
+                own_seconds,
+                repeats,
+            )
         )
     pose = PlanarPose(0.0, 0.0, 0.3)
     reg = Registration(0, sim.numpy(), tr.grid, (0.0, 0.0), pose, 0.3, pose, pose)
@@ -220,6 +267,8 @@ def bench(
     )
     print(f"{'total per frame':{width}} {1e3 * total:9.1f}")
     print(f"beyond the feature extractors: {beyond / total:.1%} of the frame (target <= 15 %)")
+    for note in floor_notes:
+        print(note)
     return rows
 
 

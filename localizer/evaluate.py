@@ -1,12 +1,13 @@
 """``g2s evaluate``: the paper's table on held-out frames, for the prior, a no-learning baseline, the
 rotation stage's regressor and the full method.
 
-Rows (names as in ``metrics.json``): ``prior`` (the coarse pose itself), ``baseline_raw_ncc`` (raw
-pixels projected by the same homography and correlated the same way, no learning: at the prior heading, or
-at the method's heading where that is a no-learning one -- ``structure`` or ``edges`` -- since it learns nothing either),
-``regressor`` (the rotation stage's own translation and heading), ``method`` (the estimated heading -- the
-rotation stage's, or the edge-orientation estimate with ``heading="structure"``, or that aligned in place with
-``heading="edges"`` -- and the similarity map's peak).
+Rows (names as in ``metrics.json``): ``prior`` (the coarse pose itself); two hand-made correlators that learn
+nothing, each given the true heading, so that they say how much of the world plain matching already solves:
+``baseline_raw_ncc`` (grey levels) and ``baseline_edges_ncc`` (the grey image's gradient magnitude), projected by
+the same homography and correlated the same way as the features; ``regressor`` (the rotation stage's own
+translation and heading); ``method`` (the estimated heading -- the rotation stage's, or the edge-orientation
+estimate with ``heading="structure"``, or that aligned in place with ``heading="edges"`` -- and the similarity
+map's peak).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from localizer.config import HEADINGS_FROM_TILE_PIXELS, GeometryConfig
+from localizer.config import GeometryConfig
 from localizer.correlation import subpixel_peak, weighted_ncc
 from localizer.data import LogWithMap, SplitFrames, body_height_m, describe_skipped, open_datasets, open_split
 from localizer.metrics import RECALL_HEADER, paper_metrics, recall_cells
@@ -32,19 +33,38 @@ from sequences.errors import DataError
 from sequences.files import atomic_write_text
 from sequences.satellite_map import SatelliteTile, TileGrid
 
-ROWS = ("prior", "baseline_raw_ncc", "regressor", "method")
+ROWS = ("prior", "baseline_raw_ncc", "baseline_edges_ncc", "regressor", "method")
 Progress = Callable[[str, int, int], None]
 
 
 class PooledPixels(torch.nn.Module):
-    """The baseline's "features": pixels average-pooled to the feature resolution (1/4), centred on their mean colour."""
+    """The grey-level baseline's "features": pixels average-pooled to the feature resolution (1/4), centred on their mean colour."""
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, None]:
         pooled = F.avg_pool2d(image, 4)
         return pooled - pooled.mean(dim=(2, 3), keepdim=True), None
 
 
-def raw_pixel_ncc(
+class PooledEdges(torch.nn.Module):
+    """The edges baseline's "features": the gradient magnitude of the grey image (the channels' mean; Sobel, in grey
+    levels per pixel), average-pooled to the feature resolution (1/4), centred on its mean."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        sobel = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8.0
+        self.register_buffer("kernels", torch.stack([sobel, sobel.T])[:, None])  # (2, 1, 3, 3): d/dcol, d/drow
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, None]:
+        grey = image.mean(dim=1, keepdim=True)
+        gradient = F.conv2d(F.pad(grey, (1, 1, 1, 1), mode="replicate"), self.kernels)
+        pooled = F.avg_pool2d(gradient.norm(dim=1, keepdim=True), 4)
+        return pooled - pooled.mean(dim=(2, 3), keepdim=True), None
+
+
+BASELINES = {"baseline_raw_ncc": PooledPixels(), "baseline_edges_ncc": PooledEdges()}  # row -> its "features"
+
+
+def baseline_ncc(
     frame_image: np.ndarray,
     K: np.ndarray,
     T_cam_body: np.ndarray,
@@ -52,12 +72,14 @@ def raw_pixel_ncc(
     yaw_rad: float,
     tile: SatelliteTile,
     geometry: GeometryConfig,
+    pixels: torch.nn.Module | None = None,
 ) -> tuple[float, float]:
-    """The no-learning baseline: (east, north) offset of the best raw-pixel NCC from the tile centre.
+    """A no-learning baseline: (east, north) offset of the best NCC of hand-made "features" (``pixels``, default
+    :class:`PooledPixels`, the grey levels) from the tile centre.
 
     The same homography projection, kernel crop, weighted NCC and peak as the method, on pooled pixels.
     """
-    pixels = PooledPixels()
+    pixels = pixels or PooledPixels()
     ground = torch.from_numpy(frame_image).permute(2, 0, 1)[None].float() / 255.0
     proj, _, mask = project_ground(
         pixels,
@@ -141,10 +163,11 @@ def _table(localizer: Localizer, frames: Iterator[tuple[LogWithMap, Frame, Satel
     for item, frame, tile in frames:
         p = frame.prior
         reg = localizer.register(frame, tile, regressor=True, detail_tile=localizer.detail_tile(item.map_for(frame.index), tile))
-        baseline_yaw = reg.yaw_rad if localizer.config.heading in HEADINGS_FROM_TILE_PIXELS else p.yaw_rad
-        de, dn = raw_pixel_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), baseline_yaw, tile, g)
+        truth_yaw = frame.ground_truth.yaw_rad  # the baselines are given the true heading: only the translation is theirs
         estimates["prior"].append(p.as_array())
-        estimates["baseline_raw_ncc"].append(np.array([p.x_m + de, p.y_m + dn, baseline_yaw]))
+        for row, pixels in BASELINES.items():
+            de, dn = baseline_ncc(frame.image, frame.K, frame.T_cam_body, body_height_m(frame), truth_yaw, tile, g, pixels)
+            estimates[row].append(np.array([p.x_m + de, p.y_m + dn, truth_yaw]))
         estimates["regressor"].append(reg.regressor_pose.as_array())
         estimates["method"].append(reg.pose.as_array())
         truths.append(frame.ground_truth.as_array())

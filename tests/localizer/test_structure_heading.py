@@ -200,9 +200,10 @@ def test_the_localizer_registers_at_the_structure_heading_when_asked(town_frames
 
 
 @pytest.mark.slow
-def test_the_papers_table_takes_the_baseline_at_the_methods_heading_only_where_that_learns_nothing(tiny_town):
-    """``g2s evaluate``'s rows: with the structure heading the raw-pixel baseline registers at it (its yaw figures
-    are the method's); with the rotation stage's, at the prior heading (its yaw figures are the prior's)."""
+def test_the_papers_table_gives_both_baselines_the_true_heading_whatever_the_methods(tiny_town):
+    """``g2s evaluate``'s rows: the grey-level and the gradient-magnitude baselines register at the true heading
+    (yaw error 0), so they read the same whichever heading the method takes, and the two differ from each other;
+    with the rotation stage's heading, the method's yaw figures are the regressor's."""
     from localizer.checkpoint import SHIPPED_WEIGHTS
     from localizer.evaluate import evaluate
 
@@ -210,9 +211,11 @@ def test_the_papers_table_takes_the_baseline_at_the_methods_heading_only_where_t
     structure = evaluate([tiny_town.out], SHIPPED_WEIGHTS, every=4, heading="structure")
     regressor = evaluate([tiny_town.out], SHIPPED_WEIGHTS, every=4, heading="regressor")
     assert structure["prior"]["frames"] == regressor["prior"]["frames"] >= 5
+    for row in ("baseline_raw_ncc", "baseline_edges_ncc"):
+        assert structure[row]["yaw_within_1deg"] == 1.0 and structure[row]["yaw_median_deg"] == pytest.approx(0.0, abs=1e-9)
+        assert structure[row] == regressor[row]
+    assert structure["baseline_raw_ncc"] != structure["baseline_edges_ncc"]
     for key in yaw_keys:
-        assert structure["baseline_raw_ncc"][key] == structure["method"][key]
-        assert regressor["baseline_raw_ncc"][key] == regressor["prior"][key]
         assert regressor["method"][key] == regressor["regressor"][key]
     # The structure heading is closer to the truth than the prior under the paper's +-10 deg protocol.
     assert structure["method"]["yaw_median_deg"] < structure["prior"]["yaw_median_deg"]
