@@ -299,30 +299,36 @@ def test_a_sweep_over_the_prior_range_finds_a_heading_the_start_sweep_cannot_rea
     assert np.mean(np.array(near_prior) <= 1.0) >= 0.75 and np.median(near_prior) < 0.6, np.round(near_prior, 2)
 
 
+def _prior_sweep_errors_deg(town_frames, *configs: EdgeAlignmentConfig) -> list[np.ndarray]:
+    """For each config, the prior sweep's heading error (deg) on the tiny town's frames, each prior 6 deg off (either
+    way in turn) and its crop cut 7 m east and 5 m south of the truth."""
+    from localizer.data import body_height_m
+
+    frames, satellite = town_frames
+    errors: list[list[float]] = [[] for _ in configs]
+    for k, frame in enumerate(frames):
+        truth = frame.ground_truth
+        prior_yaw = truth.yaw_rad + math.radians(6.0 if k % 2 else -6.0)
+        crop = satellite.cut_tile((truth.x_m + 7.0, truth.y_m - 5.0), configs[0].tile_px, configs[0].grid_mpp).image
+        for found, config in zip(errors, configs):
+            yaw = heading_within_prior_rad(
+                frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw, prior_yaw, crop, 10.0, config
+            )
+            found.append(math.degrees(math.remainder(yaw - truth.yaw_rad, 2 * math.pi)))
+    return [np.array(e) for e in errors]
+
+
 @pytest.mark.slow
 def test_a_coarse_sweep_on_coarser_cells_finds_the_headings_the_full_resolution_one_finds(town_frames):
     """``coarse_grid_mpp`` 0.4 (the coarse sweep's views and crop at twice the cell size, the fine sweep as
     before): on priors 6 deg and 7-9 m off, as many frames land within 1 deg, and each heading stays within
     a fine step or two of the full-resolution sweep's. Its level keeps the view's margin in metres."""
-    from localizer.data import body_height_m
-
-    frames, satellite = town_frames
     full = _mechanism(gradient_power=0.0, min_score=0.1, sweep="prior")
     coarse = dataclasses.replace(full, coarse_grid_mpp=0.4)
     level = coarse.coarse_level()
     assert (level.grid_mpp, level.mask_margin_px, level.search_m, level.tile_px) == (0.4, 2, full.search_m, full.tile_px // 2)
     assert full.coarse_level() is full
-    errors = {"full": [], "coarse": []}
-    for k, frame in enumerate(frames):
-        truth = frame.ground_truth
-        prior_yaw = truth.yaw_rad + math.radians(6.0 if k % 2 else -6.0)
-        crop = satellite.cut_tile((truth.x_m + 7.0, truth.y_m - 5.0), full.tile_px, full.grid_mpp).image
-        for name, config in (("full", full), ("coarse", coarse)):
-            yaw = heading_within_prior_rad(
-                frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw, prior_yaw, crop, 10.0, config
-            )
-            errors[name].append(math.degrees(math.remainder(yaw - truth.yaw_rad, 2 * math.pi)))
-    full_deg, coarse_deg = np.array(errors["full"]), np.array(errors["coarse"])
+    full_deg, coarse_deg = _prior_sweep_errors_deg(town_frames, full, coarse)
     assert np.mean(np.abs(coarse_deg) <= 1.0) >= np.mean(np.abs(full_deg) <= 1.0) - 1e-9, (full_deg.round(2), coarse_deg.round(2))
     assert np.median(np.abs(coarse_deg - full_deg)) <= 2 * full.step_deg, (full_deg.round(2), coarse_deg.round(2))
     with pytest.raises(ValueError, match="coarse_grid_mpp: 0.1; expected None or at least grid_mpp"):
@@ -333,23 +339,10 @@ def test_a_coarse_sweep_on_coarser_cells_finds_the_headings_the_full_resolution_
 def test_the_fine_sweep_about_the_coarse_translations_finds_the_full_searchs_headings(town_frames):
     """The shipped fine sweep searches +-2 m about the coarse sweep's three best translations instead of every
     translation: on priors 6 deg and 7-9 m off, as many frames land within 1 deg and most headings are the same."""
-    from localizer.data import body_height_m
-
-    frames, satellite = town_frames
     shipped = EdgeAlignmentConfig()
     assert (shipped.fine_search_m, shipped.fine_peaks) == (2.0, 3)
     full = dataclasses.replace(shipped, fine_search_m=None)
-    errors = {"full": [], "shipped": []}
-    for k, frame in enumerate(frames):
-        truth = frame.ground_truth
-        prior_yaw = truth.yaw_rad + math.radians(6.0 if k % 2 else -6.0)
-        crop = satellite.cut_tile((truth.x_m + 7.0, truth.y_m - 5.0), full.tile_px, full.grid_mpp).image
-        for name, config in (("full", full), ("shipped", shipped)):
-            yaw = heading_within_prior_rad(
-                frame.image, frame.K, frame.T_cam_body, body_height_m(frame), prior_yaw, prior_yaw, crop, 10.0, config
-            )
-            errors[name].append(math.degrees(math.remainder(yaw - truth.yaw_rad, 2 * math.pi)))
-    full_deg, shipped_deg = np.array(errors["full"]), np.array(errors["shipped"])
+    full_deg, shipped_deg = _prior_sweep_errors_deg(town_frames, full, shipped)
     assert np.mean(np.abs(shipped_deg) <= 1.0) >= np.mean(np.abs(full_deg) <= 1.0) - 1e-9, (full_deg.round(2), shipped_deg.round(2))
     assert np.mean(np.abs(shipped_deg - full_deg) < 1e-6) >= 0.75, (full_deg.round(2), shipped_deg.round(2))
 
