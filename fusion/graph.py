@@ -224,10 +224,10 @@ def add_gps_track(
     fix's white noise), the bias states chained as a Gauss-Markov process. -> (indices of the fix factors, indices
     of the chain's factors)."""
     knot_of_fix, knot_times = gps_bias_knots(track.times_s, config.gps_bias_knot_s)
-    drift = config.gps_bias_sigma_m**2 * (1.0 - np.exp(-2.0 * np.abs(track.times_s - knot_times[knot_of_fix]) / config.gps_bias_tau_s))
+    sds = gps_fix_sd_m(track, config)
     fixes = []
     for k, (i, xy) in enumerate(zip(track.frames, track.positions_m)):
-        sd = float(np.sqrt(config.gps_white_sigma_m**2 + drift[k]))
+        sd = float(sds[k])
         white = gtsam.noiseModel.Diagonal.Sigmas(np.array([sd, sd, GPS_HEADING_SIGMA_RAD]))
         fixes.append(graph.size())
         key = G(offset + int(knot_of_fix[k]))
@@ -240,14 +240,25 @@ def add_gps_track(
     return fixes, chain
 
 
+def gps_fix_sd_m(track: GpsTrack, config: GraphConfig) -> np.ndarray:
+    """(M,) each fix's noise sd (m, per axis) about its bias state: the white noise and the bias's drift since its
+    knot, a variance P (1 - exp(-2 t / tau)) t seconds from it; what the fix factor and the inlier gate both use."""
+    knot_of_fix, knot_times = gps_bias_knots(track.times_s, config.gps_bias_knot_s)
+    since_knot_s = np.abs(track.times_s - knot_times[knot_of_fix])
+    drift = config.gps_bias_sigma_m**2 * (1.0 - np.exp(-2.0 * since_knot_s / config.gps_bias_tau_s))
+    return np.sqrt(config.gps_white_sigma_m**2 + drift)
+
+
 def gps_fix_inliers(result: gtsam.Values, track: GpsTrack, config: GraphConfig, offset: int = 0) -> np.ndarray:
-    """(M,) bool: the fixes whose white residual (pose minus bias minus fix) lies inside its 99 % region."""
+    """(M,) bool: the fixes whose residual about their bias state (pose minus bias minus fix) lies inside its 99 %
+    region, at the fix factor's own sd (:func:`gps_fix_sd_m`)."""
     knot_of_fix, _ = gps_bias_knots(track.times_s, config.gps_bias_knot_s)
+    sds = gps_fix_sd_m(track, config)
     keep = np.empty(len(track.frames), dtype=bool)
     for k, (i, xy) in enumerate(zip(track.frames, track.positions_m)):
         x, g = result.atPose2(X(offset + int(i))), result.atPose2(G(offset + int(knot_of_fix[k])))
         r = np.array([x.x() - g.x() - xy[0], x.y() - g.y() - xy[1]])
-        keep[k] = float(r @ r) / config.gps_white_sigma_m**2 <= GPS_INLIER_CHI2_2DOF
+        keep[k] = float(r @ r) / float(sds[k]) ** 2 <= GPS_INLIER_CHI2_2DOF
     return keep
 
 

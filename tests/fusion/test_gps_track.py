@@ -143,3 +143,29 @@ def test_a_few_kept_registrations_whose_persistence_cannot_be_measured_weigh_as_
     assert np.sqrt(result.covariances[9, 0, 0]) > 0.45
     d = result.poses[9, :2] - gt[9, :2]
     assert d @ np.linalg.solve(result.covariances[9, :2, :2], d) < 5.991  # chi-square 2 DoF, 95 %
+
+
+def test_the_gps_gate_tests_each_fix_at_its_factors_own_sd():
+    """Ten fixes in one 1-s bias knot (its time midway, 0.45 s): a fix t seconds from the knot has sd
+    sqrt(white^2 + P (1 - exp(-2 t / tau))), by hand; the inlier gate reads that sd, so a fix 1.95 m off its bias state
+    at t = 0 (outside the white noise's 99 % region, inside the fix's) is kept, one 2.2 m off is not."""
+    from gtsam.symbol_shorthand import X
+
+    from fusion.graph import gps_fix_inliers, gps_fix_sd_m
+
+    config = GraphConfig()
+    times = 0.1 * np.arange(10)
+    track = GpsTrack(np.arange(10), np.zeros((10, 2)), times)
+    since = np.abs(times - 0.45)
+    want = np.sqrt(config.gps_white_sigma_m**2 + config.gps_bias_sigma_m**2 * (1 - np.exp(-2 * since / config.gps_bias_tau_s)))
+    np.testing.assert_allclose(gps_fix_sd_m(track, config), want, rtol=1e-12)
+    assert want[0] > config.gps_white_sigma_m * 1.05  # the drift matters at the knot's ends
+    values = gtsam.Values()
+    values.insert(G(0), gtsam.Pose2())
+    offsets = np.zeros(10)
+    offsets[0], offsets[9] = 1.95, 2.2  # the residuals of the first and last fix (0.45 s from the knot)
+    for i in range(10):
+        values.insert(X(i), gtsam.Pose2(float(offsets[i]), 0.0, 0.0))
+    assert 1.95 / config.gps_white_sigma_m > np.sqrt(9.21) > 1.95 / want[0]
+    keep = gps_fix_inliers(values, track, config)
+    assert keep.tolist() == [True] * 9 + [False]
