@@ -64,9 +64,12 @@ def _world() -> tuple[int, int]:
     return 0, 1
 
 
-def _maybe_init_distributed() -> None:
+def _maybe_init_distributed() -> bool:
+    """Join the process group torchrun describes, if any and not joined yet: -> whether this call joined it."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
+        return True
+    return False
 
 
 #: Training fields that may change when a run is resumed: they say how long to go on, not what is trained.
@@ -222,7 +225,25 @@ def train(
     if config.training.accumulate_batches < 1:
         raise ValueError(f"training.accumulate_batches must be >= 1, got {config.training.accumulate_batches}")
     mode = training_prior(config, data)
-    _maybe_init_distributed()
+    joined = _maybe_init_distributed()
+    try:
+        return _train_in_group(stage, data, out, config, rotation_run, progress, split, mode)
+    finally:
+        if joined:  # the group's threads stopped before the process ends (left running, they may abort it at exit)
+            dist.destroy_process_group()
+
+
+def _train_in_group(
+    stage: Stage,
+    data: list[Path],
+    out: Path,
+    config: LocalizerConfig,
+    rotation_run: Path | None,
+    progress: Progress | None,
+    split: Path | None,
+    mode: str,
+) -> TrainResult:
+    """:func:`train`'s work, on this process's rank of the process group (or alone)."""
     rank, _ = _world()
     torch.manual_seed(config.training.seed)
     extra = {"data": [str(Path(d)) for d in data], "prior": mode}
