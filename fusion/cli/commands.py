@@ -200,6 +200,20 @@ def synth(
         ),
     ] = True,
     map_offset_m: MapOffsetOption = "0,0",
+    generator_version: Annotated[
+        int,
+        typer.Option(
+            help="2: the towns the shipped weights were trained and measured on; 3: adds an off-nadir satellite of another day, "
+            "a real car's camera, vehicles close ahead and street furniture (docs/results.md, 'Generator version 3')."
+        ),
+    ] = 2,
+    without: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Switch one of version 3's effects off (ablation): relief, satellite_day, real_camera, occluders, street_furniture; "
+            "repeat for more."
+        ),
+    ] = None,
 ) -> None:
     """Make a synthetic town: a GeoTIFF orthophoto and drives through it in the KITTI raw layout."""
     from sequences.synthetic.ground_appearance import GroundAppearanceConfig
@@ -217,6 +231,8 @@ def synth(
         gps_max_error_m=gps_max_error_m,
         ground_appearance=GroundAppearanceConfig() if ground_appearance else None,
         map_offset_m=east_north_m(map_offset_m),
+        generator_version=generator_version,
+        without=tuple(without or ()),
     )
     typer.echo(summary.describe())
 

@@ -22,6 +22,7 @@ class Label(enum.IntEnum):
     TRUNK = 11
     DRIVEWAY = 12
     LOT = 13
+    FURNITURE = 14  # street furniture: poles, signs, bollards, fences, railings, shelters
 
 
 DRIVABLE_LABELS: frozenset[int] = frozenset({int(Label.ROAD), int(Label.LANE_MARKING), int(Label.CROSSWALK)})

@@ -24,6 +24,7 @@ for _label, _r in [
     (Label.TRUNK, 0.30),
     (Label.DRIVEWAY, 0.22),
     (Label.LOT, 0.28),
+    (Label.FURNITURE, 0.50),
 ]:
     _REFLECTANCE[int(_label)] = _r
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +26,8 @@ from sequences.geometry import wrap_angle_rad
 from sequences.satellite_map import TileGrid
 
 from .labels import Label
-from .objects import CarVisibility
+from .objects import Car, CarVisibility
+from .street_furniture import furniture_rows
 from .town import Town
 
 _LOG = logging.getLogger(__name__)
@@ -213,12 +215,14 @@ def build_scene(
     exclude_xy: np.ndarray | None = None,
     exclude_radius_m: float = 6.0,
     include_moving_cars: bool = True,
+    extra_cars: Sequence[Car] = (),
 ) -> Scene:
     """The ground-view scene of ``town`` at ``time_s``.
 
     Primitives farther than ``radius_m`` from ``centre_xy`` (if given) are culled.
     Moving cars within ``exclude_radius_m`` of ``exclude_xy`` (the ego vehicle) are
-    dropped so that the sensor never sits inside one.
+    dropped so that the sensor never sits inside one. ``extra_cars`` (e.g. a vehicle close ahead of the ego,
+    :mod:`.occluders`) join the scene as they are; the town's street furniture is part of it.
     """
     rows: list[tuple] = []
     for b in town.buildings:
@@ -280,8 +284,9 @@ def build_scene(
             ):
                 continue
             cars.append(car)
-    for c in cars:
+    for c in list(cars) + list(extra_cars):
         _car_rows(c, rows)
+    rows += furniture_rows(town.street_furniture, MAT_PLAIN)
     boxes = BoxSet.from_rows(rows)
     ellipsoids = EllipsoidSet.from_rows(ell)
     if centre_xy is not None:

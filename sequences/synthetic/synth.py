@@ -34,21 +34,30 @@ from sequences.kitti_calib import write_kitti_calibration
 from sequences.kitti_raw import KittiRawLog, KittiRawOptions
 from sequences.lidar_io import write_velodyne_bin
 from sequences.local_frame import LocalFrame
-from sequences.oxts import write_kitti_timestamps
+from sequences.oxts import OXTS_INDEX, write_kitti_timestamps
 from sequences.priors import GpsNoiseModel, gps_prior
 from sequences.satellite_map import GeoTiffMap
 from sequences.synthetic.camera_view import render_camera
 from sequences.synthetic.drive import plan_drive
+from sequences.synthetic.effects import WorldEffects
 from sequences.synthetic.ground_appearance import GroundAppearance, GroundAppearanceConfig, draw_ground_appearance
 from sequences.synthetic.lidar import cast_lidar
-from sequences.synthetic.orthophoto import render_orthophoto
+from sequences.synthetic.occluders import lead_vehicles
+from sequences.synthetic.orthophoto import render_satellite
 from sequences.synthetic.presets import BODY_HEIGHT_M, SynthPreset, get_preset
+from sequences.synthetic.raycast import build_scene
+from sequences.synthetic.real_camera import DriveCamera, apply_real_camera, draw_drive_camera
+from sequences.synthetic.relief import SatelliteView, draw_satellite_view
+from sequences.synthetic.satellite_day import town_config_for_day
+from sequences.synthetic.suspension import body_attitude, tilt_matrix
 from sequences.synthetic.town import Label, Town, TownConfig, generate_town
 from sequences.synthetic.writer import OxtsRateNoise, drive_folder_name, frame_stem, oxts_records, write_oxts_folder
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 2  # 2: each drive's ground appearance (sequences/synthetic/ground_appearance.py)
+#: The version ``g2s synth`` writes by default: 2 (each drive's ground appearance, ground_appearance.py). Version 3
+#: adds the real-world effects of ``effects.WorldEffects``; it becomes the default with weights trained on it.
+GENERATOR_VERSION = 2
 UTM_32N_EPSG = 32632
 SYNTH_DATE = "2030_06_01"
 START_EPOCH_S = _dt.datetime(2030, 6, 1, 10, 0, 0, tzinfo=_dt.UTC).timestamp()
@@ -172,6 +181,8 @@ def _write_drive(
     progress: Progress | None,
     gps: GpsNoiseModel,
     appearance: GroundAppearance,
+    effects: WorldEffects,
+    record: dict,
 ) -> Path:
     rig = preset.rig
     drive_dir = staging / "raw" / SYNTH_DATE / drive_folder_name(SYNTH_DATE, index)
@@ -184,27 +195,51 @@ def _write_drive(
     # Ground truth and prior, both in the town's frame (lat/lon in the files).
     prior = gps_prior(poses, stamps, gps, _stream(seed, index, 2))
     noise = OxtsRateNoise()
-    write_oxts_folder(drive_dir / "oxts", oxts_records(poses, stamps, town_frame, noise, _stream(seed, index, 3), True), stamps)
-    write_oxts_folder(drive_dir / "oxts_noisy", oxts_records(prior, stamps, town_frame, noise, _stream(seed, index, 3), False), stamps)
+    attitude = body_attitude(poses, town_time_s, _stream(seed, index, 11)) if effects.suspension else np.zeros((len(poses), 2))
+    for folder, track, accurate in (("oxts", poses, True), ("oxts_noisy", prior, False)):
+        rows = oxts_records(track, stamps, town_frame, noise, _stream(seed, index, 3), accurate)
+        rows[:, OXTS_INDEX["pitch"]], rows[:, OXTS_INDEX["roll"]] = attitude[:, 0], attitude[:, 1]
+        write_oxts_folder(drive_dir / folder, rows, stamps)
 
     K = rig.K
     width, height = rig.image_size_wh
     T_body_cam, T_body_velo = rig.T_body_cam2, rig.T_body_velo
     gains = _exposure_gains(len(poses), _stream(seed, index, 4))
+    camera: DriveCamera | None = draw_drive_camera(_stream(seed, index, 6), len(poses)) if effects.real_camera else None
+    leads = lead_vehicles(poses, _stream(seed, index, 9)) if effects.occluders else [None] * len(poses)
+    speeds = np.hypot(*np.gradient(poses[:, :2], axis=0).T) * preset.frame_rate_hz if len(poses) > 1 else np.zeros(len(poses))
+    record["real_camera"] = camera.as_dict() if camera is not None else None
+    record["suspension_max_deg"] = [round(float(np.rad2deg(np.abs(attitude[:, k]).max(initial=0.0))), 3) for k in (0, 1)]
+    ahead = np.array([car is not None for car in leads], dtype=np.int8)
+    edges = np.diff(np.concatenate([[0], ahead, [0]]))
+    record["lead_vehicle_stretches"] = [[int(a), int(b)] for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0])]
     sensors = ("image_02", "velodyne_points") + (("semantic_02",) if write_labels else ())
     for sensor in sensors:
         (drive_dir / sensor / "data").mkdir(parents=True, exist_ok=True)
         write_kitti_timestamps(drive_dir / sensor / "timestamps.txt", stamps)
     for i, pose in enumerate(poses):
         T_world_body = planar_to_matrix(pose, BODY_HEIGHT_M)
+        if effects.suspension:
+            T_world_body = T_world_body @ tilt_matrix(*attitude[i])
         rng = _stream(seed, index, 100 + i)
+        T_world_cam = T_world_body @ T_body_cam
+        scene = None
+        if leads[i] is not None:  # one scene for both sensors, with the vehicle ahead in it
+            scene = build_scene(town, float(town_time_s[i]), T_world_cam[:2, 3], 160.0, T_world_cam[:2, 3], extra_cars=[leads[i]])
         view = render_camera(
-            town, T_world_body @ T_body_cam, K, width, height, float(town_time_s[i]), float(gains[i]), rng, ground_appearance=appearance
+            town, T_world_cam, K, width, height, float(town_time_s[i]), float(gains[i]), rng, scene=scene, ground_appearance=appearance
         )
-        write_png(drive_dir / "image_02" / "data" / f"{frame_stem(i)}.png", view.rgb, preset.png_compression)
+        image = view.rgb
+        if camera is not None:
+            image = apply_real_camera(
+                image, camera, i, float(speeds[i]), (float(K[0, 2]), float(K[1, 2])), _stream(seed, index, 10_000 + i)
+            )
+        write_png(drive_dir / "image_02" / "data" / f"{frame_stem(i)}.png", image, preset.png_compression)
         if write_labels:
             write_png(drive_dir / "semantic_02" / "data" / f"{frame_stem(i)}.png", view.labels.astype(np.uint8))
-        scan = cast_lidar(town, T_world_body @ T_body_velo, float(town_time_s[i]), rig.lidar_beams, rig.lidar_azimuth_steps, rng)
+        scan = cast_lidar(
+            town, T_world_body @ T_body_velo, float(town_time_s[i]), rig.lidar_beams, rig.lidar_azimuth_steps, rng, scene=scene
+        )
         write_velodyne_bin(drive_dir / "velodyne_points" / "data" / f"{frame_stem(i)}.bin", scan)
         if progress is not None:
             progress(f"drive {index}", i + 1, len(poses))
@@ -272,6 +307,8 @@ def synthesize(
     ground_appearance: GroundAppearanceConfig | None = GroundAppearanceConfig(),
     tile_px: int = KITTI_TILE_SIZE_PX,
     map_offset_m: tuple[float, float] = (0.0, 0.0),
+    generator_version: int = GENERATOR_VERSION,
+    without: tuple[str, ...] = (),
 ) -> SynthSummary:
     """Write one town with ``drives`` drives of ``frames`` frames into ``out`` (which must not hold anything).
 
@@ -284,7 +321,10 @@ def synthesize(
     ``ground_appearance`` draws each drive's look of the ground materials against the orthophoto (``None``: the
     camera sees the orthophoto's albedo, as generator version 1 did); ``map_offset_m`` (east, north): the
     orthophoto's georeference error (stated minus true; recorded in ``town.json``), for the fusion's map offset.
+    ``generator_version`` 3 adds the real-world effects of :class:`WorldEffects`, less those named in ``without``
+    (each drawn from its own stream: switching one off leaves the others as they were).
     """
+    effects = WorldEffects.for_version(generator_version).without(without)
     gps = GpsNoiseModel(max_error_m=gps_max_error_m)
     started = time.perf_counter()
     spec = get_preset(preset)
@@ -293,8 +333,13 @@ def synthesize(
     staging = _prepare_staging(out)
     try:
         town_frame = LocalFrame(*town_origin(seed))
-        town = generate_town(seed, TownConfig(size_m=spec.town_size_m, ground_metres_per_pixel=spec.ground_texture_mpp))
-        rgb, labels = render_orthophoto(town, spec.orthophoto_mpp, seed)
+        town_config = TownConfig(size_m=spec.town_size_m, ground_metres_per_pixel=spec.ground_texture_mpp)
+        if effects.satellite_day:
+            town_config = town_config_for_day(town_config)
+        town = generate_town(seed, replace(town_config, street_furniture=effects.street_furniture))
+        satellite_view = draw_satellite_view(_stream(seed, 0, 7)) if effects.relief else SatelliteView.nadir()
+        day_rng = _stream(seed, 0, 8) if effects.satellite_day else None
+        rgb, labels, day = render_satellite(town, spec.orthophoto_mpp, seed, satellite_view, day_rng)
         offset = (float(map_offset_m[0]), float(map_offset_m[1]))
         ortho = export_geotiff(rgb, spec.orthophoto_mpp, spec.town_size_m, town_frame, staging / "map" / "orthophoto.tif", False, offset)
         export_geotiff(labels, spec.orthophoto_mpp, spec.town_size_m, town_frame, staging / "map" / "labels.tif", True, offset)
@@ -306,8 +351,11 @@ def synthesize(
             GroundAppearance.identity() if ground_appearance is None else draw_ground_appearance(_stream(seed, k, 5), ground_appearance)
             for k in range(1, drives + 1)
         ]
+        records: list[dict] = [{} for _ in range(drives)]
         drive_dirs = [
-            _write_drive(staging, town, town_frame, spec, seed, k, frames, write_labels, progress, gps, appearances[k - 1])
+            _write_drive(
+                staging, town, town_frame, spec, seed, k, frames, write_labels, progress, gps, appearances[k - 1], effects, records[k - 1]
+            )
             for k in range(1, drives + 1)
         ]
         tiles = 0
@@ -315,7 +363,8 @@ def synthesize(
             tiles = _write_cross_view_tiles(staging, drive_dirs, ortho, seed, tile_px)
             drive_dirs = _to_real_layout(staging, drive_dirs)
         manifest = {
-            "generator_version": GENERATOR_VERSION,
+            "generator_version": int(generator_version),
+            "world_effects": effects.as_dict(),
             "seed": seed,
             "preset": asdict(spec),
             "frames_per_drive": frames,
@@ -327,6 +376,10 @@ def synthesize(
             "map_offset_m": list(offset),
             "drives": [str(d.relative_to(staging)) for d in drive_dirs],
             "ground_appearance": [a.as_dict() for a in appearances],
+            "satellite_view": satellite_view.as_dict(),
+            "satellite_day": day.as_dict() if day is not None else None,
+            "street_furniture_items": len(town.street_furniture),
+            "drive_cameras": records,
             "label_names": {int(v): k for k, v in Label.__members__.items()},
         }
         atomic_write_text(staging / "town.json", json.dumps(manifest, indent=2, default=str) + "\n")

@@ -34,6 +34,7 @@ from .objects import Building, Car, CarVisibility, MovingCar, Tree
 from .placement import make_moving_cars, place_buildings, place_trees_and_cars, road_occupancy
 from .road_network import Intersection, RoadSegment, build_road_network
 from .shadows import ground_shade, sun_direction
+from .street_furniture import FurnitureItem, place_street_furniture
 from .town_config import Palette, TownConfig, make_palette
 
 # Label and the town's inputs are defined in their own modules (the stages import them); they are part of
@@ -72,6 +73,7 @@ class Town:
     camera_sun_dir: np.ndarray  # (3,) unit vector towards the sun
     shade_grid: TileGrid
     ground_shade: np.ndarray
+    street_furniture: tuple[FurnitureItem, ...] = ()
 
     def ground_view_cars(self, time_s: float) -> list[Car]:
         """Cars the ground camera sees at ``time_s``: parked (both + ground-only) and moving."""
@@ -90,7 +92,7 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
     """
     cfg = config or TownConfig()
     root = np.random.SeedSequence([int(seed), 0x70E1])
-    rng_layout, rng_objects, rng_texture, rng_cars, rng_sun = (np.random.default_rng(s) for s in root.spawn(5))
+    rng_layout, rng_objects, rng_texture, rng_cars, rng_sun, rng_furniture = (np.random.default_rng(s) for s in root.spawn(6))
     palette = make_palette(rng_layout)
     # street grid and its topology, then the lane graph on the drivable part
     theta, topo, inters = build_road_network(rng_layout, cfg)
@@ -103,6 +105,9 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
     # ground texture and its mip pyramid
     grid, albedo, labels = paint_ground(rng_texture, cfg, palette, topo, inters, theta, plots, driveways)
     pyramid = build_pyramid(albedo, 5)
+    furniture = ()
+    if cfg.street_furniture:  # by the kerbs, off the carriageway painted above
+        furniture = place_street_furniture(rng_furniture, tuple(topo.segments), cfg.curb_width_m, cfg.size_m / 2, labels, grid)
     # the drives' sun and the shadows of what the ground camera sees
     sun = sun_direction(float(rng_sun.uniform(0, 2 * np.pi)), float(np.deg2rad(rng_sun.uniform(30.0, 60.0))))
     ground_cars = [c for c in parked if c.visibility != CarVisibility.SATELLITE_ONLY]
@@ -129,6 +134,7 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
         sun,
         sgrid,
         shade,
+        furniture,
     )
 
 

@@ -46,6 +46,7 @@ class TownConfig:
     moving_car_speed_range_mps: tuple[float, float] = (5.0, 12.0)
     drive_margin_m: float = 25.0
     object_margin_m: float = 20.0
+    street_furniture: bool = False  # generator version 3: poles, signs, fences, ... (street_furniture.py)
 
 
 @dataclass(frozen=True)
