@@ -24,6 +24,7 @@ class WorldEffects:
     occluders: bool = True  # a vehicle close ahead of the camera for stretches of the drive (occluders.py)
     street_furniture: bool = True  # poles, signs, bollards, fences, hedges, shelters by the road (street_furniture.py)
     suspension: bool = True  # the body pitches and rolls as it accelerates, turns and rides the road (suspension.py)
+    terrain: bool = True  # hills, grades, crowned roads and kerbs with height under everything (terrain.py)
 
     @staticmethod
     def names() -> tuple[str, ...]:

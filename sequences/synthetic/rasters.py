@@ -40,3 +40,24 @@ def fill_polygons(img: np.ndarray, grid: TileGrid, polys: list[np.ndarray], valu
     """Fill town-coordinate polygons (each (K, 2)) into a raster on ``grid``, one by one (union, not XOR)."""
     for p in polys:
         cv2.fillPoly(img, [cv_points(grid, p)], value, cv2.LINE_8, SHIFT_BITS)
+
+
+def bilinear_sample(img: np.ndarray, grid: TileGrid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear sample of (H, W[, C]) ``img`` on ``grid`` at town points; clamps at the border."""
+    cols, rows = grid.en_to_pixel(x, y)
+    h, w = img.shape[:2]
+    rows = np.clip(rows, 0.0, h - 1.0)
+    cols = np.clip(cols, 0.0, w - 1.0)
+    r0 = np.minimum(rows.astype(np.int64), h - 2) if h > 1 else np.zeros(rows.shape, np.int64)
+    c0 = np.minimum(cols.astype(np.int64), w - 2) if w > 1 else np.zeros(cols.shape, np.int64)
+    fr = (rows - r0).astype(np.float32)
+    fc = (cols - c0).astype(np.float32)
+    r1 = np.minimum(r0 + 1, h - 1)
+    c1 = np.minimum(c0 + 1, w - 1)
+    if img.ndim == 3:
+        fr, fc = fr[:, None], fc[:, None]
+    a = img[r0, c0].astype(np.float32)
+    b = img[r0, c1].astype(np.float32)
+    c = img[r1, c0].astype(np.float32)
+    e = img[r1, c1].astype(np.float32)
+    return (a * (1 - fc) + b * fc) * (1 - fr) + (c * (1 - fc) + e * fc) * fr

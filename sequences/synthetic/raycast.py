@@ -27,7 +27,9 @@ from sequences.satellite_map import TileGrid
 
 from .labels import Label
 from .objects import Car, CarVisibility
+from .rasters import bilinear_sample
 from .street_furniture import furniture_rows
+from .terrain import Terrain
 from .town import Town
 
 _LOG = logging.getLogger(__name__)
@@ -163,6 +165,7 @@ class Scene:
     sun_dir: np.ndarray  # (3,) unit vector towards the sun
     ambient: float = 0.45
     diffuse: float = 0.75
+    terrain: Terrain | None = None  # the ground's height (None: the plane z = 0)
 
 
 @dataclass(frozen=True)
@@ -289,6 +292,8 @@ def build_scene(
     rows += furniture_rows(town.street_furniture, MAT_PLAIN)
     boxes = BoxSet.from_rows(rows)
     ellipsoids = EllipsoidSet.from_rows(ell)
+    if town.terrain is not None:
+        _stand_on_terrain(boxes, ellipsoids, town.terrain)
     if centre_xy is not None:
         cxy = np.asarray(centre_xy, dtype=np.float64)[:2]
         rb = np.hypot(boxes.half_extents_m[:, 0], boxes.half_extents_m[:, 1])
@@ -296,7 +301,22 @@ def build_scene(
         re = ellipsoids.radii_m[:, 0]
         ellipsoids = ellipsoids.subset(np.hypot(*(ellipsoids.centre_xyz[:, :2] - cxy).T) - re <= radius_m)
     ground = GroundTexture(town.ground_grid, town.ground_albedo_pyramid, town.ground_labels, town.shade_grid, town.ground_shade)
-    return Scene(boxes, ellipsoids, ground, np.asarray(town.camera_sun_dir, dtype=np.float64))
+    return Scene(boxes, ellipsoids, ground, np.asarray(town.camera_sun_dir, dtype=np.float64), terrain=town.terrain)
+
+
+#: How far a building's walls reach below the terrain at its centre (m): a footprint on a slope stays closed.
+_FOUNDATION_M = 0.6
+
+
+def _stand_on_terrain(boxes: BoxSet, ellipsoids: EllipsoidSet, terrain: Terrain) -> None:
+    """Lift every box and ellipsoid (in place) by the terrain's height below its centre; buildings reach below it."""
+    if boxes.count:
+        boxes.centre_xyz[:, 2] += terrain.height_at(boxes.centre_xyz[:, 0], boxes.centre_xyz[:, 1])
+        walls = boxes.material == MAT_FACADE
+        boxes.centre_xyz[walls, 2] -= _FOUNDATION_M / 2
+        boxes.half_extents_m[walls, 2] += _FOUNDATION_M / 2
+    if ellipsoids.count:
+        ellipsoids.centre_xyz[:, 2] += terrain.height_at(ellipsoids.centre_xyz[:, 0], ellipsoids.centre_xyz[:, 1])
 
 
 # --------------------------------------------------------------------------- candidate pairs
@@ -473,27 +493,6 @@ def _hash01(*ints: np.ndarray) -> np.ndarray:
     return (h >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
-def _bilinear(img: np.ndarray, grid: TileGrid, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear sample of (H, W[, C]) ``img`` on ``grid`` at town points; clamps at the border."""
-    cols, rows = grid.en_to_pixel(x, y)
-    h, w = img.shape[:2]
-    rows = np.clip(rows, 0.0, h - 1.0)
-    cols = np.clip(cols, 0.0, w - 1.0)
-    r0 = np.minimum(rows.astype(np.int64), h - 2) if h > 1 else np.zeros(rows.shape, np.int64)
-    c0 = np.minimum(cols.astype(np.int64), w - 2) if w > 1 else np.zeros(cols.shape, np.int64)
-    fr = (rows - r0).astype(np.float32)
-    fc = (cols - c0).astype(np.float32)
-    r1 = np.minimum(r0 + 1, h - 1)
-    c1 = np.minimum(c0 + 1, w - 1)
-    if img.ndim == 3:
-        fr, fc = fr[:, None], fc[:, None]
-    a = img[r0, c0].astype(np.float32)
-    b = img[r0, c1].astype(np.float32)
-    c = img[r1, c0].astype(np.float32)
-    e = img[r1, c1].astype(np.float32)
-    return (a * (1 - fc) + b * fc) * (1 - fr) + (c * (1 - fc) + e * fc) * fr
-
-
 def sample_ground(
     ground: GroundTexture,
     x: np.ndarray,
@@ -532,7 +531,7 @@ def sample_ground(
         g = ground.grid if lv == 0 else ground.grid.coarser(1 << lv)
         acc = np.zeros((int(m.sum()), 3), dtype=np.float32)
         for tx, ty, w in taps:
-            acc += _bilinear(ground.albedo_levels[lv], g, tx[m], ty[m]) * np.float32(w / 255.0)
+            acc += bilinear_sample(ground.albedo_levels[lv], g, tx[m], ty[m]) * np.float32(w / 255.0)
         albedo[m] = acc
     c, r = ground.grid.en_to_index(x, y)
     return albedo, ground.labels[r, c]
@@ -607,10 +606,15 @@ def cast_rays(
     single = ri.eps == 0.0
     cand: list[tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray]] = []
     t_ground = np.full(n, np.inf)
-    # ground plane z = 0
+    # the ground: the plane z = 0, or the terrain
     if scene.ground is not None:
-        gm = np.nonzero((d[:, 2] < -1e-9) & (o[:, 2] > 0))[0]
-        tg = -o[gm, 2] / d[gm, 2]
+        if scene.terrain is not None:
+            tg_all = scene.terrain.intersect(o, d)
+            gm = np.nonzero(np.isfinite(tg_all))[0]
+            tg = tg_all[gm]
+        else:
+            gm = np.nonzero((d[:, 2] < -1e-9) & (o[:, 2] > 0))[0]
+            tg = -o[gm, 2] / d[gm, 2]
         ok = tg <= max_distance_m
         t_ground[gm[ok]] = tg[ok]
         cand.append((gm[ok], tg[ok], HIT_GROUND, np.full(int(ok.sum()), -1, np.int64), np.zeros(int(ok.sum()), np.int8)))
@@ -670,6 +674,10 @@ def cast_rays(
     # ground
     g = np.nonzero(kind == HIT_GROUND)[0]
     normal[g, 2] = 1.0
+    if g.size and scene.terrain is not None:
+        slope = scene.terrain.sample(point[g, 0], point[g, 1])
+        up = np.stack([-slope[:, 1], -slope[:, 2], np.ones(g.size, np.float32)], axis=1)
+        normal[g] = up / np.linalg.norm(up, axis=1, keepdims=True)
     if g.size:
         across = along = along_xy = None
         if pixel_angle_rad > 0:
@@ -680,7 +688,7 @@ def cast_rays(
         if shade:
             albedo[g], label[g] = sample_ground(scene.ground, point[g, 0], point[g, 1], across, along, along_xy)
             if scene.ground.shade is not None and scene.ground.shade_grid is not None:
-                lit[g] = _bilinear(scene.ground.shade, scene.ground.shade_grid, point[g, 0], point[g, 1]) / 255.0
+                lit[g] = bilinear_sample(scene.ground.shade, scene.ground.shade_grid, point[g, 0], point[g, 1]) / 255.0
         else:
             c_, r_ = scene.ground.grid.en_to_index(point[g, 0], point[g, 1])
             label[g] = scene.ground.labels[r_, c_]
@@ -705,6 +713,8 @@ def cast_rays(
             fac = (mat == MAT_FACADE) & ~top & (axis < 2)
             if fac.any():
                 zb = point[b[fac], 2] - (bx.centre_xyz[pb[fac], 2] - bx.half_extents_m[pb[fac], 2])
+                if scene.terrain is not None:  # floors count from the terrain at the centre, not the foundation
+                    zb = zb - _FOUNDATION_M
                 col[fac] = _facade_albedo(bx, pb[fac], fb[fac], local[fac], zb)
             cab = (mat == MAT_CAR_CABIN) & ~top
             col[cab] = bx.alt_rgb[pb[cab]]

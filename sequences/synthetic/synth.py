@@ -195,10 +195,16 @@ def _write_drive(
     # Ground truth and prior, both in the town's frame (lat/lon in the files).
     prior = gps_prior(poses, stamps, gps, _stream(seed, index, 2))
     noise = OxtsRateNoise()
+    # the body on the ground: its height on the terrain, its pitch and roll from the terrain and the suspension
     attitude = body_attitude(poses, town_time_s, _stream(seed, index, 11)) if effects.suspension else np.zeros((len(poses), 2))
+    ground_z = np.zeros(len(poses))
+    if town.terrain is not None:
+        ground_z = town.terrain.height_at(poses[:, 0], poses[:, 1])
+        attitude = attitude + town.terrain.attitude(poses)
     for folder, track, accurate in (("oxts", poses, True), ("oxts_noisy", prior, False)):
         rows = oxts_records(track, stamps, town_frame, noise, _stream(seed, index, 3), accurate)
         rows[:, OXTS_INDEX["pitch"]], rows[:, OXTS_INDEX["roll"]] = attitude[:, 0], attitude[:, 1]
+        rows[:, OXTS_INDEX["alt"]] += ground_z
         write_oxts_folder(drive_dir / folder, rows, stamps)
 
     K = rig.K
@@ -218,8 +224,8 @@ def _write_drive(
         (drive_dir / sensor / "data").mkdir(parents=True, exist_ok=True)
         write_kitti_timestamps(drive_dir / sensor / "timestamps.txt", stamps)
     for i, pose in enumerate(poses):
-        T_world_body = planar_to_matrix(pose, BODY_HEIGHT_M)
-        if effects.suspension:
+        T_world_body = planar_to_matrix(pose, BODY_HEIGHT_M + ground_z[i])
+        if effects.suspension or town.terrain is not None:
             T_world_body = T_world_body @ tilt_matrix(*attitude[i])
         rng = _stream(seed, index, 100 + i)
         T_world_cam = T_world_body @ T_body_cam
@@ -336,7 +342,7 @@ def synthesize(
         town_config = TownConfig(size_m=spec.town_size_m, ground_metres_per_pixel=spec.ground_texture_mpp)
         if effects.satellite_day:
             town_config = town_config_for_day(town_config)
-        town = generate_town(seed, replace(town_config, street_furniture=effects.street_furniture))
+        town = generate_town(seed, replace(town_config, street_furniture=effects.street_furniture, terrain=effects.terrain))
         satellite_view = draw_satellite_view(_stream(seed, 0, 7)) if effects.relief else SatelliteView.nadir()
         day_rng = _stream(seed, 0, 8) if effects.satellite_day else None
         rgb, labels, day = render_satellite(town, spec.orthophoto_mpp, seed, satellite_view, day_rng)
@@ -379,6 +385,7 @@ def synthesize(
             "satellite_view": satellite_view.as_dict(),
             "satellite_day": day.as_dict() if day is not None else None,
             "street_furniture_items": len(town.street_furniture),
+            "terrain": town.terrain.summary() if town.terrain is not None else None,
             "drive_cameras": records,
             "label_names": {int(v): k for k, v in Label.__members__.items()},
         }

@@ -35,6 +35,7 @@ from .placement import make_moving_cars, place_buildings, place_trees_and_cars, 
 from .road_network import Intersection, RoadSegment, build_road_network
 from .shadows import ground_shade, sun_direction
 from .street_furniture import FurnitureItem, place_street_furniture
+from .terrain import Terrain, make_terrain
 from .town_config import Palette, TownConfig, make_palette
 
 # Label and the town's inputs are defined in their own modules (the stages import them); they are part of
@@ -74,6 +75,7 @@ class Town:
     shade_grid: TileGrid
     ground_shade: np.ndarray
     street_furniture: tuple[FurnitureItem, ...] = ()
+    terrain: Terrain | None = None  # None: the ground is the plane z = 0
 
     def ground_view_cars(self, time_s: float) -> list[Car]:
         """Cars the ground camera sees at ``time_s``: parked (both + ground-only) and moving."""
@@ -92,7 +94,7 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
     """
     cfg = config or TownConfig()
     root = np.random.SeedSequence([int(seed), 0x70E1])
-    rng_layout, rng_objects, rng_texture, rng_cars, rng_sun, rng_furniture = (np.random.default_rng(s) for s in root.spawn(6))
+    rng_layout, rng_objects, rng_texture, rng_cars, rng_sun, rng_furniture, rng_terrain = (np.random.default_rng(s) for s in root.spawn(7))
     palette = make_palette(rng_layout)
     # street grid and its topology, then the lane graph on the drivable part
     theta, topo, inters = build_road_network(rng_layout, cfg)
@@ -108,6 +110,7 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
     furniture = ()
     if cfg.street_furniture:  # by the kerbs, off the carriageway painted above
         furniture = place_street_furniture(rng_furniture, tuple(topo.segments), cfg.curb_width_m, cfg.size_m / 2, labels, grid)
+    terrain = make_terrain(rng_terrain, cfg.size_m, labels, grid) if cfg.terrain else None
     # the drives' sun and the shadows of what the ground camera sees
     sun = sun_direction(float(rng_sun.uniform(0, 2 * np.pi)), float(np.deg2rad(rng_sun.uniform(30.0, 60.0))))
     ground_cars = [c for c in parked if c.visibility != CarVisibility.SATELLITE_ONLY]
@@ -135,6 +138,7 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
         sgrid,
         shade,
         furniture,
+        terrain,
     )
 
 

@@ -47,6 +47,7 @@ class TownConfig:
     drive_margin_m: float = 25.0
     object_margin_m: float = 20.0
     street_furniture: bool = False  # generator version 3: poles, signs, fences, ... (street_furniture.py)
+    terrain: bool = False  # generator version 3: hills, grades, crowned roads, kerbs (terrain.py)
 
 
 @dataclass(frozen=True)

@@ -128,6 +128,9 @@ def test_the_cars_camera_the_vehicle_ahead_and_the_furniture_are_in_the_drive(to
     pitch_roll = np.array([[r[4], r[3]] for r in truth])  # OXTS: roll is field 3, pitch field 4
     assert 0.0 < np.abs(pitch_roll).max() < np.deg2rad(5.0)
     assert not any(np.loadtxt(p)[3:5].any() for p in (towns["off"].drives[0] / "oxts" / "data").glob("*.txt"))
+    altitude = np.array([r[2] for r in truth])
+    assert np.ptp(altitude) > 0.01  # the drive climbs and descends the terrain
+    assert _manifest(towns["v3"])["terrain"]["kerb_height_m"] > 0.05
     assert all(np.array_equal(a.shape, b.shape) for a, b in zip(v3, plain))
 
 
