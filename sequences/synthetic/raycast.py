@@ -28,7 +28,8 @@ from sequences.satellite_map import TileGrid
 from .labels import Label
 from .objects import Car, CarVisibility
 from .rasters import bilinear_sample
-from .street_furniture import furniture_rows
+from .shapes import OrientedBox
+from .street_furniture import FurnitureItem
 from .terrain import Terrain
 from .town import Town
 
@@ -185,29 +186,38 @@ class Hits:
 # --------------------------------------------------------------------------- scene from town
 
 
+def _box_row(box: OrientedBox, material: int, label: int, top_label: int, rgb, top_rgb, alt_rgb, params, object_id: int) -> tuple:
+    """One row of :meth:`BoxSet.from_rows` for an upright ``box`` (colours 0..1 RGB triples)."""
+    return (
+        box.centre_xy[0],
+        box.centre_xy[1],
+        0.5 * (box.z_min_m + box.z_max_m),
+        box.length_m / 2,
+        box.width_m / 2,
+        0.5 * (box.z_max_m - box.z_min_m),
+        box.yaw_rad,
+        material,
+        label,
+        top_label,
+        rgb,
+        top_rgb,
+        alt_rgb,
+        params,
+        object_id,
+    )
+
+
 def _car_rows(car, rows: list[tuple]) -> None:
     rgb = _rgb01(car.rgb)
     glass = (0.16, 0.19, 0.22)
     for box, mat in ((car.body, MAT_CAR_BODY), (car.cabin, MAT_CAR_CABIN)):
-        rows.append(
-            (
-                box.centre_xy[0],
-                box.centre_xy[1],
-                0.5 * (box.z_min_m + box.z_max_m),
-                box.length_m / 2,
-                box.width_m / 2,
-                0.5 * (box.z_max_m - box.z_min_m),
-                box.yaw_rad,
-                mat,
-                int(Label.CAR),
-                int(Label.CAR),
-                rgb,
-                rgb,
-                glass,
-                (0.0,) * 6,
-                1_000_000 + car.car_id,
-            )
-        )
+        rows.append(_box_row(box, mat, int(Label.CAR), int(Label.CAR), rgb, rgb, glass, (0.0,) * 6, 1_000_000 + car.car_id))
+
+
+def _furniture_rows(items: tuple[FurnitureItem, ...], rows: list[tuple], first_id: int = 3_000_000) -> None:
+    for k, it in enumerate(items):
+        rgb = _rgb01(it.rgb)
+        rows.append(_box_row(it.box, MAT_PLAIN, it.label, it.label, rgb, rgb, rgb, (0.0,) * 6, first_id + k))
 
 
 def build_scene(
@@ -233,25 +243,7 @@ def build_scene(
         door = ((b.building_id * 0.6180339887) % 1.0) * 0.6 + 0.2
         params = (b.floor_height_m, b.window_spacing_m, b.window_width_frac, b.window_height_frac, 1.0 if b.has_shopfront else 0.0, door)
         for part in b.parts:
-            rows.append(
-                (
-                    part.centre_xy[0],
-                    part.centre_xy[1],
-                    0.5 * (part.z_min_m + part.z_max_m),
-                    part.length_m / 2,
-                    part.width_m / 2,
-                    0.5 * (part.z_max_m - part.z_min_m),
-                    part.yaw_rad,
-                    MAT_FACADE,
-                    int(Label.FACADE),
-                    int(Label.ROOF),
-                    facade,
-                    roof,
-                    window,
-                    params,
-                    b.building_id,
-                )
-            )
+            rows.append(_box_row(part, MAT_FACADE, int(Label.FACADE), int(Label.ROOF), facade, roof, window, params, b.building_id))
     ell: list[tuple] = []
     for tr in town.trees:
         top = tr.canopies[0].centre_xyz[2]
@@ -289,7 +281,7 @@ def build_scene(
             cars.append(car)
     for c in list(cars) + list(extra_cars):
         _car_rows(c, rows)
-    rows += furniture_rows(town.street_furniture, MAT_PLAIN)
+    _furniture_rows(town.street_furniture, rows)
     boxes = BoxSet.from_rows(rows)
     ellipsoids = EllipsoidSet.from_rows(ell)
     if town.terrain is not None:

@@ -3,7 +3,7 @@
 Thin, tall things near the road are what smear furthest across a camera's ground projection, and from above they
 are a few pixels at most. Each item is a box (a sign is two: its post and its plate) placed by the kerb or along the
 back of the pavement of the town's road segments, off the carriageway. The camera and the lidar see them
-(:func:`furniture_rows` for the ray caster), the satellite sees their tops (:mod:`.orthophoto`).
+(as boxes of the ray caster's scene), the satellite sees their tops (:mod:`.orthophoto`).
 """
 
 from __future__ import annotations
@@ -122,31 +122,3 @@ def _on_carriageway(box: OrientedBox, ground_labels: np.ndarray, grid: TileGrid)
     c = np.clip(np.round(cols).astype(int), 0, w - 1)
     r = np.clip(np.round(rows).astype(int), 0, h - 1)
     return bool(np.isin(ground_labels[r, c], _CARRIAGEWAY).any())
-
-
-def furniture_rows(items: tuple[FurnitureItem, ...], plain_material: int, first_id: int = 3_000_000) -> list[tuple]:
-    """The ray caster's box rows (see ``raycast.BoxSet.from_rows``) of ``items``."""
-    rows = []
-    for k, it in enumerate(items):
-        b = it.box
-        rgb = tuple(c / 255.0 for c in it.rgb)
-        rows.append(
-            (
-                b.centre_xy[0],
-                b.centre_xy[1],
-                0.5 * (b.z_min_m + b.z_max_m),
-                b.length_m / 2,
-                b.width_m / 2,
-                0.5 * (b.z_max_m - b.z_min_m),
-                b.yaw_rad,
-                plain_material,
-                it.label,
-                it.label,
-                rgb,
-                rgb,
-                rgb,
-                (0.0,) * 6,
-                first_id + k,
-            )
-        )
-    return rows
