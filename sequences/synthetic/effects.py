@@ -25,6 +25,7 @@ class WorldEffects:
     street_furniture: bool = True  # poles, signs, bollards, fences, hedges, shelters by the road (street_furniture.py)
     suspension: bool = True  # the body pitches and rolls as it accelerates, turns and rides the road (suspension.py)
     terrain: bool = True  # hills, grades, crowned roads and kerbs with height under everything (terrain.py)
+    road_variety: bool = True  # longer blocks; markings and surfaces that change along a road (ground_texture.py)
 
     @staticmethod
     def names() -> tuple[str, ...]:

@@ -100,6 +100,7 @@ def _paint_materials(
     inters: list[Intersection],
     plots: list[Plot],
     driveways: list[np.ndarray],
+    variety_rng: np.random.Generator | None = None,
 ) -> _Canvas:
     """Lots, yards, sidewalks, driveways, curbs, roads with rounded corners, then the markings."""
     canvas = _Canvas(town_grid(cfg.size_m, cfg.ground_metres_per_pixel, multiple_of=32), Material.GRASS)
@@ -130,12 +131,38 @@ def _paint_materials(
     canvas.polys(roads, Material.ROAD)
     for k in range(len(topo.nodes)):
         canvas.polys(fillet_polygons(topo, k, 0.0, cfg.corner_radius_m), Material.ROAD)
-    _draw_markings(canvas, topo, inters, palette, rng)
+    _draw_markings(canvas, topo, inters, palette, rng, variety_rng)
     return canvas
 
 
-def _draw_markings(canvas: _Canvas, topo: RoadTopology, inters: list[Intersection], palette: Palette, rng: np.random.Generator) -> None:
-    """Parking strips, repair patches, lane lines, stop lines and crosswalks of every segment."""
+def _pieces(
+    s_start: float, s_end: float, rng: np.random.Generator | None, length_range_m: tuple[float, float] = (20.0, 80.0)
+) -> list[tuple[float, float, bool]]:
+    """The stretch [s_start, s_end] cut into pieces of 20-80 m, each on (True) or off; one piece, on, without ``rng``."""
+    if rng is None:
+        return [(s_start, s_end, True)]
+    out, s, on = [], s_start, bool(rng.random() < 0.6)
+    while s < s_end:
+        e = min(s_end, s + float(rng.uniform(*length_range_m)))
+        out.append((s, e, on))
+        s, on = e, bool(rng.random() < 0.6)
+    return out
+
+
+def _draw_markings(
+    canvas: _Canvas,
+    topo: RoadTopology,
+    inters: list[Intersection],
+    palette: Palette,
+    rng: np.random.Generator,
+    variety_rng: np.random.Generator | None = None,
+) -> None:
+    """Parking strips, repair patches, lane lines, stop lines and crosswalks of every segment.
+
+    With ``variety_rng`` (generator version 3) the layout changes along a road: the centre line of one-lane roads
+    turns solid for stretches, edge lines and parking strips come and go, and stretches are resurfaced across the
+    whole carriageway.
+    """
     white: list[np.ndarray] = []
     yellow: list[np.ndarray] = []
     zebra: list[np.ndarray] = []
@@ -176,8 +203,12 @@ def _draw_markings(canvas: _Canvas, topo: RoadTopology, inters: list[Intersectio
             for off in (0.12, -0.12):
                 centre_list.append(band_polygon(p, s_cum, s_start, s_end, off + 0.06, off - 0.06))
         else:
-            for s in np.arange(s_start, s_end - 3.0, 9.0):
-                centre_list.append(band_polygon(p, s_cum, s, s + 3.0, 0.07, -0.07))
+            for a, b, dashed in _pieces(s_start, s_end, variety_rng):
+                if dashed:
+                    for s in np.arange(a, b - 3.0, 9.0):
+                        centre_list.append(band_polygon(p, s_cum, s, s + 3.0, 0.07, -0.07))
+                else:  # no overtaking here
+                    centre_list.append(band_polygon(p, s_cum, a, b, 0.07, -0.07))
         # dashed lane dividers
         for k in range(1, seg.lanes_per_direction):
             for sign in (1.0, -1.0):
@@ -188,11 +219,20 @@ def _draw_markings(canvas: _Canvas, topo: RoadTopology, inters: list[Intersectio
         for sign in (1.0, -1.0):
             if seg.parking_width_m > 0:
                 off0 = sign * (hw - seg.parking_width_m)
-                parking.append(band_polygon(p, s_cum, s_start, s_end, max(off0, sign * hw), min(off0, sign * hw)))
-                white.append(band_polygon(p, s_cum, s_start, s_end, off0 + 0.06, off0 - 0.06))
+                for a, b, on in _pieces(s_start, s_end, variety_rng):
+                    if on:
+                        parking.append(band_polygon(p, s_cum, a, b, max(off0, sign * hw), min(off0, sign * hw)))
+                        white.append(band_polygon(p, s_cum, a, b, off0 + 0.06, off0 - 0.06))
             elif seg.lanes_per_direction >= 2 or rng.random() < 0.5:
                 off = sign * (hw - 0.35)
-                white.append(band_polygon(p, s_cum, s_start, s_end, off + 0.07, off - 0.07))
+                for a, b, on in _pieces(s_start, s_end, variety_rng):
+                    if on:
+                        white.append(band_polygon(p, s_cum, a, b, off + 0.07, off - 0.07))
+        # resurfaced stretches across the whole carriageway
+        if variety_rng is not None:
+            for a, b, on in _pieces(0.0, L, variety_rng, (15.0, 60.0)):
+                if on and variety_rng.random() < 0.35:
+                    patches.append(band_polygon(p, s_cum, a, b, hw, -hw))
         # asphalt repair patches
         for _ in range(int(rng.poisson(L / 60.0))):
             s = float(rng.uniform(0.0, L))
@@ -321,9 +361,13 @@ def paint_ground(
     grid_rotation_rad: float,
     plots: list[Plot],
     driveways: list[np.ndarray],
+    variety_rng: np.random.Generator | None = None,
 ) -> tuple[TileGrid, np.ndarray, np.ndarray]:
-    """The ground raster: its grid, the (H, W, 3) uint8 RGB albedo and the (H, W) uint8 labels."""
-    canvas = _paint_materials(rng, cfg, palette, topo, inters, plots, driveways)
+    """The ground raster: its grid, the (H, W, 3) uint8 RGB albedo and the (H, W) uint8 labels.
+
+    ``variety_rng``: roads whose markings and surface change along them (generator version 3).
+    """
+    canvas = _paint_materials(rng, cfg, palette, topo, inters, plots, driveways, variety_rng)
     materials = canvas.img
     albedo = _colourise(materials, canvas.grid, palette, grid_rotation_rad, rng)
     return canvas.grid, albedo, materials  # the materials were converted to labels in place

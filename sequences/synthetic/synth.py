@@ -51,6 +51,7 @@ from sequences.synthetic.relief import SatelliteView, draw_satellite_view
 from sequences.synthetic.satellite_day import town_config_for_day
 from sequences.synthetic.suspension import body_attitude, tilt_matrix
 from sequences.synthetic.town import Label, Town, TownConfig, generate_town
+from sequences.synthetic.town_config import LONG_BLOCK_LENGTH_RANGE_M
 from sequences.synthetic.writer import OxtsRateNoise, drive_folder_name, frame_stem, oxts_records, write_oxts_folder
 
 log = logging.getLogger(__name__)
@@ -342,6 +343,8 @@ def synthesize(
         town_config = TownConfig(size_m=spec.town_size_m, ground_metres_per_pixel=spec.ground_texture_mpp)
         if effects.satellite_day:
             town_config = town_config_for_day(town_config)
+        if effects.road_variety:
+            town_config = replace(town_config, block_length_range_m=LONG_BLOCK_LENGTH_RANGE_M, road_variety=True)
         town = generate_town(seed, replace(town_config, street_furniture=effects.street_furniture, terrain=effects.terrain))
         satellite_view = draw_satellite_view(_stream(seed, 0, 7)) if effects.relief else SatelliteView.nadir()
         day_rng = _stream(seed, 0, 8) if effects.satellite_day else None

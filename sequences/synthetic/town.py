@@ -94,7 +94,9 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
     """
     cfg = config or TownConfig()
     root = np.random.SeedSequence([int(seed), 0x70E1])
-    rng_layout, rng_objects, rng_texture, rng_cars, rng_sun, rng_furniture, rng_terrain = (np.random.default_rng(s) for s in root.spawn(7))
+    rng_layout, rng_objects, rng_texture, rng_cars, rng_sun, rng_furniture, rng_terrain, rng_variety = (
+        np.random.default_rng(s) for s in root.spawn(8)
+    )
     palette = make_palette(rng_layout)
     # street grid and its topology, then the lane graph on the drivable part
     theta, topo, inters = build_road_network(rng_layout, cfg)
@@ -105,7 +107,8 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
     trees, parked = place_trees_and_cars(rng_objects, cfg, palette, topo, occ, dw_spans, driveways)
     moving = make_moving_cars(rng_cars, cfg, palette, graph)
     # ground texture and its mip pyramid
-    grid, albedo, labels = paint_ground(rng_texture, cfg, palette, topo, inters, theta, plots, driveways)
+    variety = rng_variety if cfg.road_variety else None
+    grid, albedo, labels = paint_ground(rng_texture, cfg, palette, topo, inters, theta, plots, driveways, variety)
     pyramid = build_pyramid(albedo, 5)
     furniture = ()
     if cfg.street_furniture:  # by the kerbs, off the carriageway painted above

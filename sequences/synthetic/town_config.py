@@ -48,6 +48,7 @@ class TownConfig:
     object_margin_m: float = 20.0
     street_furniture: bool = False  # generator version 3: poles, signs, fences, ... (street_furniture.py)
     terrain: bool = False  # generator version 3: hills, grades, crowned roads, kerbs (terrain.py)
+    road_variety: bool = False  # generator version 3: markings and surfaces that change along a road (ground_texture.py)
 
 
 @dataclass(frozen=True)
@@ -144,3 +145,7 @@ def make_palette(rng: np.random.Generator) -> Palette:
         trunk=jitter_rgb(rng, (85, 65, 45), 0.1),
         cars=tuple(car_bases),
     )
+
+
+#: Generator version 3's block lengths (version 2: 75-140 m): long stretches of near-identical road.
+LONG_BLOCK_LENGTH_RANGE_M: tuple[float, float] = (75.0, 220.0)
