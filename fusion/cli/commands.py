@@ -204,14 +204,15 @@ def synth(
         int,
         typer.Option(
             help="2: the towns the shipped weights were trained and measured on; 3: adds an off-nadir satellite of another day, "
-            "a real car's camera, vehicles close ahead and street furniture (docs/results.md, 'Generator version 3')."
+            "a real car's camera, vehicles close ahead, street furniture, the body's pitch and roll, hills and kerbs, roads that "
+            "change along their length (docs/results.md, 'Generator version 3')."
         ),
     ] = 2,
     without: Annotated[
         list[str] | None,
         typer.Option(
-            help="Switch one of version 3's effects off (ablation): relief, satellite_day, real_camera, occluders, street_furniture; "
-            "repeat for more."
+            help="Switch one of version 3's effects off (ablation): relief, satellite_day, real_camera, occluders, street_furniture, "
+            "suspension, terrain, road_variety; repeat for more."
         ),
     ] = None,
 ) -> None:

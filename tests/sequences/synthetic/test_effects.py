@@ -163,3 +163,12 @@ def test_synth_refuses_an_unknown_version_or_effect_in_one_line_before_making_an
         assert result.exit_code == 2, result.output
         assert expected in result.output and "Traceback" not in result.output
         assert not (tmp_path / "town").exists()
+
+
+def test_the_commands_help_names_every_effect():
+    from typer.testing import CliRunner
+
+    from fusion.cli import app
+
+    text = " ".join(CliRunner().invoke(app, ["synth", "--help"], env={"COLUMNS": "400"}).output.split())
+    assert all(name in text for name in WorldEffects.names()), text
