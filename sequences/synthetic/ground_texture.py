@@ -84,6 +84,7 @@ class _Canvas:
     def __init__(self, grid: TileGrid, fill: int):
         self.grid = grid
         self.img = np.full(grid.size_hw, fill, dtype=np.uint8)
+        self.resurfaced: list[np.ndarray] = []  # carriageway stretches laid anew (generator version 3)
 
     def polys(self, polys: list[np.ndarray], value: int) -> None:
         fill_polygons(self.img, self.grid, polys, int(value))
@@ -232,7 +233,7 @@ def _draw_markings(
         if variety_rng is not None:
             for a, b, on in _pieces(0.0, L, variety_rng, (15.0, 60.0)):
                 if on and variety_rng.random() < 0.35:
-                    patches.append(band_polygon(p, s_cum, a, b, hw, -hw))
+                    canvas.resurfaced.append(band_polygon(p, s_cum, a, b, hw, -hw))
         # asphalt repair patches
         for _ in range(int(rng.poisson(L / 60.0))):
             s = float(rng.uniform(0.0, L))
@@ -241,7 +242,7 @@ def _draw_markings(
             wd = float(rng.uniform(0.8, 3.0))
             patches.append(band_polygon(p, s_cum, s, min(L, s + ln), min(hw, lat + wd / 2), max(-hw, lat - wd / 2)))
     canvas.polys(parking, Material.PARKING)
-    canvas.polys(patches, Material.ROAD_PATCH)
+    canvas.polys(canvas.resurfaced + patches, Material.ROAD_PATCH)
     canvas.polys(white, Material.WHITE_MARKING)
     canvas.polys(yellow, Material.YELLOW_MARKING)
     canvas.polys(zebra, Material.CROSSWALK)
@@ -362,15 +363,15 @@ def paint_ground(
     plots: list[Plot],
     driveways: list[np.ndarray],
     variety_rng: np.random.Generator | None = None,
-) -> tuple[TileGrid, np.ndarray, np.ndarray]:
-    """The ground raster: its grid, the (H, W, 3) uint8 RGB albedo and the (H, W) uint8 labels.
-
-    ``variety_rng``: roads whose markings and surface change along them (generator version 3).
+) -> tuple[TileGrid, np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+    """The ground raster: its grid, the (H, W, 3) uint8 RGB albedo, the (H, W) uint8 labels, and the polygons (K, 2)
+    of the carriageway stretches resurfaced (only with ``variety_rng``: roads whose markings and surface change along
+    them, generator version 3).
     """
     canvas = _paint_materials(rng, cfg, palette, topo, inters, plots, driveways, variety_rng)
     materials = canvas.img
     albedo = _colourise(materials, canvas.grid, palette, grid_rotation_rad, rng)
-    return canvas.grid, albedo, materials  # the materials were converted to labels in place
+    return canvas.grid, albedo, materials, tuple(canvas.resurfaced)  # the materials were converted to labels in place
 
 
 def build_pyramid(albedo: np.ndarray, levels: int) -> tuple[np.ndarray, ...]:

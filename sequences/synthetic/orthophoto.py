@@ -262,7 +262,8 @@ def render_satellite(
             painter.car(obj)  # type: ignore[arg-type]
     day = None
     if day_rng is not None:
-        day = apply_satellite_day(rgb, labels, grid, town.grid_rotation_rad, day_rng)
+        old_over_new = np.asarray(town.palette.asphalt, np.float64) / np.maximum(np.asarray(town.palette.asphalt_patch, np.float64), 1.0)
+        day = apply_satellite_day(rgb, labels, grid, town.grid_rotation_rad, day_rng, town.resurfaced, old_over_new)
         rgb = degrade(rgb, day_rng)
     out = _appearance_gap(rgb, rng)
     if day_rng is not None:

@@ -4,7 +4,8 @@ Applied to the painted orthophoto (float RGB 0..255 with its label raster), befo
 - materials: each ground class's brightness drawn anew, and for some classes the contrast against the road
   inverted (a pavement lighter than the asphalt in the camera is darker in the map, as concrete often is);
 - markings: some faded nearly to the road, some freshly repainted;
-- road patches and sealed cracks, and a few construction sites, that only the satellite saw;
+- road patches and sealed cracks, and a few construction sites, that only the satellite saw; and the other way
+  round, half the stretches of road resurfaced since (road variety) still show the old asphalt;
 - the season of the vegetation (grass and canopies greener or drier, some trees bare);
 - a coarser sensor: resampling, stronger blur and a second, harsher JPEG pass (:func:`degrade`).
 More parked cars differ between the views too (the town's car fractions, :func:`town_config_for_day`).
@@ -41,6 +42,7 @@ class SatelliteDay:
     patches: int
     construction_sites: int
     bare_trees: bool
+    resurfaced_since: int = 0  # resurfaced stretches the satellite saw before they were laid
 
     def as_dict(self) -> dict:
         return {
@@ -51,6 +53,7 @@ class SatelliteDay:
             "patches": self.patches,
             "construction_sites": self.construction_sites,
             "bare_trees": self.bare_trees,
+            "resurfaced_since": self.resurfaced_since,
         }
 
 
@@ -80,11 +83,19 @@ def _random_pixels_of(labels: np.ndarray, wanted: tuple[int, ...], n: int, rng: 
 
 
 def apply_satellite_day(
-    rgb: np.ndarray, labels: np.ndarray, grid: TileGrid, grid_rotation_rad: float, rng: np.random.Generator
+    rgb: np.ndarray,
+    labels: np.ndarray,
+    grid: TileGrid,
+    grid_rotation_rad: float,
+    rng: np.random.Generator,
+    resurfaced: tuple[np.ndarray, ...] = (),
+    old_over_new_rgb: np.ndarray | None = None,
 ) -> SatelliteDay:
     """Change ``rgb`` (H, W, 3) float32 0..255 in place as another day would; ``labels`` (H, W) is the orthophoto's.
 
-    ``grid_rotation_rad``: the street grid's rotation (patches and sites are laid along the streets).
+    ``grid_rotation_rad``: the street grid's rotation (patches and sites are laid along the streets);
+    ``resurfaced``: polygons (K, 2) of road laid anew, each, with probability 1/2, after the satellite's day: there
+    the road gets back its old tone, ``old_over_new_rgb`` (3,) times the new one.
     """
     grey = rgb.mean(axis=2)
     road = _class_mean(grey, labels, int(Label.ROAD)) or 100.0
@@ -152,6 +163,14 @@ def apply_satellite_day(
         fill_polygons(rgb, grid, [site], tuple(float(v) for v in np.array([150.0, 122.0, 85.0]) * rng.uniform(0.85, 1.1)))
         for corner in site:  # barriers and a skip at the corners
             fill_polygons(rgb, grid, [_rect(corner, grid_rotation_rad, 1.2, 1.2)], (230.0, 120.0, 30.0))
+    # resurfaced since the satellite flew: the old asphalt there (drawn last: the other draws stay as they were)
+    since = [poly for poly in resurfaced if rng.random() < 0.5]
+    if since and old_over_new_rgb is not None:
+        mask = np.zeros(labels.shape, dtype=np.uint8)
+        fill_polygons(mask, grid, since, 1)
+        old_road = (mask > 0) & (labels == int(Label.ROAD))
+        rgb[old_road] *= np.asarray(old_over_new_rgb, dtype=np.float32)
+
     np.clip(rgb, 0.0, 255.0, out=rgb)
     return SatelliteDay(
         gains=gains,
@@ -161,6 +180,7 @@ def apply_satellite_day(
         patches=n_patch,
         construction_sites=n_sites,
         bare_trees=bare_trees,
+        resurfaced_since=len(since),
     )
 
 

@@ -76,6 +76,7 @@ class Town:
     ground_shade: np.ndarray
     street_furniture: tuple[FurnitureItem, ...] = ()
     terrain: Terrain | None = None  # None: the ground is the plane z = 0
+    resurfaced: tuple[np.ndarray, ...] = ()  # (K, 2) polygons of carriageway laid anew (road variety)
 
     def ground_view_cars(self, time_s: float) -> list[Car]:
         """Cars the ground camera sees at ``time_s``: parked (both + ground-only) and moving."""
@@ -108,7 +109,7 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
     moving = make_moving_cars(rng_cars, cfg, palette, graph)
     # ground texture and its mip pyramid
     variety = rng_variety if cfg.road_variety else None
-    grid, albedo, labels = paint_ground(rng_texture, cfg, palette, topo, inters, theta, plots, driveways, variety)
+    grid, albedo, labels, resurfaced = paint_ground(rng_texture, cfg, palette, topo, inters, theta, plots, driveways, variety)
     pyramid = build_pyramid(albedo, 5)
     furniture = ()
     if cfg.street_furniture:  # by the kerbs, off the carriageway painted above
@@ -142,6 +143,7 @@ def generate_town(seed: int, config: TownConfig | None = None) -> Town:
         shade,
         furniture,
         terrain,
+        resurfaced,
     )
 
 
