@@ -216,7 +216,7 @@ def _write_drive(
     leads = lead_vehicles(poses, _stream(seed, index, 9)) if effects.occluders else [None] * len(poses)
     speeds = np.hypot(*np.gradient(poses[:, :2], axis=0).T) * preset.frame_rate_hz if len(poses) > 1 else np.zeros(len(poses))
     record["real_camera"] = camera.as_dict() if camera is not None else None
-    record["suspension_max_deg"] = [round(float(np.rad2deg(np.abs(attitude[:, k]).max(initial=0.0))), 3) for k in (0, 1)]
+    record["body_pitch_roll_max_deg"] = [round(float(np.rad2deg(np.abs(attitude[:, k]).max(initial=0.0))), 3) for k in (0, 1)]
     ahead = np.array([car is not None for car in leads], dtype=np.int8)
     edges = np.diff(np.concatenate([[0], ahead, [0]]))
     record["lead_vehicle_stretches"] = [[int(a), int(b)] for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0])]
