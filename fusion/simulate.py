@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from sequences.geometry import wrap_angle_rad
+from sequences.noise import ar1_series
 
 
 @dataclass(frozen=True)
@@ -35,18 +36,6 @@ class RegistrationErrorModel:
         for name in ("lateral_correlation", "longitudinal_correlation", "yaw_correlation"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"RegistrationErrorModel.{name}: {getattr(self, name)}; expected a number in [0, 1)")
-
-
-def ar1_series(n: int, sigma: float, correlation: float, rng: np.random.Generator) -> np.ndarray:
-    """(n,) a stationary first-order autoregression with marginal standard deviation ``sigma`` (white when 0)."""
-    out = np.empty(n)
-    innovations = rng.normal(0.0, sigma, n)
-    if n:
-        out[0] = innovations[0]
-    scale = np.sqrt(1.0 - correlation**2)
-    for i in range(1, n):
-        out[i] = correlation * out[i - 1] + scale * innovations[i]
-    return out
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sequences.noise import ar1_series
+
 from .writer import motion_fields
 
 
@@ -35,13 +37,13 @@ def body_attitude(
     """(N, 2) pitch and roll (rad) of the body along planar ``poses`` (N, 3) at ``times_s`` (N,)."""
     m = motion_fields(np.asarray(poses, dtype=np.float64), np.asarray(times_s, dtype=np.float64))
     n = len(poses)
-    rho = model.road_persistence
-    road = np.zeros((n, 2))
-    x = rng.normal(0.0, 1.0, 2) * [model.road_pitch_sd_deg, model.road_roll_sd_deg]
-    innovation = np.sqrt(1.0 - rho**2) * np.array([model.road_pitch_sd_deg, model.road_roll_sd_deg])
-    for i in range(n):
-        x = rho * x + rng.normal(0.0, 1.0, 2) * innovation
-        road[i] = x
+    road = np.stack(
+        [
+            ar1_series(n, model.road_pitch_sd_deg, model.road_persistence, rng),
+            ar1_series(n, model.road_roll_sd_deg, model.road_persistence, rng),
+        ],
+        axis=1,
+    )
     load = rng.normal(0.0, 1.0, 2) * [model.load_pitch_sd_deg, model.load_roll_sd_deg]
     pitch = -model.pitch_per_accel_deg * m["accel"] + load[0] + road[:, 0]  # accelerating: nose up
     roll = model.roll_per_lateral_accel_deg * m["speed"] * m["yaw_rate"] + load[1] + road[:, 1]  # left turn: left side up

@@ -10,7 +10,7 @@ from fusion.error_model import CorrelatedErrors, estimate_correlated_errors
 from fusion.graph import GraphConfig, _add_bias_states, fuse
 from fusion.metrics import ellipse95_coverage, nees
 from fusion.odometry import OdometryNoise, relative_poses
-from fusion.simulate import ar1_series
+from sequences.noise import ar1_series
 
 
 def _drive(n: int = 1200, seed: int = 0) -> np.ndarray:
