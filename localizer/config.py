@@ -17,7 +17,7 @@ from typing import Any
 from localizer.edge_alignment import EdgeAlignmentConfig
 from localizer.feature_extractor import FeatureExtractorConfig
 from localizer.pose_regressor import PoseRegressorConfig
-from localizer.rotation_pairs import PriorRange
+from localizer.rotation_pairs import PriorRange, RotationStageConfig
 from localizer.structure_heading import StructureHeadingConfig
 from sequences.errors import DataError
 from sequences.files import atomic_write_text
@@ -96,6 +96,7 @@ class LocalizerConfig:
     share_ground_satellite_extractor: bool = True  # pinhole cameras: one extractor for both views (the paper)
     regressor: PoseRegressorConfig = field(default_factory=lambda: PoseRegressorConfig(in_channels=16, window_size=4))
     prior: PriorRange = field(default_factory=PriorRange)
+    rotation: RotationStageConfig = field(default_factory=RotationStageConfig)
     satellite_norm: str = "masked"  # "box" (Eq. 2 as printed) or "masked" (normalise over the camera's view)
     training: TrainingConfig = field(default_factory=TrainingConfig)
     # The translation stage's heading: "regressor" (the paper's rotation stage), "structure" (edge orientations,

@@ -18,6 +18,7 @@ from localizer.correlation import CorrelationGrid, weighted_ncc
 from localizer.feature_extractor import UNetFeatureExtractor, build_feature_extractor
 from localizer.pose_regressor import PoseRegressor
 from localizer.projection import OverheadGrid, project_to_overhead
+from localizer.rotation_pairs import grid_turn_rad, view_heading_rad, view_range_m, warp_north_up
 from sequences.kitti_calib import scale_intrinsics
 
 
@@ -84,33 +85,72 @@ def project_extracted(
     return projected[:, :-1], projected[:, -1:], mask
 
 
+def unit_rms(features: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) features, (B, 1, H, W) mask -> the features masked and scaled to unit RMS over the mask's cells."""
+    count = (mask.flatten(1).sum(dim=1) * features.shape[1]).clamp_min(1.0)
+    rms = ((features * features * mask).flatten(1).sum(dim=1) / count).sqrt().clamp_min(1e-8)
+    return features * mask / rms.view(-1, 1, 1, 1)
+
+
+def rotation_residual(query: torch.Tensor, query_mask: torch.Tensor, reference: torch.Tensor, kind: str) -> torch.Tensor:
+    """The rotation stage's input from query features (B, C, n, n), their mask (B, 1, n, n) and the reference's
+    features (B, C, n, n): ``paper`` normalises each side over its whole C x n x n (the reference unmasked),
+    ``masked`` masks both to the query's view at unit RMS there (an aligned pair gives zero), ``concat`` stacks those
+    two as (B, 2C, n, n)."""
+    if kind == "paper":
+        return normalise(query * query_mask) - normalise(reference)
+    if kind == "concat":
+        return torch.cat([unit_rms(query, query_mask), unit_rms(reference, query_mask)], dim=1)
+    return unit_rms(query, query_mask) - unit_rms(reference, query_mask)
+
+
 class RotationEstimator(nn.Module):
     def __init__(self, config: LocalizerConfig) -> None:
         super().__init__()
         self.geometry = config.geometry
         self.prior = config.prior
+        self.stage = config.rotation
         self.extractor = build_feature_extractor(config.rotation_features, confidence=False)
-        self.regressor = PoseRegressor(config.regressor)
+        channels = config.rotation_features.out_channels * (2 if self.stage.residual == "concat" else 1)
+        if config.regressor.in_channels != channels:
+            raise ValueError(
+                f"regressor.in_channels: {config.regressor.in_channels}; the {self.stage.residual!r} residual of "
+                f"{config.rotation_features.out_channels}-channel features gives {channels}"
+            )
+        outputs = 1 if self.stage.outputs == "yaw" else 3
+        self.regressor = PoseRegressor(config.regressor, outputs)
+        self.grid = overhead_grid(config.geometry)
 
     def satellite_features(self, satellite: torch.Tensor) -> torch.Tensor:
         """Satellite images (B, 3, S, S) -> the rotation stage's satellite features (B, C, n, n)."""
         feats, _ = self.extractor(satellite)
         return feats
 
-    def from_overhead(self, query_feats: torch.Tensor, query_mask: torch.Tensor, satellite: torch.Tensor) -> torch.Tensor:
-        """Overhead query features (B, C, n, n) with their mask, satellite images (B, 3, S, S) -> (B, 3) prior units."""
-        return self.from_features(query_feats, query_mask, self.satellite_features(satellite))
-
     def from_features(self, query_feats: torch.Tensor, query_mask: torch.Tensor, sat_feats: torch.Tensor) -> torch.Tensor:
-        """Overhead query features with their mask and satellite features, all (B, ., n, n) -> (B, 3) prior units."""
-        residual = normalise(query_feats * query_mask) - normalise(sat_feats)
-        return self.regressor(residual)
+        """Query features with their mask and the reference's features, all (B, ., n, n) laid out alike -> (B, 3)
+        prior units (the shift in the layout's grid frame; zero where the stage regresses the yaw alone)."""
+        out = self.regressor(rotation_residual(query_feats, query_mask, sat_feats, self.stage.residual))
+        if out.shape[1] == 1:
+            return torch.cat([torch.zeros_like(out), torch.zeros_like(out), out], dim=1)
+        return out
 
     def forward(self, query_image: torch.Tensor, query_mask: torch.Tensor, satellite: torch.Tensor) -> torch.Tensor:
-        """Training on satellite-satellite pairs: the query is an overhead image (B, 3, S, S) with its mask (B, 1, S, S)."""
-        q_feats, _ = self.extractor(query_image)
+        """Training on satellite-satellite pairs: the query (B, 3, S, S) with its mask (B, 1, S, S) and the reference
+        (B, 3, S, S), laid out alike. Both go through the extractor as one batch, so BatchNorm's statistics are
+        those of the mix it sees at inference too."""
+        feats, _ = self.extractor(torch.cat([query_image, satellite], dim=0))
+        q_feats, sat_feats = feats.chunk(2, dim=0)
         mask = nn.functional.interpolate(query_mask, size=q_feats.shape[-2:], mode="area")
-        return self.from_overhead(q_feats, mask, satellite)
+        return self.from_features(q_feats, mask, sat_feats)
+
+    def reference_image(self, satellite: torch.Tensor, prior_yaw_rad: torch.Tensor) -> torch.Tensor:
+        """North-up tiles (B, 3, S, S) centred on the priors -> the reference as the layout lays it out."""
+        if self.stage.layout == "north":
+            return satellite
+        g = self.geometry
+        grid = OverheadGrid((g.satellite_px, g.satellite_px), g.satellite_mpp)
+        turn = grid_turn_rad(self.stage.layout, prior_yaw_rad)
+        return warp_north_up(satellite, g.satellite_mpp, grid, torch.zeros(len(turn), 2, device=satellite.device), turn)
 
     def forward_ground(
         self,
@@ -122,18 +162,31 @@ class RotationEstimator(nn.Module):
         satellite: torch.Tensor | None,
         satellite_feats: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Inference: the query is the ground image projected at the prior heading; against the satellite
-        images (B, 3, S, S), or their features (B, C, n, n) where they were computed beforehand."""
-        q_feats, _, mask = project_ground(self.extractor, self.geometry, ground, K, T_cam_body, body_height_m, prior_yaw_rad)
-        if satellite_feats is None:
+        """Inference: the query is the ground image projected at the prior heading (laid out as the stage's layout
+        lays it) against the satellite images (B, 3, S, S), or, north up only, their features (B, C, n, n) computed
+        beforehand. -> (B, 3) prior units, the shift in the layout's grid frame (:meth:`to_metric` turns it)."""
+        view_yaw = view_heading_rad(self.stage.layout, prior_yaw_rad)
+        q_feats, _, mask = project_ground(self.extractor, self.geometry, ground, K, T_cam_body, body_height_m, view_yaw)
+        if self.stage.layout != "north" or satellite_feats is None:
             if satellite is None:
-                raise ValueError("forward_ground needs the satellite images or their features")
-            satellite_feats = self.satellite_features(satellite)
+                raise ValueError("forward_ground needs the satellite images (or, north up, their features)")
+            satellite_feats = self.satellite_features(self.reference_image(satellite, prior_yaw_rad))
+        reach = view_range_m(self.grid, self.stage.layout)
+        if math.isfinite(reach):  # the disc of the turned tile that is never off the tile
+            mask = mask * (self.grid.cell_offsets_en(mask.device).norm(dim=-1) <= reach).to(mask.dtype)
         return self.from_features(q_feats, mask, satellite_feats)
 
-    def to_metric(self, units: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, 3) prior units -> shift (B, 2) metres east/north and delta yaw (B,) radians."""
-        return units[:, :2] * self.prior.max_shift_m, units[:, 2] * math.radians(self.prior.max_yaw_deg)
+    def to_metric(self, units: torch.Tensor, prior_yaw_rad: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 3) prior units -> shift (B, 2) metres east/north and delta yaw (B,) radians. The ``aligned`` layout's
+        shift is along and across the prior heading: ``prior_yaw_rad`` (B,) turns it east/north."""
+        shift = units[:, :2] * self.prior.max_shift_m
+        if self.stage.layout != "north":
+            if prior_yaw_rad is None:
+                raise ValueError("to_metric: the aligned layout's shift needs the prior headings")
+            turn = grid_turn_rad(self.stage.layout, prior_yaw_rad)
+            c, s = torch.cos(turn), torch.sin(turn)
+            shift = torch.stack([c * shift[:, 0] - s * shift[:, 1], s * shift[:, 0] + c * shift[:, 1]], dim=1)
+        return shift, units[:, 2] * math.radians(self.prior.max_yaw_deg)
 
 
 class TranslationEstimator(nn.Module):

@@ -102,9 +102,9 @@ class SwinBlock(nn.Module):
 
 
 class PoseRegressor(nn.Module):
-    """(B, C, H, W) residual features -> (B, 3) relative pose in prior units."""
+    """(B, C, H, W) residual features -> (B, 3) relative pose in prior units, or (B, 1) the yaw alone (``outputs=1``)."""
 
-    def __init__(self, config: PoseRegressorConfig) -> None:
+    def __init__(self, config: PoseRegressorConfig, outputs: int = 3) -> None:
         super().__init__()
         c = config
         self.config = c
@@ -114,7 +114,7 @@ class PoseRegressor(nn.Module):
             [SwinBlock(c.embed_dim, c.window_size, c.num_heads, shift, c.mlp_ratio) for shift in (0, c.window_size // 2)]
         )
         self.norm = nn.LayerNorm(c.embed_dim)
-        self.head = nn.Sequential(nn.Linear(c.embed_dim, c.hidden_dim), nn.GELU(), nn.Linear(c.hidden_dim, 3))
+        self.head = nn.Sequential(nn.Linear(c.embed_dim, c.hidden_dim), nn.GELU(), nn.Linear(c.hidden_dim, outputs))
 
     def forward(self, residual: torch.Tensor) -> torch.Tensor:
         x = self.patch_embed(residual).permute(0, 2, 3, 1)  # (B, h, w, C)

@@ -208,12 +208,17 @@ class Localizer:
         heading_from_regressor = self.config.heading == "regressor" and yaw_rad is None
         run_regressor = self.config.heading == "regressor" if regressor is None else regressor
         if heading_from_regressor or run_regressor:
-            if features is not None and features.rotation is None:
+            if features is not None and features.rotation is None and sat is None:
                 raise ValueError(f"frame {frame.index}: the rotation stage runs, but the satellite features given hold none of its own")
+            if self.config.rotation.layout != "north" and sat is None:
+                raise ValueError(
+                    f"frame {frame.index}: the rotation stage's {self.config.rotation.layout!r} layout turns the tile's pixels to the "
+                    "prior heading; pass the tile with its features"
+                )
             units = self.rotation.forward_ground(
                 ground, camera.K, camera.T_cam_body, camera.height_m, yaw0, sat, None if features is None else features.rotation
             )
-            shift, dyaw = self.rotation.to_metric(units)
+            shift, dyaw = self.rotation.to_metric(units, yaw0)
             regressor_yaw = float(wrap_angle_rad(prior.yaw_rad + float(dyaw[0])))
             regressor_pose = PlanarPose(cx + float(shift[0, 0]), cy + float(shift[0, 1]), regressor_yaw)
         if yaw_rad is not None:

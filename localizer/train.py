@@ -334,7 +334,7 @@ def _train_in_group(
 
 def _check_same_rotation_stage(config: LocalizerConfig, rotation_config: LocalizerConfig, run: Path) -> None:
     """The translation stage uses the rotation stage as trained: geometry, prior and its network must agree."""
-    for name in ("geometry", "prior", "rotation_features", "regressor"):
+    for name in ("geometry", "prior", "rotation", "rotation_features", "regressor"):
         if getattr(config, name) != getattr(rotation_config, name):
             raise ValueError(f"{run}: the rotation stage was trained with another '{name}' than this config's")
 
@@ -378,9 +378,20 @@ def _rotation_step(
     grid = OverheadGrid((g.satellite_px, g.satellite_px), g.satellite_mpp)
     half_fov = float(torch.atan(samples.K[0, 0, 2].new_tensor(g.ground_size_wh[0] / 2) / samples.K[0, 0, 0]))
     query, reference, mask, target = make_pseudo_pairs(
-        samples.satellite, g.satellite_mpp, grid, samples.prior[:, 2], config.prior, half_fov, generator
+        samples.satellite,
+        g.satellite_mpp,
+        grid,
+        samples.prior[:, 2],
+        config.prior,
+        half_fov,
+        generator,
+        config.rotation,
+        g.min_ground_range_m,
     )
-    return rotation_l1_loss(model(query, mask, reference), target)
+    predicted = model(query, mask, reference)
+    if config.rotation.outputs == "yaw":
+        return rotation_l1_loss(predicted[:, 2:], target[:, 2:])
+    return rotation_l1_loss(predicted, target)
 
 
 def translation_coverage_px(config: LocalizerConfig) -> int:
@@ -445,7 +456,7 @@ def _translation_step(
     else:
         with torch.no_grad():
             units = rotation.forward_ground(s.ground, s.K, s.T_cam_body, s.body_height_m, s.prior[:, 2], s.satellite)
-            _, dyaw = rotation.to_metric(units)
+            _, dyaw = rotation.to_metric(units, s.prior[:, 2])
         yaw = s.prior[:, 2] + dyaw
     sim = model(s.ground, s.K, s.T_cam_body, s.body_height_m, yaw, s.satellite)
     # The noisy label: the tile's centre moved back by the tile's offset (the zero-offset cell when there is none).

@@ -39,6 +39,24 @@ def test_world_covariance_goes_into_the_body_frame_as_gtsam_expects():
     np.testing.assert_allclose(_to_world(body, np.pi / 2), cov_world, atol=1e-9)
 
 
+def test_body_frame_covariance_at_a_heading_where_r_and_its_transpose_differ():
+    """At 30 deg with a non-diagonal world covariance (R C R^T and R^T C R differ there): poses drawn from the
+    factor's body-frame noise, moved into the world as GTSAM's Pose2.retract moves them, scatter with the world
+    covariance the measurement stated. The check is independent of ``_to_body``'s formula."""
+    yaw = np.radians(30.0)
+    cov_world = np.array([[0.04, 0.015, 0.002], [0.015, 0.01, -0.001], [0.002, -0.001, 0.0004]])
+    body = _to_body(cov_world, yaw)
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    assert not np.allclose(R @ cov_world @ R.T, R.T @ cov_world @ R, atol=1e-3)  # a mix-up would show
+    rng = np.random.default_rng(0)
+    mean = gtsam.Pose2(5.0, -3.0, yaw)
+    xi = rng.multivariate_normal(np.zeros(3), body, size=20000)
+    world = np.array([[p.x(), p.y(), p.theta()] for p in (mean.retract(v) for v in xi)])
+    np.testing.assert_allclose(np.cov(world.T), cov_world, atol=1.5e-3)
+    np.testing.assert_allclose(_to_world(body, yaw), cov_world, atol=1e-12)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("odometry, seed", [("KITTI_00_ORB.txt", 0), ("KITTI_00_SPTAM.txt", 1), ("KITTI_00_ORB.txt", 7)])
 def test_kitti_00_targets(kitti_odometry_00, tmp_path, odometry, seed):
