@@ -120,6 +120,19 @@ class Localizer:
         """Satellite features of ``satellite`` computed once per map area (block by block) for both stages."""
         return AreaFeatures(self.rotation.satellite_features, self.translation.satellite_features, satellite, self.config.geometry)
 
+    @property
+    def reads_tile_pixels(self) -> bool:
+        """Whether the heading reads the satellite tile's pixels, not only its features: the no-learning headings,
+        and the rotation stage in a layout that turns the tile."""
+        if self.config.heading == "regressor":
+            return self.config.rotation.layout != "north"
+        return self.config.heading in HEADINGS_FROM_TILE_PIXELS
+
+    @property
+    def uses_rotation_features(self) -> bool:
+        """Whether the heading reads the rotation stage's north-up satellite features (per-area features hold them)."""
+        return self.config.heading == "regressor" and self.config.rotation.layout == "north"
+
     def detail_tile_spec(self) -> tuple[int, float] | None:
         """(side in px, m/px) of the fine satellite crop the "edges" heading reads (``register(detail_tile=)``),
         centred like the tile; None where the heading reads none."""
@@ -168,7 +181,7 @@ class Localizer:
             raise ValueError(f"frame {frame.index}: no prior pose to refine")
         if tile is None and features is None:
             raise ValueError(f"frame {frame.index}: register needs a satellite tile or its features")
-        if tile is None and yaw_rad is None and self.config.heading in HEADINGS_FROM_TILE_PIXELS:
+        if tile is None and yaw_rad is None and self.reads_tile_pixels:
             raise ValueError(
                 f"frame {frame.index}: the {self.config.heading!r} heading reads the satellite tile's pixels; pass the tile "
                 "with its features (cut at the features' centre)"
@@ -210,11 +223,6 @@ class Localizer:
         if heading_from_regressor or run_regressor:
             if features is not None and features.rotation is None and sat is None:
                 raise ValueError(f"frame {frame.index}: the rotation stage runs, but the satellite features given hold none of its own")
-            if self.config.rotation.layout != "north" and sat is None:
-                raise ValueError(
-                    f"frame {frame.index}: the rotation stage's {self.config.rotation.layout!r} layout turns the tile's pixels to the "
-                    "prior heading; pass the tile with its features"
-                )
             units = self.rotation.forward_ground(
                 ground, camera.K, camera.T_cam_body, camera.height_m, yaw0, sat, None if features is None else features.rotation
             )

@@ -71,7 +71,7 @@ from fusion.viz.plots import (
 )
 from localizer.area_features import AreaFeatures
 from localizer.checkpoint import CHECKPOINT_NAME, default_checkpoint
-from localizer.config import HEADINGS, HEADINGS_FROM_TILE_PIXELS, from_dict, load_config
+from localizer.config import HEADINGS, from_dict, load_config
 from localizer.correlation import CorrelationGrid
 from localizer.registration import Localizer, Registration
 from sequences.drive_log import DriveLog
@@ -305,9 +305,9 @@ def register_frame(inputs: RefineInputs, i: int, area: AreaFeatures | None = Non
     if area is None:
         tile = inputs.satellite.cut_tile((p.x_m, p.y_m), g.satellite_px, g.satellite_mpp)
         return inputs.localizer.register(frame, tile, keep_views=True, detail_tile=inputs.localizer.detail_tile(inputs.satellite, tile))
-    features = area.tile((p.x_m, p.y_m), rotation=inputs.localizer.config.heading == "regressor")
-    tile = None  # the no-learning headings read the tile's pixels: cut at the features' lattice point
-    if inputs.localizer.config.heading in HEADINGS_FROM_TILE_PIXELS:
+    features = area.tile((p.x_m, p.y_m), rotation=inputs.localizer.uses_rotation_features)
+    tile = None  # a heading that reads the tile's pixels gets the tile cut at the features' lattice point
+    if inputs.localizer.reads_tile_pixels:
         tile = inputs.satellite.cut_tile(features.centre_en, g.satellite_px, g.satellite_mpp)
     return inputs.localizer.register(
         frame,

@@ -93,3 +93,24 @@ def test_bad_rotation_settings_are_named():
     cfg = _config(residual="concat")
     with pytest.raises(ValueError, match="in_channels"):
         RotationEstimator(dataclasses.replace(cfg, regressor=dataclasses.replace(cfg.regressor, in_channels=16)))
+
+
+@pytest.mark.parametrize(
+    ("heading", "layout", "reads_pixels", "rotation_features"),
+    [
+        ("regressor", "north", False, True),
+        ("regressor", "aligned", True, False),
+        ("edges", "north", True, False),
+        ("structure", "aligned", True, False),
+    ],
+)
+def test_which_headings_need_the_tiles_pixels(heading, layout, reads_pixels, rotation_features):
+    """The per-area refine cuts a tile only where the heading reads its pixels; the aligned layout turns the tile, so
+    its north-up per-area rotation features are of no use to it."""
+    from localizer.model import TranslationEstimator
+    from localizer.registration import Localizer
+
+    cfg = dataclasses.replace(_config(layout=layout, residual="masked"), heading=heading)
+    localizer = Localizer(cfg, RotationEstimator(cfg), TranslationEstimator(cfg))
+    assert localizer.reads_tile_pixels is reads_pixels
+    assert localizer.uses_rotation_features is rotation_features
