@@ -22,7 +22,8 @@ Baselines on the same held-out pairs: predicting zero, and the edge-orientation 
 
     python benchmarks/rotation_experiment.py --train T1 T2 ... --held-out V1 V2 [--features gradients extractor]
 
-Prints one table: the share of held-out pairs within 1 and 3 deg, the median error, and the held-out loss.
+Prints one table: the share of held-out pairs within 1 and 3 deg and the median error. The wedge reaches the
+whole grid in both layouts here (the stage's ``aligned`` layout keeps only the disc inside the grid).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from localizer.data import FrameIndex, open_datasets
 from localizer.model import RotationEstimator, rotation_residual, unit_rms
 from localizer.pose_regressor import PoseRegressor, PoseRegressorConfig
 from localizer.projection import OverheadGrid
-from localizer.rotation_pairs import fov_wedge_mask, warp_north_up
+from localizer.rotation_pairs import fov_wedge_mask, grid_turn_rad, warp_north_up
 from localizer.structure_heading import angle_histogram, edge_normals, histogram_rotation_deg
 from localizer.train import rotation_tile_px
 
@@ -87,7 +88,7 @@ def cut_pairs(
         psi = s.prior[2:3].float()
         dtheta = unit[j : j + 1, 2] * math.radians(config.prior.max_yaw_deg)
         for lay in layouts:
-            turn = psi - math.pi / 2 if lay == "aligned" else torch.zeros(1)
+            turn = grid_turn_rad(lay, psi)
             ahead = psi if lay == "north" else torch.full((1,), math.pi / 2)
             masks[lay][j] = fov_wedge_mask(grid, ahead, half_fov_rad, g.min_ground_range_m)[0].bool()
             refs[lay][j] = _u8(warp_north_up(sat, g.satellite_mpp, grid, torch.zeros(1, 2), turn))[0]

@@ -18,7 +18,7 @@ from localizer.correlation import CorrelationGrid, weighted_ncc
 from localizer.feature_extractor import UNetFeatureExtractor, build_feature_extractor
 from localizer.pose_regressor import PoseRegressor
 from localizer.projection import OverheadGrid, project_to_overhead
-from localizer.rotation_pairs import grid_turn_rad, view_heading_rad, view_range_m, warp_north_up
+from localizer.rotation_pairs import grid_turn_rad, turned_en, view_heading_rad, view_range_m, warp_north_up
 from sequences.kitti_calib import scale_intrinsics
 
 
@@ -183,9 +183,7 @@ class RotationEstimator(nn.Module):
         if self.stage.layout != "north":
             if prior_yaw_rad is None:
                 raise ValueError("to_metric: the aligned layout's shift needs the prior headings")
-            turn = grid_turn_rad(self.stage.layout, prior_yaw_rad)
-            c, s = torch.cos(turn), torch.sin(turn)
-            shift = torch.stack([c * shift[:, 0] - s * shift[:, 1], s * shift[:, 0] + c * shift[:, 1]], dim=1)
+            shift = turned_en(shift, grid_turn_rad(self.stage.layout, prior_yaw_rad))
         return shift, units[:, 2] * math.radians(self.prior.max_yaw_deg)
 
 

@@ -40,7 +40,7 @@ ROTATION_OUTPUTS = ("pose", "yaw")
 @dataclass(frozen=True)
 class RotationStageConfig:
     """How the rotation stage lays out and compares its two views, and what it regresses (the defaults: the
-    paper's; what the experiment in docs/method.md found is in ``weights/cpu/train_rotation.json``)."""
+    paper's; the settings the experiment in docs/method.md found: ``benchmarks/configs/train_rotation_aligned.json``)."""
 
     layout: str = "north"  # "north": north-up grids (the paper); "aligned": grids turned to the prior heading
     # "paper": the query masked to its view, each side normalised over its whole C x H x W; "masked": both sides
@@ -65,6 +65,12 @@ def grid_turn_rad(layout: str, prior_yaw_rad: torch.Tensor) -> torch.Tensor:
     """(B,) prior headings -> (B,) how far a layout's grid is turned from north up (CCW): 0 for ``north``, the
     prior heading less 90 deg for ``aligned`` (the heading then points up the grid)."""
     return prior_yaw_rad - math.pi / 2 if layout == "aligned" else torch.zeros_like(prior_yaw_rad)
+
+
+def turned_en(vectors: torch.Tensor, turn_rad: torch.Tensor) -> torch.Tensor:
+    """(B, 2) vectors in a grid turned ``turn_rad`` (B,) CCW from north up -> the same vectors east/north."""
+    c, s = torch.cos(turn_rad), torch.sin(turn_rad)
+    return torch.stack([c * vectors[:, 0] - s * vectors[:, 1], s * vectors[:, 0] + c * vectors[:, 1]], dim=1)
 
 
 def view_heading_rad(layout: str, prior_yaw_rad: torch.Tensor) -> torch.Tensor:
@@ -133,9 +139,7 @@ def make_pseudo_pairs(
     unit = torch.rand(b, 3, generator=generator) * 2 - 1
     unit[:, :2] *= stage.shift_range_m(prior) / prior.max_shift_m if prior.max_shift_m else 0.0
     turn = grid_turn_rad(stage.layout, heading_rad)
-    c, s = torch.cos(turn)[:, None], torch.sin(turn)[:, None]
-    shift_grid = unit[:, :2] * prior.max_shift_m
-    shift_en = torch.cat([c * shift_grid[:, :1] - s * shift_grid[:, 1:], s * shift_grid[:, :1] + c * shift_grid[:, 1:]], dim=1)
+    shift_en = turned_en(unit[:, :2] * prior.max_shift_m, turn)
     dtheta = unit[:, 2] * math.radians(prior.max_yaw_deg)
     reference = warp_north_up(satellite, satellite_mpp, grid, torch.zeros(b, 2), turn)
     mask = fov_wedge_mask(grid, view_heading_rad(stage.layout, heading_rad), half_fov_rad, min_range_m, view_range_m(grid, stage.layout))
